@@ -1,0 +1,45 @@
+# Everything runs inside .venv, created on first use from the system python3.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+OUT    ?= runs/demo
+
+.PHONY: help venv demo simulate test lint format bench clean
+
+help:
+	@echo "make demo      run the paper scenario and write $(OUT)"
+	@echo "make test      lint and run the test suite"
+	@echo "make simulate  the centralized reference simulator on the paper scenario"
+	@echo "make bench     benchmarks (bench/*.py)"
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/zenform simulate scenarios/paper.toml --out $(OUT)
+
+simulate: $(STAMP)
+	$(BIN)/zenform simulate scenarios/paper.toml --out runs/simulate
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: lint
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python bench/reference.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache .hypothesis

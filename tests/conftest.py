@@ -1,0 +1,40 @@
+"""Shared fixtures: small scenarios built in code, so tests don't depend on files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from zenform.scenario import Scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+def small_raw(
+    n: int = 4,
+    duration: float = 10.0,
+    dt: float = 0.01,
+    obstacles: list[list[float]] | None = None,
+    **control: Any,
+) -> dict[str, Any]:
+    """A ring of n robots around a straight-moving leader, started 1-3 m off."""
+    return {
+        "scenario": {"name": "small", "duration": duration, "dt": dt, "seed": 3},
+        "control": {"c1": 0.1, "c2": 0.5, "t_u": 1.0, "v_t": 0.01, **control},
+        "leader": {"pose": [0.0, 0.0, 0.0], "segments": [{"duration": 1.0, "v": 0.2, "w": 0.0}]},
+        "robots": {
+            "radius": 0.3,
+            "range": 1.2,
+            "ring": {"radius": 4.0, "count": n},
+            "random_poses": {"x": [-9.0, -3.0], "y": [-5.0, 5.0], "min_spacing": 1.5},
+        },
+        "obstacles": [{"position": o, "radius": 0.3, "range": 1.2} for o in (obstacles or [])],
+    }
+
+
+@pytest.fixture
+def small() -> Scenario:
+    return parse_scenario(small_raw())

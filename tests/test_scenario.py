@@ -1,0 +1,148 @@
+import copy
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.conftest import SCENARIOS, small_raw
+from zenform.scenario import (
+    ScenarioError,
+    apply_overrides,
+    dump_scenario,
+    load_scenario,
+    parse_scenario,
+    random_poses,
+)
+
+
+def test_paper_scenario_is_section_5():
+    sc = load_scenario(SCENARIOS / "paper.toml")
+    assert sc.n_robots == 15 and sc.n_obstacles == 7
+    assert np.allclose(np.hypot(*sc.displacements.T), 5.0)
+    assert np.all(sc.radius == 0.3) and np.all(sc.range == 1.2)
+    gaps = np.diff(sc.obstacles[:, 1])
+    assert np.allclose(gaps, 2.5) and np.allclose(gaps - 2 * 1.2, 0.1)  # 0.1 m slots
+    c = sc.control
+    assert (c.c1, c.c2, c.t_u, c.amplitude, c.period, c.duty) == (0.1, 0.5, 1.0, 0.5, 4.0, 0.8)
+    assert [s.v for s in sc.leader.segments] == [0.2] * 5
+    assert [s.w for s in sc.leader.segments] == [0.0, 0.05, 0.0, 0.05, 0.0]
+    assert sc.duration == 250.0 and sc.dt == 0.01 and sc.n_steps == 25000
+    # start poses at least R apart and behind the barrier
+    d = np.hypot(*(sc.poses[:, None, :2] - sc.poses[None, :, :2]).transpose(2, 0, 1))
+    assert d[np.triu_indices(15, 1)].min() >= 1.2
+    assert np.all(sc.poses[:, 0] < sc.obstacles[:, 0].min() - 1.2)
+
+
+def test_resolved_scenario_round_trips():
+    sc = load_scenario(SCENARIOS / "paper.toml")
+    again = parse_scenario(tomllib.loads(dump_scenario(sc)))
+    for f in ("poses", "displacements", "obstacles", "radius", "range"):
+        assert np.array_equal(getattr(sc, f), getattr(again, f))
+    assert again.control == sc.control and again.leader == sc.leader
+
+
+def test_seeded_generators_are_repeatable_and_seed_dependent():
+    a = random_poses(10, (0, 10), (0, 10), 1.0, seed=5)
+    b = random_poses(10, (0, 10), (0, 10), 1.0, seed=5)
+    c = random_poses(10, (0, 10), (0, 10), 1.0, seed=6)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_overrides():
+    raw = apply_overrides(
+        small_raw(), ["control.c2=0.4", "scenario.name=other", "leader.pose=[1, 2, 0]"]
+    )
+    sc = parse_scenario(raw)
+    assert sc.control.c2 == 0.4 and sc.name == "other" and sc.leader.pose == (1.0, 2.0, 0.0)
+    with pytest.raises(ScenarioError, match="expected key=value"):
+        apply_overrides(small_raw(), ["control.c2"])
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "message"),
+    [
+        (("scenario", "dt"), -0.01, r"scenario\.dt = -0\.01: expected a number > 0"),
+        (("scenario", "dt"), "fast", r"scenario\.dt = \"fast\": expected a number"),
+        (("scenario", "duration"), math.nan, r"scenario\.duration = nan: expected a finite number"),
+        (("scenario", "seed"), -1, r"scenario\.seed = -1: expected an integer >= 0"),
+        (("control", "c2"), 0, r"control\.c2 = 0: expected a number > 0"),
+        (("control", "c2"), True, r"control\.c2 = True: expected a number"),
+        (("control", "gain"), 1.0, r"control\.gain: unknown key"),
+        (("robots", "range"), 0.2, r"robots\.range = 0\.2: expected ranges R greater than radii r"),
+        (
+            ("robots", "radius"),
+            [0.3, 0.3],
+            r"robots\.radius = \[0\.3, 0\.3\]: expected a list of 4",
+        ),
+        (("leader", "segments"), [], r"leader\.segments = \[\]: expected a non-empty list"),
+        (("leader", "pose"), [0, 0], r"leader\.pose = \[0, 0\]: expected a list of 3 numbers"),
+        (("bogus",), {}, r"\[bogus\]: unknown section"),
+    ],
+)
+def test_bad_values_are_named(path, value, message):
+    raw = small_raw()
+    node = raw
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    with pytest.raises(ScenarioError, match=message):
+        parse_scenario(raw)
+
+
+def test_bad_file_names_the_file(tmp_path):
+    f = tmp_path / "broken.toml"
+    f.write_text("[scenario\nname = 1")
+    with pytest.raises(ScenarioError, match=r"broken\.toml: not valid TOML"):
+        load_scenario(f)
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load_scenario(tmp_path / "missing.toml")
+    f.write_text(
+        '[scenario]\nduration = 10\ndt = 0.5\n[leader]\nsegments = [{duration = 1, v = "x"}]\n'
+    )
+    with pytest.raises(ScenarioError, match=r"broken\.toml: leader\.segments\[0\]\.v = \"x\""):
+        load_scenario(f)
+
+
+def test_impossible_random_box_is_an_error_not_a_hang():
+    raw = small_raw(n=30)
+    raw["robots"]["random_poses"] = {"x": [0, 1], "y": [0, 1], "min_spacing": 1.0}
+    with pytest.raises(ScenarioError, match="could place only"):
+        parse_scenario(raw)
+
+
+NUMERIC_KEYS = [
+    ("scenario", "duration"),
+    ("scenario", "dt"),
+    ("control", "c1"),
+    ("control", "c2"),
+    ("control", "t_u"),
+    ("control", "v_t"),
+]
+bad_numbers = st.one_of(
+    st.floats(max_value=0.0, allow_nan=False)
+    | st.just(math.nan)
+    | st.just(math.inf)
+    | st.just(-math.inf),
+    st.text(max_size=5),
+    st.booleans(),
+    st.lists(st.integers(), max_size=2),
+    st.none(),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(key=st.sampled_from(NUMERIC_KEYS), value=bad_numbers)
+def test_rejected_values_property(key, value):
+    raw = copy.deepcopy(small_raw())
+    if value is None:
+        raw[key[0]][key[1]] = {}
+    else:
+        raw[key[0]][key[1]] = value
+    if key == ("control", "v_t") and isinstance(value, float) and value == 0.0:
+        return  # v_t = 0 is allowed: it switches Assumption 3 off
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(raw)
+    assert f"{key[0]}.{key[1]}" in str(exc.value)
