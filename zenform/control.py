@@ -247,12 +247,16 @@ def control_law(
     v = v_r + p.c2 * E_x
     w = w_r + phi * np.tanh(E_y) + p.c1 * e_th
     # Assumption 3: |v| < v_t is replaced by S(v)·v_t, S(0) = +1
-    v = np.where(np.abs(v) < p.v_t, np.where(v < 0.0, -p.v_t, p.v_t), v)
+    slow = np.abs(v) < p.v_t
+    if slow.any():
+        v = np.where(slow, np.where(v < 0.0, -p.v_t, p.v_t), v)
     if np.isfinite(p.v_max):
         v = np.clip(v, -p.v_max, p.v_max)
     if np.isfinite(p.w_max):
         w = np.clip(w, -p.w_max, p.w_max)
-    return ControlOutput(v=v, w=w, E=np.stack([E_x, E_y], axis=1), e_theta=e_th, ref=ref)
+    E = np.empty((pose.shape[0], 2))
+    E[:, 0], E[:, 1] = E_x, E_y
+    return ControlOutput(v=v, w=w, E=E, e_theta=e_th, ref=ref)
 
 
 def control_step(

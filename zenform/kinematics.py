@@ -43,17 +43,23 @@ def integrate_unicycle(
         raise ValueError(f"pose must have shape (..., 3), got {pose.shape}")
     x, y, th = pose[..., 0], pose[..., 1], pose[..., 2]
     v = np.asarray(v, dtype=np.float64)
-    w = np.asarray(w, dtype=np.float64)
-    dth = w * dt
+    dth = np.asarray(w, dtype=np.float64) * dt
     th1 = th + dth
     arc = np.abs(dth) > STRAIGHT_EPS
-    # Division only where the arc branch is taken; elsewhere w may be 0.
-    w_safe = np.where(arc, w, 1.0)
-    ratio = v / w_safe
-    mid = th + 0.5 * dth
-    vdt = v * dt
-    dx = np.where(arc, ratio * (np.sin(th1) - np.sin(th)), vdt * np.cos(mid))
-    dy = np.where(arc, -ratio * (np.cos(th1) - np.cos(th)), vdt * np.sin(mid))
+    # Only the branches in use are evaluated: this runs once per control step.
+    if arc.all():
+        ratio = v * dt / dth  # = v/ω
+        dx = ratio * (np.sin(th1) - np.sin(th))
+        dy = ratio * (np.cos(th) - np.cos(th1))
+    else:
+        mid = th + 0.5 * dth
+        vdt = v * dt
+        dx = vdt * np.cos(mid)
+        dy = vdt * np.sin(mid)
+        if arc.any():
+            ratio = vdt / np.where(arc, dth, 1.0)
+            dx = np.where(arc, ratio * (np.sin(th1) - np.sin(th)), dx)
+            dy = np.where(arc, ratio * (np.cos(th) - np.cos(th1)), dy)
     out = np.empty(np.broadcast_shapes(pose.shape, (*np.shape(dx), 3)), dtype=np.float64)
     out[..., 0] = x + dx
     out[..., 1] = y + dy
