@@ -1,0 +1,115 @@
+"""agent, worldsim and leader driven synchronously over the in-memory bus."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import small_raw
+from zenform.agent_node import AgentNode
+from zenform.bus import InMemoryBus
+from zenform.inproc import run_inproc
+from zenform.node import RunSettings
+from zenform.recording import load_record, read_events
+from zenform.scenario import parse_scenario
+from zenform.simulate import Trajectory, simulate
+from zenform.wire import Keys, Pose, encode
+
+
+def test_lockstep_equals_the_reference_simulator(tmp_path):
+    sc = parse_scenario(small_raw(n=5, duration=8.0, obstacles=[[-2.0, 0.0], [-4.0, 2.0]]))
+    ref = simulate(sc)
+    world = run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    tr, bad = load_record(tmp_path)
+    assert bad == 0 and tr.t.shape == ref.t.shape
+    assert ref.frozen.any()  # the APF and the freeze clock were exercised
+    for f in Trajectory.FIELDS:
+        assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f
+    assert world.step_timeouts == 0 and world.drops.total == 0
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "latency.json").exists()
+
+
+def test_realtime_converges_without_collisions(tmp_path):
+    sc = parse_scenario(small_raw(n=4, duration=60.0, dt=0.02, obstacles=[[-2.0, 0.0]]))
+    world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0), tmp_path)
+    m = world.metrics
+    assert m["collisions"] == 0 and m["final_max_position_error"] < 0.05
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    assert all(a["summary_received"] for a in lat["agents"].values())
+    # one control period of the fake clock: what an agent's neighbour pose is old
+    assert lat["agents"]["0"]["pose_age_ms"]["p50"] == pytest.approx(20.0, rel=0.02)
+
+
+def test_watchdog_stops_a_robot_whose_agent_died_and_the_others_avoid_it(tmp_path):
+    sc = parse_scenario(small_raw(n=4, duration=20.0, dt=0.02))
+    killed = {}
+
+    def kill_agent_1(now, world, agents, leader):
+        if not killed and world.step * sc.dt >= 5.0:
+            agents[1].stopped = True  # no more commands...
+            agents[1].close()  # ...and its liveliness token is gone
+            killed["t"] = world.step * sc.dt
+
+    world = run_inproc(sc, RunSettings(mode="realtime", watchdog=0.2), tmp_path, hook=kill_agent_1)
+    tr, _ = load_record(tmp_path)
+    after = tr.t > killed["t"] + 0.3
+    assert np.all(tr.v[after, 1] == 0.0) and np.all(tr.w[after, 1] == 0.0)
+    assert np.ptp(tr.pose[after, 1, 0]) == 0.0  # it stands still
+    kinds = [e["kind"] for e in read_events(tmp_path)]
+    assert "watchdog_stop" in kinds and "agent_lost" in kinds
+    assert world.watchdog_stops >= 1
+
+
+def test_silent_neighbour_stays_an_obstacle():
+    hub = InMemoryBus.create_hub()
+    sc = parse_scenario(small_raw(n=2))
+    keys = Keys("zenform/t")
+    a = AgentNode(hub.client(), keys, sc, 0, RunSettings())
+    a.obstacles = np.zeros((0, 4))
+    assert a.start()
+    other = hub.client()
+    other.publish(keys.pose(1), encode(Pose(robot=1, step=3, t=0.03, x=1.0, y=2.0, theta=0.0)))
+    token = other.liveliness_token(keys.alive(1))
+    a.poll(0.0)
+    token.close()  # neighbour 1's agent is gone
+    a.poll(0.1)
+    assert 1 in a.dead and a.neighbours[1].msg.x == 1.0  # noted, not forgotten
+
+
+def test_malformed_messages_are_dropped_and_counted(tmp_path):
+    sc = parse_scenario(small_raw(n=3, duration=3.0))
+    keys = Keys("zenform/inproc")
+    seen = {}
+
+    def inject(now, world, agents, leader):
+        if not seen:
+            seen["agents"] = agents
+            bus = agents[0].bus
+            for key in (keys.cmd(1), keys.pose(2), keys.leader(), keys.telemetry(0), keys.odom(0)):
+                bus.publish(key, b"\x93garbage")
+            # a pose claiming to be robot 2, published on robot 1's key
+            bus.publish(keys.pose(1), encode(Pose(robot=2, step=0, t=0.0, x=9.0, y=9.0, theta=0.0)))
+
+    world = run_inproc(sc, RunSettings(mode="lockstep"), tmp_path, hook=inject)
+    assert world.done and world.step == sc.n_steps
+    assert world.drops.total == 3  # the cmd, telemetry and leader garbage
+    a0 = seen["agents"][0]
+    # agent 0: garbage odom, pose(2), leader, and the id/key mismatch on pose(1)
+    assert a0.drops.total == 4 and a0.drops["id_mismatch"] == 1
+    assert a0.neighbours[2].msg.x != 9.0
+    tr, _ = load_record(tmp_path)
+    assert np.isfinite(tr.pose).all()
+
+
+def test_other_namespace_is_invisible():
+    hub = InMemoryBus.create_hub()
+    sc = parse_scenario(small_raw(n=2))
+    a = AgentNode(hub.client(), Keys("zenform/run-a"), sc, 0, RunSettings())
+    a.obstacles = np.zeros((0, 4))
+    a.start()
+    stranger = hub.client()
+    kb = Keys("zenform/run-b")
+    stranger.publish(kb.pose(1), encode(Pose(robot=1, step=0, t=0.0, x=0.0, y=0.0, theta=0.0)))
+    stranger.publish(kb.odom(0), encode(Pose(robot=0, step=0, t=0.0, x=0.0, y=0.0, theta=0.0)))
+    a.poll(0.0)
+    assert a.neighbours == {} and a.odom is None

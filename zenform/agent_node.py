@@ -1,0 +1,319 @@
+"""One robot's agent: the paper's control law for robot i, on its own clock.
+
+It hears its own measured pose (odom), the leader's state and its
+neighbours' published poses, never the world's ground truth of others. It
+republishes its pose for the neighbours, computes the control with
+`zenform.control` (the very functions of the reference simulator, n = 1) and
+sends its command to worldsim. Assumption 2's freeze/refresh clock and φ(t)
+run on the agent's own simulation clock.
+
+A neighbour that falls silent is kept where it was last heard of: a robot
+that stopped answering is still a body in the world (liveliness loss is
+noted, never used to forget it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from zenform.bus import Bus
+from zenform.control import FreezeState, PairSet, control_step, repulsion
+from zenform.kinematics import FloatArray
+from zenform.node import Histogram, Inbox, RunSettings, Subscriptions
+from zenform.scenario import Scenario
+from zenform.simulate import live_desired
+from zenform.wire import (
+    Command,
+    Control,
+    DropCounter,
+    Keys,
+    LeaderState,
+    Obstacles,
+    Pose,
+    Telemetry,
+    WireError,
+    decode,
+    encode,
+    safe_decode,
+)
+
+
+@dataclass
+class _Heard:
+    """The latest message of one kind, with the wall time it arrived."""
+
+    msg: Any
+    recv_wall: float
+
+
+@dataclass
+class AgentStats:
+    """What the agent measures about its own inputs."""
+
+    pose_age_wall: Histogram = field(default_factory=Histogram)  # s, neighbour pose age when used
+    pose_age_sim: Histogram = field(default_factory=Histogram)  # s of simulation time
+    computes: int = 0
+    ticks: int = 0
+    missed_deadlines: int = 0
+    waits_timed_out: int = 0
+    liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
+
+
+class AgentNode:
+    """Robot `robot`'s agent. Call `start()` once, then `poll(now)` (and
+    `tick(now)` in realtime) from the node's thread."""
+
+    def __init__(
+        self, bus: Bus, keys: Keys, sc: Scenario, robot: int, settings: RunSettings
+    ) -> None:
+        if not 0 <= robot < sc.n_robots:
+            raise ValueError(f"robot {robot}: expected an id in 0..{sc.n_robots - 1}")
+        self.bus, self.keys, self.sc, self.i, self.settings = bus, keys, sc, robot, settings
+        self.inbox = Inbox()
+        self.subs = Subscriptions(bus)
+        self.drops = DropCounter()
+        self.stats = AgentStats()
+        self.odom: _Heard | None = None
+        self.leader: _Heard | None = None
+        self.neighbours: dict[int, _Heard] = {}
+        self.dead: set[int] = set()
+        self.obstacles: FloatArray | None = None  # (M, 4) x, y, r, R
+        self.freeze = FreezeState.initial(1)
+        self.started = False
+        self.stopped = False
+        self.wall0 = 0.0  # wall time of simulation t = 0 (realtime)
+        self.next_step = 0  # lockstep: the step to compute next
+        self.wait_since: float | None = None
+        self._pairs_cache: tuple[tuple[int, ...], PairSet] | None = None
+        self._disp = np.asarray(sc.displacements[robot : robot + 1])
+        self.last_output: dict[str, float] = {}
+
+    # --- set-up -------------------------------------------------------------
+
+    def start(self, obstacle_timeout: float = 1.0) -> bool:
+        """Subscribe, fetch the obstacles; True once ready (then announce alive).
+
+        Returns False if worldsim did not answer the obstacle query; call again.
+        """
+        if self.obstacles is None:
+            replies = self.bus.query(self.keys.obstacles(), timeout=obstacle_timeout)
+            for data in replies:
+                try:
+                    obs = decode(data, Obstacles)
+                except WireError:
+                    self.drops.count("obstacles")
+                    continue
+                self.obstacles = np.array(obs.obstacles, dtype=np.float64).reshape(-1, 4)
+                break
+            if self.obstacles is None:
+                return False
+        k = self.keys
+        cb = self.inbox.callback
+        self.subs.add(self.bus.subscribe(k.odom(self.i), cb("odom")))
+        self.subs.add(self.bus.subscribe(k.all_poses(), cb("pose")))
+        self.subs.add(self.bus.subscribe(k.leader(), cb("leader")))
+        self.subs.add(self.bus.subscribe(k.control(), cb("control")))
+        self.subs.add(self.bus.watch_liveliness(k.all_alive(), cb("alive")))
+        self.subs.add(self.bus.liveliness_token(k.alive(self.i)))
+        return True
+
+    def close(self) -> None:
+        self.subs.close()
+
+    # --- input ----------------------------------------------------------------
+
+    def poll(self, now: float) -> None:
+        """Handle everything that arrived; in lockstep, compute when ready."""
+        for kind, key, payload in self.inbox.drain():
+            self._handle(kind, key, payload, now)
+        if self.settings.mode == "lockstep" and self.started and not self.stopped:
+            self._lockstep_ready(now)
+
+    def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
+        if kind == "alive":
+            j = self.keys.robot_of(key)
+            if j is None or j == self.i:
+                return
+            if payload:
+                self.dead.discard(j)
+            else:
+                self.dead.add(j)
+                self.stats.liveliness_lost[j] = self._sim_time(now)
+            return
+        if kind == "odom":
+            msg = safe_decode(payload, Pose, key, self.drops)
+            if msg is not None and (self.odom is None or msg.step >= self.odom.msg.step):
+                self.odom = _Heard(msg, now)
+                # our localisation, shared with the neighbours
+                out = Pose(
+                    robot=self.i,
+                    step=msg.step,
+                    t=msg.t,
+                    x=msg.x,
+                    y=msg.y,
+                    theta=msg.theta,
+                    t_wall=now,
+                )
+                self.bus.publish(self.keys.pose(self.i), encode(out))
+        elif kind == "pose":
+            j = self.keys.robot_of(key)
+            if j == self.i:
+                return
+            msg = safe_decode(payload, Pose, key, self.drops)
+            if msg is None:
+                return
+            if not 0 <= msg.robot < self.sc.n_robots:
+                self.drops.count("unknown_robot")
+                return
+            old = self.neighbours.get(msg.robot)
+            if old is None or msg.step >= old.msg.step:  # never step back in time
+                self.neighbours[msg.robot] = _Heard(msg, now)
+        elif kind == "leader":
+            msg = safe_decode(payload, LeaderState, key, self.drops)
+            if msg is not None and (self.leader is None or msg.step >= self.leader.msg.step):
+                self.leader = _Heard(msg, now)
+        elif kind == "control":
+            msg = safe_decode(payload, Control, key, self.drops)
+            if msg is None:
+                return
+            if msg.command == "start":
+                self.started = True
+                self.wall0 = float(msg.params.get("wall0", now))
+            elif msg.command == "stop":
+                self._stop(now)
+
+    def _stop(self, now: float) -> None:
+        if self.stopped:
+            return
+        self.stopped = True
+        self.bus.publish(self.keys.telemetry(self.i), encode(self.summary(now)))
+
+    # --- clocks -----------------------------------------------------------------
+
+    def _sim_time(self, now: float) -> float:
+        """The agent's own simulation clock (realtime): wall time since start × speed."""
+        if self.settings.mode == "lockstep":
+            return self.odom.msg.t if self.odom else 0.0
+        return max(0.0, (now - self.wall0) * self.settings.speed)
+
+    def control_period(self) -> float:
+        """Wall seconds between two control ticks in realtime."""
+        rate = self.settings.control_rate or 1.0 / self.sc.dt
+        return 1.0 / (rate * self.settings.speed)
+
+    # --- control ----------------------------------------------------------------
+
+    def _lockstep_ready(self, now: float) -> None:
+        k = self.next_step
+        if self.odom is None or self.odom.msg.step < k:
+            self.wait_since = None
+            return
+        k = self.odom.msg.step  # a skipped step (worldsim timed out on us) is not replayed
+        if self.wait_since is None:
+            self.wait_since = now
+        have_leader = self.leader is not None and self.leader.msg.step >= k
+        missing = [
+            j
+            for j in range(self.sc.n_robots)
+            if j != self.i
+            and j not in self.dead
+            and (j not in self.neighbours or self.neighbours[j].msg.step < k)
+        ]
+        if not have_leader or missing:
+            if now - self.wait_since < self.settings.step_timeout:
+                return
+            self.stats.waits_timed_out += 1
+            if self.leader is None:
+                return  # never heard of the leader: nothing to track yet
+        self.compute(k, self.odom.msg.t, now)
+        self.next_step = k + 1
+        self.wait_since = None
+
+    def tick(self, now: float) -> None:
+        """Realtime: one control tick on the agent's own clock."""
+        self.stats.ticks += 1
+        if not self.started or self.stopped or self.odom is None or self.leader is None:
+            return
+        t = self._sim_time(now)
+        self.compute(int(t / self.sc.dt), t, now)
+
+    def _pairs(self, ids: tuple[int, ...]) -> PairSet:
+        if self._pairs_cache is None or self._pairs_cache[0] != ids:
+            assert self.obstacles is not None
+            r = np.concatenate([self.sc.radius[list(ids)], self.obstacles[:, 2]])
+            R = np.concatenate([self.sc.range[list(ids)], self.obstacles[:, 3]])
+            m = r.shape[0]
+            self._pairs_cache = (ids, PairSet.build(np.zeros(m, np.intp), np.arange(m), r, R))
+        return self._pairs_cache[1]
+
+    def compute(self, step: int, t: float, now: float) -> Command:
+        """Run the control law on what is known now and send the command."""
+        assert self.odom is not None and self.leader is not None and self.obstacles is not None
+        o, ld = self.odom.msg, self.leader.msg
+        ids = tuple(sorted(self.neighbours))
+        bodies = np.empty((len(ids) + self.obstacles.shape[0], 2))
+        for n, j in enumerate(ids):
+            p = self.neighbours[j].msg
+            bodies[n] = (p.x, p.y)
+            self.stats.pose_age_sim.add(t - p.t)
+            if p.t_wall is not None:
+                self.stats.pose_age_wall.add(now - p.t_wall)
+        bodies[len(ids) :] = self.obstacles[:, :2]
+        pose = np.array([[o.x, o.y, o.theta]])
+        grad, inside, _ = repulsion(pose[:, :2], bodies, self._pairs(ids))
+        live = live_desired(np.array([ld.x, ld.y, ld.theta]), self._disp)
+        out, self.freeze = control_step(
+            pose, live, ld.v, ld.w, grad, inside, self.freeze, t, self.sc.control
+        )
+        v, w = float(out.v[0]), float(out.w[0])
+        frozen = bool(self.freeze.frozen[0])
+        ref = out.ref[0]
+        self.last_output = {"v": v, "w": w, "frozen": float(frozen)}
+        self.stats.computes += 1
+        # telemetry first: worldsim records it with the command of the same step
+        tel = Telemetry(
+            robot=self.i,
+            step=step,
+            t=t,
+            t_wall=now,
+            values={
+                "frozen": frozen,
+                "ref_x": float(ref[0]),
+                "ref_y": float(ref[1]),
+                "ref_theta": float(ref[2]),
+                "E_x": float(out.E[0, 0]),
+                "E_y": float(out.E[0, 1]),
+                "e_theta": float(out.e_theta[0]),
+                "neighbours": len(ids),
+            },
+        )
+        self.bus.publish(self.keys.telemetry(self.i), encode(tel))
+        cmd = Command(
+            robot=self.i, step=step, t=t, v=v, w=w, t_sense_wall=o.t_wall or math.nan, t_wall=now
+        )
+        self.bus.publish(self.keys.cmd(self.i), encode(cmd))
+        return cmd
+
+    def summary(self, now: float) -> Telemetry:
+        """The agent's end-of-run figures, sent once on stop."""
+        age = self.stats.pose_age_wall.summary()
+        age_sim = self.stats.pose_age_sim.summary()
+        values: dict[str, bool | int | float] = {
+            "summary": True,
+            "computes": self.stats.computes,
+            "ticks": self.stats.ticks,
+            "missed_deadlines": self.stats.missed_deadlines,
+            "waits_timed_out": self.stats.waits_timed_out,
+            "dropped": self.drops.total,
+            "liveliness_lost": len(self.stats.liveliness_lost),
+        }
+        for name, h in (("pose_age_ms", age), ("pose_age_sim_ms", age_sim)):
+            for q in ("p50", "p99", "max"):
+                if h[q] is not None:
+                    values[f"{name}_{q}"] = float(h[q])
+        step = self.odom.msg.step if self.odom else 0
+        return Telemetry(robot=self.i, step=step, t=self._sim_time(now), values=values)

@@ -1,0 +1,359 @@
+"""The I/O seam: a `Bus` protocol, and an in-memory implementation (no sockets).
+
+Nodes (agents, worldsim, the leader) only talk to a `Bus`.  In production it is
+a `zenform.zenoh_bus.ZenohBus`; in tests and the deterministic simulator it is
+an `InMemoryBus`: synchronous, callbacks invoked inline in publish order.
+
+Key expressions follow Zenoh: chunks separated by ``/``; ``*`` matches exactly
+one chunk, ``**`` zero or more chunks.  The sub-chunk wildcards ``$*`` and the
+characters ``?`` ``#`` are not supported (ValueError).
+
+Several nodes share one `InMemoryHub`; each gets its own `InMemoryBus` handle
+(``hub.client()`` or ``bus.client()``) whose close() removes only its own
+subscriptions, queryables, watchers and liveliness tokens (watchers elsewhere
+then see alive=False), like closing one Zenoh session.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+SampleCallback = Callable[[str, bytes], None]
+QueryHandler = Callable[[str, bytes], bytes | None]
+LivelinessCallback = Callable[[str, bool], None]
+
+
+@runtime_checkable
+class Subscription(Protocol):
+    """Something declared on a bus; close() undeclares it (idempotent)."""
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Bus(Protocol):
+    """Publish/subscribe, query/reply and liveliness, as the nodes use them."""
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Send payload on a concrete key (best effort)."""
+        ...
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
+        """callback(key, payload) for every sample on a key matching key_expr."""
+        ...
+
+    def queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        """Answer queries on key: handler(query_key, request) -> reply or None."""
+        ...
+
+    def query(self, key: str, payload: bytes = b"", timeout: float = 1.0) -> list[bytes]:
+        """Ask every matching queryable; the replies received within timeout (s)."""
+        ...
+
+    def liveliness_token(self, key: str) -> Subscription:
+        """Declare key alive until the token (or the bus) is closed."""
+        ...
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Subscription:
+        """callback(key, alive): first for tokens already alive, then on changes."""
+        ...
+
+    def close(self) -> None:
+        """Undeclare everything of this handle (idempotent)."""
+        ...
+
+
+# --------------------------------------------------------------- key expressions
+
+
+def _chunks(expr: str, what: str) -> tuple[str, ...]:
+    if not isinstance(expr, str) or not expr:
+        raise ValueError(f"{what} = {expr!r}: expected a non-empty key expression")
+    parts = tuple(expr.split("/"))
+    for c in parts:
+        if not c:
+            raise ValueError(f"{what} = {expr!r}: empty chunk (leading, trailing or double '/')")
+        if c in ("*", "**"):
+            continue
+        if any(ch in c for ch in "*$?#"):
+            raise ValueError(
+                f"{what} = {expr!r}: chunk {c!r}; only whole-chunk '*' and '**' wildcards "
+                "are supported, and '?', '#' are not allowed"
+            )
+    return parts
+
+
+def is_concrete(key: str) -> bool:
+    """True if key is a valid key expression without wildcards."""
+    return not any(c in ("*", "**") for c in _chunks(key, "key"))
+
+
+def check_key(key: str) -> str:
+    """key itself if it is a valid concrete key, else ValueError."""
+    if not is_concrete(key):
+        raise ValueError(f"key = {key!r}: expected a concrete key (no wildcards)")
+    return key
+
+
+@functools.lru_cache(maxsize=65536)
+def keyexpr_intersects(a: str, b: str) -> bool:
+    """True if some concrete key matches both key expressions a and b."""
+    ca, cb = _chunks(a, "key expression"), _chunks(b, "key expression")
+
+    @functools.cache
+    def inter(i: int, j: int) -> bool:
+        a_end, b_end = i == len(ca), j == len(cb)
+        if a_end and b_end:
+            return True
+        # a ** matches no more chunk, or swallows the other side's next chunk
+        if not a_end and ca[i] == "**":
+            return inter(i + 1, j) or (not b_end and inter(i, j + 1))
+        if not b_end and cb[j] == "**":
+            return inter(i, j + 1) or (not a_end and inter(i + 1, j))
+        if a_end or b_end:
+            return False
+        if ca[i] == "*" or cb[j] == "*" or ca[i] == cb[j]:
+            return inter(i + 1, j + 1)
+        return False
+
+    return inter(0, 0)
+
+
+def keyexpr_matches(expr: str, key: str) -> bool:
+    """True if the concrete key matches the key expression expr (Zenoh's * and **)."""
+    check_key(key)
+    return keyexpr_intersects(expr, key)
+
+
+# ------------------------------------------------------------------- in memory
+
+
+class BusClosedError(RuntimeError):
+    """An operation on a closed bus handle."""
+
+
+@dataclass(eq=False)
+class _Entry:
+    owner: InMemoryBus
+    expr: str
+    fn: Callable
+    seq: int
+    closed: bool = False
+
+
+class _Handle:
+    """A Subscription whose close() runs once."""
+
+    __slots__ = ("_close", "_done")
+
+    def __init__(self, close: Callable[[], None]):
+        self._close = close
+        self._done = False
+
+    def close(self) -> None:
+        if not self._done:
+            self._done = True
+            self._close()
+
+
+class InMemoryHub:
+    """The shared 'network' of InMemoryBus handles.
+
+    strict=True (default) re-raises an exception from a user callback at the
+    publish/query/... call that triggered it (tests see bugs); strict=False
+    counts it in `callback_errors` and carries on, as ZenohBus does.
+    """
+
+    def __init__(self, *, strict: bool = True):
+        self.strict = strict
+        self.callback_errors = 0
+        self.last_error: BaseException | None = None
+        self._lock = threading.RLock()
+        self._seq = itertools.count()
+        self._subs: list[_Entry] = []
+        self._queryables: list[_Entry] = []
+        self._watchers: list[_Entry] = []
+        # key -> list of token entries alive on that key (reference-counted:
+        # alive=True on the first, alive=False when the last is dropped)
+        self._tokens: dict[str, list[_Entry]] = {}
+
+    def client(self) -> InMemoryBus:
+        """A new bus handle on this hub (like a new Zenoh session)."""
+        return InMemoryBus(self)
+
+    def alive_keys(self) -> list[str]:
+        """Keys with at least one live token, in first-declaration order."""
+        with self._lock:
+            return list(self._tokens)
+
+    def _call(self, fn: Callable, *args: object) -> object:
+        try:
+            return fn(*args)
+        except Exception as e:
+            with self._lock:
+                self.callback_errors += 1
+                self.last_error = e
+            if self.strict:
+                raise
+            return None
+
+    def _notify(self, key: str, alive: bool) -> None:
+        with self._lock:
+            targets = list(self._watchers)
+        for w in targets:
+            if not w.closed and keyexpr_intersects(w.expr, key):
+                self._call(w.fn, key, alive)
+
+
+class InMemoryBus:
+    """A synchronous, deterministic Bus; handles share an InMemoryHub.
+
+    ``InMemoryBus()`` makes a fresh hub; ``bus.client()`` a sibling handle.
+    Like Zenoh, a handle receives its own publications.
+    """
+
+    def __init__(self, hub: InMemoryHub | None = None):
+        self.hub = hub if hub is not None else InMemoryHub()
+        self._closed = False
+        self._mine: list[_Entry] = []
+        self._my_tokens: list[_Entry] = []
+
+    @classmethod
+    def create_hub(cls, *, strict: bool = True) -> InMemoryHub:
+        return InMemoryHub(strict=strict)
+
+    def client(self) -> InMemoryBus:
+        """Another handle on the same hub."""
+        return InMemoryBus(self.hub)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def callback_errors(self) -> int:
+        return self.hub.callback_errors
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusClosedError("bus handle is closed")
+
+    def _add(self, registry: list[_Entry], expr: str, fn: Callable) -> _Entry:
+        e = _Entry(self, expr, fn, next(self.hub._seq))
+        with self.hub._lock:
+            registry.append(e)
+            self._mine.append(e)
+        return e
+
+    def _remove(self, registry: list[_Entry], e: _Entry) -> None:
+        with self.hub._lock:
+            e.closed = True
+            if e in registry:
+                registry.remove(e)
+            if e in self._mine:
+                self._mine.remove(e)
+
+    # -- pub/sub
+    def publish(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        check_key(key)
+        data = bytes(payload)
+        with self.hub._lock:
+            targets = list(self.hub._subs)
+        for s in targets:
+            if not s.closed and keyexpr_intersects(s.expr, key):
+                self.hub._call(s.fn, key, data)
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
+        self._check_open()
+        _chunks(key_expr, "key_expr")
+        e = self._add(self.hub._subs, key_expr, callback)
+        return _Handle(lambda: self._remove(self.hub._subs, e))
+
+    # -- query/reply
+    def queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        self._check_open()
+        _chunks(key, "key")
+        e = self._add(self.hub._queryables, key, handler)
+        return _Handle(lambda: self._remove(self.hub._queryables, e))
+
+    def query(self, key: str, payload: bytes = b"", timeout: float = 1.0) -> list[bytes]:
+        """Replies of every intersecting queryable, in declaration order (no waiting)."""
+        self._check_open()
+        _chunks(key, "key")
+        data = bytes(payload)
+        with self.hub._lock:
+            targets = list(self.hub._queryables)
+        replies: list[bytes] = []
+        for q in targets:
+            if q.closed or not keyexpr_intersects(q.expr, key):
+                continue
+            r = self.hub._call(q.fn, key, data)
+            if r is not None:
+                replies.append(bytes(r))
+        return replies
+
+    # -- liveliness
+    def liveliness_token(self, key: str) -> Subscription:
+        self._check_open()
+        check_key(key)
+        e = _Entry(self, key, lambda: None, next(self.hub._seq))
+        with self.hub._lock:
+            holders = self.hub._tokens.setdefault(key, [])
+            holders.append(e)
+            first = len(holders) == 1
+            self._my_tokens.append(e)
+        if first:
+            self.hub._notify(key, True)
+        return _Handle(lambda: self._drop_token(e))
+
+    def _drop_token(self, e: _Entry) -> None:
+        with self.hub._lock:
+            if e.closed:
+                return
+            e.closed = True
+            if e in self._my_tokens:
+                self._my_tokens.remove(e)
+            holders = self.hub._tokens.get(e.expr, [])
+            if e in holders:
+                holders.remove(e)
+            last = not holders
+            if last:
+                self.hub._tokens.pop(e.expr, None)
+        if last:
+            self.hub._notify(e.expr, False)
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Subscription:
+        """Reports tokens already alive (alive=True) inline, then every change."""
+        self._check_open()
+        _chunks(key_expr, "key_expr")
+        e = self._add(self.hub._watchers, key_expr, callback)
+        for key in self.hub.alive_keys():
+            if not e.closed and keyexpr_intersects(key_expr, key):
+                self.hub._call(callback, key, True)
+        return _Handle(lambda: self._remove(self.hub._watchers, e))
+
+    def close(self) -> None:
+        """Undeclare this handle's entities; its tokens die (others see alive=False)."""
+        if self._closed:
+            return
+        self._closed = True
+        with self.hub._lock:
+            mine = list(self._mine)
+        for e in mine:
+            for reg in (self.hub._subs, self.hub._queryables, self.hub._watchers):
+                if e in reg:
+                    self._remove(reg, e)
+        for t in list(self._my_tokens):
+            self._drop_token(t)
+
+    def __enter__(self) -> InMemoryBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,160 @@
+"""What every node (agent, worldsim, leader) shares: settings, inbox, histograms.
+
+A node never acts inside a bus callback. Callbacks (which run on Zenoh's
+threads, or inline on the in-memory bus) only append to the node's `Inbox`;
+the node's own thread drains it in `poll(now)`. The node logic is therefore
+single-threaded and takes wall time as an argument, so tests drive it
+synchronously with a fake clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from zenform.bus import Bus, Subscription
+
+MODES = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How a distributed run executes (identical in every process of a run).
+
+    mode: "lockstep" (worldsim waits for every live agent each step; exact) or
+    "realtime" (every process on its own fixed-rate loop; nothing waits).
+    speed: simulation seconds per wall second (realtime).
+    control_rate: agent control rate in Hz of simulation time; None → 1/dt.
+    watchdog: wall seconds after which worldsim stops a robot whose commands
+    stopped (realtime), as a robot base does.
+    step_timeout: wall seconds lockstep waits for a live agent before going on
+    without it (its robot is stopped for that step).
+    start_timeout: wall seconds worldsim waits for all agents to come alive.
+    """
+
+    mode: str = "lockstep"
+    speed: float = 1.0
+    control_rate: float | None = None
+    watchdog: float = 0.5
+    step_timeout: float = 2.0
+    start_timeout: float = 60.0
+    start_delay: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode = {self.mode!r}: expected one of {MODES}")
+        for name in ("speed", "watchdog", "step_timeout", "start_timeout"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} = {v!r}: expected a finite number > 0")
+        if self.control_rate is not None and not (
+            math.isfinite(self.control_rate) and self.control_rate > 0
+        ):
+            raise ValueError(f"control_rate = {self.control_rate!r}: expected a number > 0 (Hz)")
+
+    def to_params(self) -> dict[str, Any]:
+        """As a flat dict for the start message (None → 0: "one per step")."""
+        return {
+            "mode": self.mode,
+            "speed": float(self.speed),
+            "control_rate": float(self.control_rate or 0.0),
+            "watchdog": float(self.watchdog),
+        }
+
+
+class Inbox:
+    """Thread-safe FIFO of (kind, key, payload) filled by bus callbacks."""
+
+    def __init__(self) -> None:
+        self._q: deque[tuple[str, str, Any]] = deque()
+        self._event = threading.Event()
+
+    def put(self, kind: str, key: str, payload: Any) -> None:
+        self._q.append((kind, key, payload))  # deque.append is atomic
+        self._event.set()
+
+    def callback(self, kind: str) -> Any:
+        return lambda key, payload: self.put(kind, key, payload)
+
+    def drain(self) -> Iterator[tuple[str, str, Any]]:
+        self._event.clear()
+        while self._q:
+            yield self._q.popleft()
+
+    def wait(self, timeout: float) -> None:
+        """Block until something arrives or `timeout` (s) passes."""
+        if not self._q:
+            self._event.wait(timeout)
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class Histogram:
+    """Log-spaced histogram of positive durations (s), 1 % resolution, 1 µs–1000 s.
+
+    Constant memory whatever the run length; percentiles are read off the
+    bin edges (within 1 %).
+    """
+
+    LO, HI, RATIO = 1e-6, 1e3, 1.01
+
+    def __init__(self) -> None:
+        self.n_bins = math.ceil(math.log(self.HI / self.LO) / math.log(self.RATIO)) + 2
+        self.counts = np.zeros(self.n_bins, dtype=np.int64)
+        self.count = 0
+        self.max = 0.0
+
+    def add(self, x: float) -> None:
+        if not math.isfinite(x):
+            return
+        x = max(x, 0.0)
+        self.count += 1
+        self.max = max(self.max, x)
+        if x <= self.LO:
+            b = 0
+        else:
+            b = min(self.n_bins - 1, 1 + int(math.log(x / self.LO) / math.log(self.RATIO)))
+        self.counts[b] += 1
+
+    def quantile(self, q: float) -> float | None:
+        if self.count == 0:
+            return None
+        b = int(np.searchsorted(np.cumsum(self.counts), q * self.count, side="left"))
+        if b == 0:
+            return self.LO
+        return min(self.max, self.LO * self.RATIO**b)
+
+    def summary(self, scale: float = 1e3) -> dict[str, float | int | None]:
+        """p50/p99/max (default in ms) and the sample count."""
+        q = [self.quantile(p) for p in (0.5, 0.99)]
+        return {
+            "p50": None if q[0] is None else q[0] * scale,
+            "p99": None if q[1] is None else q[1] * scale,
+            "max": self.max * scale if self.count else None,
+            "count": self.count,
+        }
+
+
+class Subscriptions:
+    """The bus handles a node owns, closed together."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.bus = bus
+        self._subs: list[Subscription] = []
+
+    def add(self, sub: Subscription) -> Subscription:
+        self._subs.append(sub)
+        return sub
+
+    def close(self) -> None:
+        while self._subs:
+            with contextlib.suppress(Exception):
+                self._subs.pop().close()

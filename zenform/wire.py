@@ -1,0 +1,686 @@
+"""Wire schema: key expressions and validated msgpack messages (pure, no I/O).
+
+Key expressions
+---------------
+Every key of one run lives under a namespace ``zenform/<run-id>`` (see `Keys`),
+so two runs on one Zenoh network never see each other::
+
+    <ns>/robot/<i>/pose        agent i's published pose (for its neighbours)
+    <ns>/robot/<i>/odom        worldsim -> robot i, its measured pose
+    <ns>/robot/<i>/cmd         agent i -> worldsim, its command (v, w)
+    <ns>/robot/<i>/telemetry   agent i's telemetry
+    <ns>/robot/<i>/alive       agent i's liveliness token
+    <ns>/leader/state          the virtual leader's state
+    <ns>/world/clock           worldsim's clock
+    <ns>/world/obstacles       queryable: the obstacle list
+    <ns>/world/slots           queryable: slot claiming
+    <ns>/world/control         start / stop messages
+
+Robot ids are written in canonical decimal (``7``, never ``007``), 0..9999.
+
+Message layout
+--------------
+Each message is ONE msgpack array (no maps at the top level, so no field names
+on the wire)::
+
+    [version, kind, robot, step, t, t_wall, *body]
+
+    version  int    WIRE_VERSION (1)
+    kind     int    the message kind tag (Pose.KIND, ...)
+    robot    int    sender robot id 0..9999, or -1 for a non-robot sender
+    step     int    simulation step, >= 0
+    t        float  simulation time (s), finite, >= 0
+    t_wall   float  sender's wall clock at send, time.time() (s), finite
+
+    kind  class        body
+    1     Pose         x, y, theta                 (m, m, rad)
+    2     Command      v, w, t_sense_wall          (m/s, rad/s, s wall)
+    3     LeaderState  x, y, theta, v, w
+    4     Clock        running                     (bool)
+    5     Telemetry    values: {str: bool|int|float}
+    6     Obstacles    obstacles: [[x, y, r, R], ...]   0 < r < R
+    7     Control      command: str, params: {str: bool|int|float|str}
+
+Pose, Command and Telemetry come from a robot (robot >= 0); the other kinds
+accept robot = -1.  Floats are msgpack float64; an int is accepted where a
+float is expected (some encoders shrink 0.0 to 0), a bool never is.
+
+`decode` validates everything and raises `WireError` naming the field and the
+bad value; `safe_decode` never raises on bad input and counts the drop reason
+in a `DropCounter` instead.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import re
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+WIRE_VERSION = 1
+MAX_PAYLOAD = 64 * 1024  # bytes, checked before unpacking
+MAX_ROBOT_ID = 9999
+NO_ROBOT = -1  # robot id of a non-robot sender (worldsim, leader, launcher)
+MAX_STEP = 2**63 - 1
+MAX_TELEMETRY_ITEMS = 64
+MAX_PARAMS = 64
+MAX_OBSTACLES = 1024
+MAX_NAME_LEN = 64  # telemetry / params keys, control command
+MAX_STR_LEN = 256  # string values in Control params
+
+_INT64 = (-(2**63), 2**63 - 1)
+
+# Drop reasons (WireError.reason, DropCounter keys).
+OVERSIZE = "oversize"  # payload longer than MAX_PAYLOAD
+MALFORMED = "malformed"  # not msgpack, trailing bytes, not a top-level array
+VERSION = "version"  # wrong schema version
+KIND = "kind"  # another message kind than expected
+SHAPE = "shape"  # wrong number of fields / entries
+TYPE = "type"  # a field of the wrong type (bool is not a number)
+NONFINITE = "nonfinite"  # NaN or inf
+RANGE = "range"  # id, step, length or value out of its range
+ID_MISMATCH = "id_mismatch"  # the message's robot id is not the key's
+INTERNAL = "internal"  # an unexpected exception inside decode (a bug)
+REASONS = (OVERSIZE, MALFORMED, VERSION, KIND, SHAPE, TYPE, NONFINITE, RANGE, ID_MISMATCH, INTERNAL)
+
+
+class WireError(ValueError):
+    """A message that cannot be used; `reason` is one of REASONS, `field` the culprit."""
+
+    def __init__(self, message: str, reason: str, field: str = ""):
+        super().__init__(message)
+        self.reason = reason
+        self.field = field
+
+
+def _fmt(v: Any) -> str:
+    s = repr(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _fail(where: str, value: Any, expected: str, reason: str) -> WireError:
+    return WireError(f"{where} = {_fmt(value)}: expected {expected}", reason, where)
+
+
+# --------------------------------------------------------------------------- keys
+
+_CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
+ROBOT_LEAVES = ("pose", "odom", "cmd", "telemetry", "alive")
+
+
+def parse_robot_id(chunk: str) -> int | None:
+    """The robot id written as `chunk` in canonical decimal, or None."""
+    if not (0 < len(chunk) <= 4) or not chunk.isascii() or not chunk.isdigit():
+        return None
+    if len(chunk) > 1 and chunk[0] == "0":
+        return None
+    return int(chunk)
+
+
+def _check_robot_index(i: Any) -> int:
+    if isinstance(i, bool) or not isinstance(i, numbers.Integral) or not 0 <= i <= MAX_ROBOT_ID:
+        raise ValueError(f"robot id = {_fmt(i)}: expected an integer in 0..{MAX_ROBOT_ID}")
+    return int(i)
+
+
+def robot_id_in_key(key: str) -> int | None:
+    """The robot id of a concrete ``.../robot/<i>/<leaf>`` key in any namespace, or None."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[-3] != "robot" or parts[-1] not in ROBOT_LEAVES:
+        return None
+    return parse_robot_id(parts[-2])
+
+
+def _is_robot_key(key: str) -> bool:
+    parts = key.split("/")
+    return len(parts) >= 3 and parts[-3] == "robot" and parts[-1] in ROBOT_LEAVES
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run under `namespace` (e.g. ``zenform/run42``)."""
+
+    namespace: str
+
+    def __post_init__(self) -> None:
+        ns = self.namespace
+        if not isinstance(ns, str) or not ns:
+            raise ValueError(f"namespace = {_fmt(ns)}: expected a non-empty string")
+        for chunk in ns.split("/"):
+            if not _CHUNK.fullmatch(chunk):
+                raise ValueError(
+                    f"namespace = {_fmt(ns)}: chunk {chunk!r} must be non-empty "
+                    "[A-Za-z0-9_.-] (no wildcards * $ ? #)"
+                )
+
+    @classmethod
+    def for_run(cls, run_id: str, prefix: str = "zenform") -> Keys:
+        """Keys under ``<prefix>/<run_id>``; run_id must be a single chunk."""
+        if not isinstance(run_id, str) or not _CHUNK.fullmatch(run_id):
+            raise ValueError(f"run id = {_fmt(run_id)}: expected one chunk of [A-Za-z0-9_.-]")
+        return cls(f"{prefix}/{run_id}")
+
+    def _robot(self, i: int, leaf: str) -> str:
+        return f"{self.namespace}/robot/{_check_robot_index(i)}/{leaf}"
+
+    def pose(self, i: int) -> str:
+        return self._robot(i, "pose")
+
+    def odom(self, i: int) -> str:
+        return self._robot(i, "odom")
+
+    def cmd(self, i: int) -> str:
+        return self._robot(i, "cmd")
+
+    def telemetry(self, i: int) -> str:
+        return self._robot(i, "telemetry")
+
+    def alive(self, i: int) -> str:
+        return self._robot(i, "alive")
+
+    def leader(self) -> str:
+        return f"{self.namespace}/leader/state"
+
+    def clock(self) -> str:
+        return f"{self.namespace}/world/clock"
+
+    def obstacles(self) -> str:
+        return f"{self.namespace}/world/obstacles"
+
+    def slots(self) -> str:
+        return f"{self.namespace}/world/slots"
+
+    def control(self) -> str:
+        return f"{self.namespace}/world/control"
+
+    def status(self) -> str:
+        """worldsim's periodic run status (progress, collisions, min distance)."""
+        return f"{self.namespace}/world/status"
+
+    def world_alive(self) -> str:
+        return f"{self.namespace}/world/alive"
+
+    def leader_alive(self) -> str:
+        return f"{self.namespace}/leader/alive"
+
+    def all_poses(self) -> str:
+        return f"{self.namespace}/robot/*/pose"
+
+    def all_odom(self) -> str:
+        return f"{self.namespace}/robot/*/odom"
+
+    def all_cmds(self) -> str:
+        return f"{self.namespace}/robot/*/cmd"
+
+    def all_telemetry(self) -> str:
+        return f"{self.namespace}/robot/*/telemetry"
+
+    def all_alive(self) -> str:
+        return f"{self.namespace}/robot/*/alive"
+
+    def everything(self) -> str:
+        return f"{self.namespace}/**"
+
+    def robot_of(self, key: str) -> int | None:
+        """The robot id of a concrete robot key of THIS namespace, else None."""
+        prefix = f"{self.namespace}/robot/"
+        if not isinstance(key, str) or not key.startswith(prefix):
+            return None
+        rest = key[len(prefix) :].split("/")
+        if len(rest) != 2 or rest[1] not in ROBOT_LEAVES:
+            return None
+        return parse_robot_id(rest[0])
+
+
+# ----------------------------------------------------------------------- checkers
+# A checker maps (value, where, coerce) to the normalised value or raises
+# WireError.  coerce=True (encode) also accepts numpy scalars and sequences;
+# decode uses coerce=False: exactly the types msgpack produces.
+
+
+def _is_np_bool(v: Any) -> bool:
+    dt = getattr(v, "dtype", None)
+    return dt is not None and getattr(dt, "kind", "") == "b" and getattr(v, "ndim", 1) == 0
+
+
+def _float(
+    v: Any, where: str, coerce: bool, lo: float | None = None, lo_open: bool = False
+) -> float:
+    if isinstance(v, bool) or _is_np_bool(v):
+        raise _fail(where, v, "a number (not a bool)", TYPE)
+    if isinstance(v, float):
+        f = v
+    elif isinstance(v, int) or (coerce and isinstance(v, numbers.Real)):
+        try:
+            f = float(v)
+        except OverflowError:
+            raise _fail(where, v, "a finite number", NONFINITE) from None
+    else:
+        raise _fail(where, v, "a number", TYPE)
+    if not math.isfinite(f):
+        raise _fail(where, v, "a finite number", NONFINITE)
+    if lo is not None and (f < lo or (lo_open and f == lo)):
+        raise _fail(where, v, f"a number {'>' if lo_open else '>='} {lo}", RANGE)
+    return f
+
+
+def _int(v: Any, where: str, coerce: bool, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or _is_np_bool(v):
+        raise _fail(where, v, "an integer (not a bool)", TYPE)
+    if isinstance(v, int):
+        i = v
+    elif coerce and isinstance(v, numbers.Integral):
+        i = int(v)
+    else:
+        raise _fail(where, v, "an integer", TYPE)
+    if not lo <= i <= hi:
+        raise _fail(where, v, f"an integer in {lo}..{hi}", RANGE)
+    return i
+
+
+def _bool(v: Any, where: str, coerce: bool) -> bool:
+    if isinstance(v, bool):
+        return v
+    if coerce and _is_np_bool(v):
+        return bool(v)
+    raise _fail(where, v, "a bool", TYPE)
+
+
+_NAME = re.compile(r"[A-Za-z0-9_.:/\-]+")
+
+
+def _name(v: Any, where: str) -> str:
+    if not isinstance(v, str):
+        raise _fail(where, v, "a string", TYPE)
+    if not 0 < len(v) <= MAX_NAME_LEN or not _NAME.fullmatch(v):
+        raise _fail(where, v, f"1..{MAX_NAME_LEN} chars of [A-Za-z0-9_.:/-]", RANGE)
+    return v
+
+
+def _scalar(v: Any, where: str, coerce: bool, allow_str: bool) -> bool | int | float | str:
+    if isinstance(v, bool) or (coerce and _is_np_bool(v)):
+        return bool(v)
+    if isinstance(v, int) or (coerce and isinstance(v, numbers.Integral)):
+        return _int(v, where, coerce, *_INT64)
+    if isinstance(v, float) or (coerce and isinstance(v, numbers.Real)):
+        return _float(v, where, coerce)
+    if allow_str and isinstance(v, str):
+        if len(v) > MAX_STR_LEN:
+            raise _fail(where, v, f"a string of at most {MAX_STR_LEN} chars", RANGE)
+        return v
+    expected = "a bool, int, float or str" if allow_str else "a bool, int or float"
+    raise _fail(where, v, expected, TYPE)
+
+
+def _mapping(
+    v: Any, where: str, coerce: bool, max_items: int, allow_str: bool
+) -> dict[str, bool | int | float | str]:
+    if not (isinstance(v, dict) or (coerce and isinstance(v, Mapping))):
+        raise _fail(where, v, "a map", TYPE)
+    if len(v) > max_items:
+        raise _fail(where, f"<{len(v)} items>", f"at most {max_items} items", RANGE)
+    out: dict[str, bool | int | float | str] = {}
+    for k, x in v.items():
+        name = _name(k, f"{where} key")
+        out[name] = _scalar(x, f"{where}[{name!r}]", coerce, allow_str)
+    return out
+
+
+_Obstacle = tuple[float, float, float, float]
+
+
+def _obstacle_list(v: Any, where: str, coerce: bool) -> tuple[_Obstacle, ...]:
+    ok_seq = isinstance(v, list) or (
+        coerce and isinstance(v, Sequence) and not isinstance(v, str | bytes)
+    )
+    if not ok_seq:
+        raise _fail(where, v, "an array of [x, y, r, R]", TYPE)
+    if len(v) > MAX_OBSTACLES:
+        raise _fail(where, f"<{len(v)} entries>", f"at most {MAX_OBSTACLES} entries", RANGE)
+    out = []
+    for k, o in enumerate(v):
+        w = f"{where}[{k}]"
+        ok_entry = isinstance(o, list) or (
+            coerce and isinstance(o, Sequence) and not isinstance(o, str | bytes)
+        )
+        if not ok_entry:
+            raise _fail(w, o, "an array [x, y, r, R]", TYPE)
+        if len(o) != 4:
+            raise _fail(w, o, "4 numbers [x, y, r, R]", SHAPE)
+        x = _float(o[0], f"{w}.x", coerce)
+        y = _float(o[1], f"{w}.y", coerce)
+        r = _float(o[2], f"{w}.r", coerce, lo=0.0, lo_open=True)
+        rng = _float(o[3], f"{w}.R", coerce)
+        if rng <= r:
+            raise _fail(f"{w}.R", o[3], f"a range greater than r = {r}", RANGE)
+        out.append((x, y, r, rng))
+    return tuple(out)
+
+
+def _f(v: Any, where: str, coerce: bool) -> float:
+    return _float(v, where, coerce)
+
+
+def _b(v: Any, where: str, coerce: bool) -> bool:
+    return _bool(v, where, coerce)
+
+
+def _telemetry_values(v: Any, where: str, coerce: bool) -> dict[str, Any]:
+    return _mapping(v, where, coerce, MAX_TELEMETRY_ITEMS, allow_str=False)
+
+
+def _params(v: Any, where: str, coerce: bool) -> dict[str, Any]:
+    return _mapping(v, where, coerce, MAX_PARAMS, allow_str=True)
+
+
+def _command_name(v: Any, where: str, coerce: bool) -> str:
+    return _name(v, where)
+
+
+_Checker = Callable[[Any, str, bool], Any]
+
+# ----------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Message:
+    """Common header. t_wall=None: stamped with time.time() by `encode`."""
+
+    KIND: ClassVar[int] = 0
+    ROBOT_ONLY: ClassVar[bool] = False  # robot must be >= 0
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = ()
+
+    robot: int
+    step: int
+    t: float
+    t_wall: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Pose(_Message):
+    """A robot pose: on robot/<i>/pose (agent) and robot/<i>/odom (worldsim)."""
+
+    KIND: ClassVar[int] = 1
+    ROBOT_ONLY: ClassVar[bool] = True
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (("x", _f), ("y", _f), ("theta", _f))
+
+    x: float
+    y: float
+    theta: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class Command(_Message):
+    """Agent i's command; t_sense_wall: worldsim's wall time of the odom it used."""
+
+    KIND: ClassVar[int] = 2
+    ROBOT_ONLY: ClassVar[bool] = True
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (
+        ("v", _f),
+        ("w", _f),
+        ("t_sense_wall", _f),
+    )
+
+    v: float
+    w: float
+    t_sense_wall: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class LeaderState(_Message):
+    """The virtual leader's pose and velocities."""
+
+    KIND: ClassVar[int] = 3
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (
+        ("x", _f),
+        ("y", _f),
+        ("theta", _f),
+        ("v", _f),
+        ("w", _f),
+    )
+
+    robot: int = NO_ROBOT
+    x: float
+    y: float
+    theta: float
+    v: float
+    w: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class Clock(_Message):
+    """Worldsim's clock: the header's step and t, and whether it is running."""
+
+    KIND: ClassVar[int] = 4
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (("running", _b),)
+
+    robot: int = NO_ROBOT
+    running: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class Telemetry(_Message):
+    """A small flat map of numbers and flags (at most MAX_TELEMETRY_ITEMS)."""
+
+    KIND: ClassVar[int] = 5
+    ROBOT_ONLY: ClassVar[bool] = True
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (("values", _telemetry_values),)
+
+    values: dict[str, bool | int | float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Obstacles(_Message):
+    """Circular obstacles (x, y, r, R): centre, collision radius, APF range (m)."""
+
+    KIND: ClassVar[int] = 6
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (("obstacles", _obstacle_list),)
+
+    robot: int = NO_ROBOT
+    obstacles: tuple[tuple[float, float, float, float], ...] = ()
+
+
+@dataclass(frozen=True, kw_only=True)
+class Control(_Message):
+    """A run-control message such as "start" / "stop" with a few parameters."""
+
+    KIND: ClassVar[int] = 7
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (
+        ("command", _command_name),
+        ("params", _params),
+    )
+
+    robot: int = NO_ROBOT
+    step: int = 0
+    t: float = 0.0
+    command: str
+    params: dict[str, bool | int | float | str] = field(default_factory=dict)
+
+
+Message = Pose | Command | LeaderState | Clock | Telemetry | Obstacles | Control
+KINDS: dict[int, type[_Message]] = {
+    c.KIND: c for c in (Pose, Command, LeaderState, Clock, Telemetry, Obstacles, Control)
+}
+_HEADER_LEN = 6
+
+M = TypeVar("M", bound=_Message)
+
+
+def _kind_name(k: Any) -> str:
+    c = KINDS.get(k) if isinstance(k, int) and not isinstance(k, bool) else None
+    return f"{k} ({c.__name__})" if c else _fmt(k)
+
+
+def _header(cls: type[_Message], robot: Any, step: Any, t: Any, t_wall: Any, coerce: bool):
+    n = cls.__name__
+    lo = 0 if cls.ROBOT_ONLY else NO_ROBOT
+    return (
+        _int(robot, f"{n}.robot", coerce, lo, MAX_ROBOT_ID),
+        _int(step, f"{n}.step", coerce, 0, MAX_STEP),
+        _float(t, f"{n}.t", coerce, lo=0.0),
+        _float(t_wall, f"{n}.t_wall", coerce),
+    )
+
+
+def _check_key(cls: type[_Message], robot: int, key: str | None) -> None:
+    if key is None:
+        return
+    if not isinstance(key, str):
+        raise _fail("key", key, "a string", TYPE)
+    if not _is_robot_key(key):
+        return
+    kid = robot_id_in_key(key)
+    if kid is None or kid != robot:
+        raise WireError(
+            f"{cls.__name__}.robot = {robot}: does not match key {_fmt(key)}", ID_MISMATCH, "robot"
+        )
+
+
+def encode(msg: _Message, *, key: str | None = None) -> bytes:
+    """Validate `msg` (like decode does) and pack it; raises WireError.
+
+    A None t_wall is stamped with time.time(). numpy scalars are accepted.
+    If `key` is given, the message's robot id must match it.
+    """
+    cls = type(msg)
+    if KINDS.get(getattr(cls, "KIND", None)) is not cls:
+        raise _fail("message", msg, "a wire message (Pose, Command, ...)", TYPE)
+    t_wall = time.time() if msg.t_wall is None else msg.t_wall
+    head = _header(cls, msg.robot, msg.step, msg.t, t_wall, True)
+    _check_key(cls, head[0], key)
+    body = []
+    for name, check in cls.BODY:
+        v = check(getattr(msg, name), f"{cls.__name__}.{name}", True)
+        if isinstance(v, tuple):  # obstacles: msgpack packs tuples as arrays anyway
+            v = [list(o) for o in v]
+        body.append(v)
+    data = msgpack.packb([WIRE_VERSION, cls.KIND, *head, *body], use_bin_type=True)
+    if len(data) > MAX_PAYLOAD:
+        size = f"<{len(data)} bytes>"
+        raise _fail(f"{cls.__name__} payload", size, f"at most {MAX_PAYLOAD} bytes", OVERSIZE)
+    return data
+
+
+def _unpack(data: Any) -> Any:
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise _fail("payload", data, "bytes", MALFORMED)
+    n = len(data) if not isinstance(data, memoryview) else data.nbytes
+    if n > MAX_PAYLOAD:
+        raise _fail("payload", f"<{n} bytes>", f"at most {MAX_PAYLOAD} bytes", OVERSIZE)
+    # unpackb has no max_buffer_size (only Unpacker has): the length check above
+    # is that limit, and the max_*_len below bound every container and string.
+    try:
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_array_len=MAX_OBSTACLES,
+            max_map_len=max(MAX_TELEMETRY_ITEMS, MAX_PARAMS),
+            max_str_len=MAX_STR_LEN,
+            max_bin_len=0,
+            max_ext_len=0,
+        )
+    except Exception as e:  # msgpack raises ValueError, ExtraData, FormatError, StackError...
+        raise WireError(
+            f"payload = <{n} bytes>: not one well-formed msgpack value ({type(e).__name__}: "
+            f"{_fmt(str(e))})",
+            MALFORMED,
+            "payload",
+        ) from None
+
+
+def decode(data: bytes, expected_kind: type[M], key: str | None = None) -> M:
+    """Unpack and validate one message of `expected_kind`; raises WireError.
+
+    If `key` is a robot key (``.../robot/<i>/<leaf>``) the message's robot id
+    must be i.
+    """
+    cls = expected_kind
+    if KINDS.get(getattr(cls, "KIND", None)) is not cls:
+        raise _fail("expected_kind", cls, "a wire message class", TYPE)
+    arr = _unpack(data)
+    if not isinstance(arr, list) or len(arr) < 2:
+        raise _fail("payload", arr, "an array [version, kind, ...]", MALFORMED)
+    version, kind = arr[0], arr[1]
+    if type(version) is not int or version != WIRE_VERSION:
+        raise _fail("version", version, f"{WIRE_VERSION}", VERSION)
+    if type(kind) is not int or kind != cls.KIND:
+        raise WireError(
+            f"kind = {_kind_name(kind)}: expected {cls.KIND} ({cls.__name__})", KIND, "kind"
+        )
+    want = _HEADER_LEN + len(cls.BODY)
+    if len(arr) != want:
+        raise _fail(f"{cls.__name__} fields", f"<{len(arr)} fields>", f"{want} fields", SHAPE)
+    robot, step, t, t_wall = _header(cls, *arr[2:_HEADER_LEN], False)
+    body = {
+        name: check(arr[_HEADER_LEN + k], f"{cls.__name__}.{name}", False)
+        for k, (name, check) in enumerate(cls.BODY)
+    }
+    _check_key(cls, robot, key)
+    return cls(robot=robot, step=step, t=t, t_wall=t_wall, **body)
+
+
+# ------------------------------------------------------------------------ drops
+
+
+class DropCounter:
+    """Thread-safe counts of dropped messages per reason, plus accepted ones."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self.accepted = 0
+        self.last_error: str | None = None
+
+    def count(self, reason: str, message: str | None = None) -> None:
+        with self._lock:
+            self._counts[reason] = self._counts.get(reason, 0) + 1
+            if message is not None:
+                self.last_error = message
+
+    def ok(self) -> None:
+        with self._lock:
+            self.accepted += 1
+
+    def __getitem__(self, reason: str) -> int:
+        return self._counts.get(reason, 0)
+
+    @property
+    def total(self) -> int:
+        """Number of dropped messages, all reasons."""
+        with self._lock:
+            return sum(self._counts.values())
+
+    def snapshot(self) -> dict[str, int]:
+        """A copy of the per-reason counts (only reasons seen)."""
+        with self._lock:
+            return dict(self._counts)
+
+    def __repr__(self) -> str:
+        return f"DropCounter(accepted={self.accepted}, dropped={self.snapshot()})"
+
+
+def safe_decode(
+    data: bytes, kind: type[M], key: str | None = None, counter: DropCounter | None = None
+) -> M | None:
+    """decode(), but a bad message is counted in `counter` and gives None."""
+    try:
+        msg = decode(data, kind, key)
+    except WireError as e:
+        if counter is not None:
+            counter.count(e.reason, str(e))
+        return None
+    except Exception as e:  # a bug in decode; never let it reach a zenoh thread
+        if counter is not None:
+            counter.count(INTERNAL, f"{type(e).__name__}: {e}")
+        return None
+    if counter is not None:
+        counter.ok()
+    return msg
