@@ -58,7 +58,8 @@ class AgentStats:
     pose_age_sim: Histogram = field(default_factory=Histogram)  # s of simulation time
     computes: int = 0
     ticks: int = 0
-    missed_deadlines: int = 0
+    missed_deadlines: int = 0  # filled by the serve loop (runloop.LoopStats fields)
+    max_lateness: float = 0.0
     waits_timed_out: int = 0
     liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
 
@@ -91,6 +92,7 @@ class AgentNode:
         self._pairs_cache: tuple[tuple[int, ...], PairSet] | None = None
         self._disp = np.asarray(sc.displacements[robot : robot + 1])
         self.last_output: dict[str, float] = {}
+        self._pose_dirty = False
 
     # --- set-up -------------------------------------------------------------
 
@@ -128,8 +130,14 @@ class AgentNode:
 
     def poll(self, now: float) -> None:
         """Handle everything that arrived; in lockstep, compute when ready."""
-        for kind, key, payload in self.inbox.drain():
-            self._handle(kind, key, payload, now)
+        for kind, key, payload, arrival in self.inbox.drain():
+            self._handle(kind, key, payload, arrival)
+        if self._pose_dirty and self.odom is not None:
+            # our localisation, shared with the neighbours (the latest only)
+            self._pose_dirty = False
+            o = self.odom.msg
+            out = Pose(robot=self.i, step=o.step, t=o.t, x=o.x, y=o.y, theta=o.theta, t_wall=now)
+            self.bus.publish(self.keys.pose(self.i), encode(out))
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
 
@@ -148,17 +156,7 @@ class AgentNode:
             msg = safe_decode(payload, Pose, key, self.drops)
             if msg is not None and (self.odom is None or msg.step >= self.odom.msg.step):
                 self.odom = _Heard(msg, now)
-                # our localisation, shared with the neighbours
-                out = Pose(
-                    robot=self.i,
-                    step=msg.step,
-                    t=msg.t,
-                    x=msg.x,
-                    y=msg.y,
-                    theta=msg.theta,
-                    t_wall=now,
-                )
-                self.bus.publish(self.keys.pose(self.i), encode(out))
+                self._pose_dirty = True
         elif kind == "pose":
             j = self.keys.robot_of(key)
             if j == self.i:
@@ -183,6 +181,10 @@ class AgentNode:
             if msg.command == "start":
                 self.started = True
                 self.wall0 = float(msg.params.get("wall0", now))
+                try:
+                    self.settings = self.settings.with_params(dict(msg.params))
+                except (TypeError, ValueError):
+                    self.drops.count("bad_start")
             elif msg.command == "stop":
                 self._stop(now)
 
@@ -199,6 +201,16 @@ class AgentNode:
         if self.settings.mode == "lockstep":
             return self.odom.msg.t if self.odom else 0.0
         return max(0.0, (now - self.wall0) * self.settings.speed)
+
+    def tick_period(self) -> float | None:
+        """For the serve loop: None until started, and in lockstep."""
+        if not self.started or self.stopped or self.settings.mode != "realtime":
+            return None
+        return self.control_period()
+
+    def anchor(self) -> float:
+        """Wall time of tick 0: the run's start, shifted by the agents' phase."""
+        return self.wall0 + self.settings.agent_phase * self.control_period()
 
     def control_period(self) -> float:
         """Wall seconds between two control ticks in realtime."""
@@ -235,7 +247,6 @@ class AgentNode:
 
     def tick(self, now: float) -> None:
         """Realtime: one control tick on the agent's own clock."""
-        self.stats.ticks += 1
         if not self.started or self.stopped or self.odom is None or self.leader is None:
             return
         t = self._sim_time(now)

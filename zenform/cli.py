@@ -118,6 +118,26 @@ def run_report(ns: argparse.Namespace) -> int:
 # --- entry point ----------------------------------------------------------
 
 
+def _program(module: str, fn: str) -> Handler:
+    """A handler living in one of the program packages (agent, worldsim, ...)."""
+
+    def run(ns: argparse.Namespace) -> int:
+        import importlib
+
+        return int(getattr(importlib.import_module(module), fn)(ns))
+
+    return run
+
+
+def _program_args(module: str, fn: str) -> Callable[[argparse.ArgumentParser], None]:
+    def add(p: argparse.ArgumentParser) -> None:
+        import importlib
+
+        getattr(importlib.import_module(module), fn)(p)
+
+    return add
+
+
 # name: (help, add_args, handler)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handler]] = {
     "simulate": (
@@ -131,6 +151,26 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handle
         run_report,
     ),
 }
+# The programs: their code lives in the program packages, imported on use.
+for _name, _module, _fn, _help in (
+    (
+        "run",
+        "launch.main",
+        "run",
+        "run distributed: router, worldsim, leader, one process per agent",
+    ),
+    ("agents", "launch.main", "agents", "start agents here for a run whose router is elsewhere"),
+    ("router", "launch.main", "router", "a standalone Zenoh router"),
+    ("agent", "agent.main", "main", "one robot's agent process"),
+    ("worldsim", "worldsim.main", "main", "the world: ground truth, clock, watchdog, recording"),
+    ("leader", "leader.main", "main", "the virtual leader"),
+):
+    _args_fn = {"run": "add_run_args", "agents": "add_agents_args", "router": "add_router_args"}
+    COMMANDS[_name] = (
+        _help,
+        _program_args(_module, _args_fn.get(_name, "add_args")),
+        _program(_module, _fn),
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -39,41 +39,52 @@ def run_inproc(
     """
     hub = InMemoryBus.create_hub()
     keys = Keys(namespace)
-    now = 1000.0
+    clock = [1000.0]  # the fake wall clock, also stamping inbox arrivals
     world = WorldNode(hub.client(), keys, sc, settings, out, report=report)
-    world.start(now)
     leader = LeaderNode(hub.client(), keys, sc, settings)
-    leader.start()
     agents = [AgentNode(hub.client(), keys, sc, i, settings) for i in range(sc.n_robots)]
+    nodes: list[WorldNode | LeaderNode | AgentNode] = [world, leader, *agents]
+    for node in nodes:
+        node.inbox.clock = lambda: clock[0]
+    world.start(clock[0])
+    leader.start()
     for a in agents:
         if not a.start():
             raise RuntimeError(f"agent {a.i}: worldsim did not answer the obstacle query")
-    nodes: list[WorldNode | LeaderNode | AgentNode] = [world, leader, *agents]
-    start = now
+    start = clock[0]
+
+    def poll_all() -> None:
+        for node in nodes:
+            node.poll(clock[0])
+        if hook:
+            hook(clock[0], world, agents, leader)
+
     if settings.mode == "lockstep":
-        while not world.done and now - start < max_wall:
-            for node in nodes:
-                node.poll(now)
-            if hook:
-                hook(now, world, agents, leader)
-            now += 1e-4
+        while not world.done and clock[0] - start < max_wall:
+            poll_all()
+            clock[0] += 1e-4
     else:
-        # discrete events: every node ticks exactly at its period on the fake clock
+        while world.phase == "waiting" and clock[0] - start < max_wall:
+            poll_all()
+            clock[0] += 1e-3
+        poll_all()  # everyone hears "start"
+        # discrete events: each node ticks exactly on its phase-shifted schedule
         periods = {id(world): sc.dt / settings.speed, id(leader): leader.period()}
         periods.update({id(a): a.control_period() for a in agents})
-        due = dict.fromkeys(periods, now)
-        while not world.done and now - start < max_wall:
-            now = min(due.values())
+        due = {id(world): world.wall0, id(leader): leader.anchor()}
+        due.update({id(a): a.anchor() for a in agents})
+        while not world.done and clock[0] - start < max_wall:
+            clock[0] = max(clock[0], min(due.values()))
             for node in nodes:
-                node.poll(now)
-            for node in nodes:
-                if due[id(node)] <= now:
-                    node.tick(now)
+                if due[id(node)] <= clock[0]:
+                    node.poll(clock[0])
+                    node.tick(clock[0])
                     due[id(node)] += periods[id(node)]
-            for node in nodes:
-                node.poll(now)
-            if hook:
-                hook(now, world, agents, leader)
+            if world.phase == "draining":
+                poll_all()
+                clock[0] += 1e-3
+            elif hook:
+                hook(clock[0], world, agents, leader)
     for node in nodes:
         node.close()
     return world

@@ -36,7 +36,7 @@ class LeaderNode:
         self.subs.close()
 
     def poll(self, now: float) -> None:
-        for kind, key, payload in self.inbox.drain():
+        for kind, key, payload, _ in self.inbox.drain():
             self._handle(kind, key, payload)
 
     def _handle(self, kind: str, key: str, payload: Any) -> None:
@@ -47,6 +47,10 @@ class LeaderNode:
             if msg.command == "start":
                 self.started = True
                 self.wall0 = float(msg.params.get("wall0", 0.0))
+                try:
+                    self.settings = self.settings.with_params(dict(msg.params))
+                except (TypeError, ValueError):
+                    self.drops.count("bad_start")
             elif msg.command == "stop":
                 self.stopped = True
         elif kind == "clock" and self.settings.mode == "lockstep":
@@ -67,6 +71,14 @@ class LeaderNode:
         )
         self.bus.publish(self.keys.leader(), encode(msg))
         self.published += 1
+
+    def tick_period(self) -> float | None:
+        if not self.started or self.stopped or self.settings.mode != "realtime":
+            return None
+        return self.period()
+
+    def anchor(self) -> float:
+        return self.wall0 + self.settings.leader_phase * self.period()
 
     def period(self) -> float:
         """Wall seconds between two realtime publications."""

@@ -13,8 +13,9 @@ import contextlib
 import math
 import threading
 from collections import deque
-from collections.abc import Iterator
-from dataclasses import dataclass
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -46,6 +47,11 @@ class RunSettings:
     step_timeout: float = 2.0
     start_timeout: float = 60.0
     start_delay: float = 0.5
+    # realtime loops share one schedule anchored at the run's wall0: worldsim
+    # ticks at phase 0, the leader and the agents a fraction of a period later,
+    # so each acts on inputs of the same period (a time-triggered design)
+    leader_phase: float = 0.1
+    agent_phase: float = 0.3
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -59,6 +65,18 @@ class RunSettings:
         ):
             raise ValueError(f"control_rate = {self.control_rate!r}: expected a number > 0 (Hz)")
 
+    def with_params(self, params: dict[str, Any]) -> RunSettings:
+        """These settings updated from a start message's params (see to_params)."""
+        mode = params.get("mode", self.mode)
+        rate = params.get("control_rate", self.control_rate or 0.0)
+        return replace(
+            self,
+            mode=mode if mode in MODES else self.mode,
+            speed=float(params.get("speed", self.speed)),
+            control_rate=float(rate) if rate else self.control_rate,
+            watchdog=float(params.get("watchdog", self.watchdog)),
+        )
+
     def to_params(self) -> dict[str, Any]:
         """As a flat dict for the start message (None → 0: "one per step")."""
         return {
@@ -70,20 +88,25 @@ class RunSettings:
 
 
 class Inbox:
-    """Thread-safe FIFO of (kind, key, payload) filled by bus callbacks."""
+    """Thread-safe FIFO of (kind, key, payload, arrival) filled by bus callbacks.
 
-    def __init__(self) -> None:
-        self._q: deque[tuple[str, str, Any]] = deque()
+    The arrival wall time is stamped in the callback, so a node that handles
+    its inbox only at its next tick still measures latencies to the receipt.
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.time) -> None:
+        self._q: deque[tuple[str, str, Any, float]] = deque()
         self._event = threading.Event()
+        self.clock = clock
 
     def put(self, kind: str, key: str, payload: Any) -> None:
-        self._q.append((kind, key, payload))  # deque.append is atomic
+        self._q.append((kind, key, payload, self.clock()))  # deque.append is atomic
         self._event.set()
 
     def callback(self, kind: str) -> Any:
         return lambda key, payload: self.put(kind, key, payload)
 
-    def drain(self) -> Iterator[tuple[str, str, Any]]:
+    def drain(self) -> Iterator[tuple[str, str, Any, float]]:
         self._event.clear()
         while self._q:
             yield self._q.popleft()

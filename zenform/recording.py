@@ -39,7 +39,7 @@ class Recorder:
         self._seq = 0
         self._rows: dict[str, list[Any]] = {f: [] for f in Trajectory.FIELDS}
         self.samples = 0
-        self._events = (Path(out) / "events.jsonl").open("a", buffering=1, encoding="utf-8")
+        self._events = (Path(out) / "events.jsonl").open("w", buffering=1, encoding="utf-8")
 
     def append(
         self,

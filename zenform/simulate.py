@@ -15,7 +15,6 @@ import numpy as np
 
 from zenform.control import FreezeState, control_step, repulsion
 from zenform.kinematics import FloatArray, integrate_unicycle
-from zenform.pairs import make_pair_finder
 from zenform.scenario import Scenario
 
 Progress = Callable[[int, int], None]
@@ -71,6 +70,8 @@ def simulate(
     """
     if log_every < 1:
         raise ValueError(f"log_every = {log_every}: expected an integer >= 1")
+    from zenform.pairs import make_pair_finder  # scipy only where pairs are searched
+
     n, m = sc.n_robots, sc.n_obstacles
     k_total = sc.n_steps if steps is None else steps
     finder = make_pair_finder(pair_finder, n, sc.obstacles, sc.body_radius(), sc.body_range())

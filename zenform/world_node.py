@@ -129,11 +129,24 @@ class WorldNode:
     def done(self) -> bool:
         return self.phase == DONE
 
+    def tick_period(self) -> float | None:
+        if self.phase != RUNNING or self.settings.mode != "realtime":
+            return None
+        return self.sc.dt / self.settings.speed
+
+    def stop(self, now: float, reason: str = "stopped") -> None:
+        """End the run early (SIGINT/SIGTERM): tell everyone, then write results."""
+        if self.phase in (DRAINING, DONE):
+            return
+        self.recorder.event(self.step * self.sc.dt, "run_interrupted", reason=reason)
+        self.bus.publish(self.keys.control(), encode(Control(command="stop")))
+        self.phase, self.phase_since = DRAINING, now
+
     # --- input --------------------------------------------------------------------
 
     def poll(self, now: float) -> None:
-        for kind, key, payload in self.inbox.drain():
-            self._handle(kind, key, payload, now)
+        for kind, key, payload, arrival in self.inbox.drain():
+            self._handle(kind, key, payload, arrival)
         if self.phase == WAITING:
             ready = self.expected <= self.alive and self.leader_alive
             if ready or now - self.phase_since > self.settings.start_timeout:
@@ -238,20 +251,24 @@ class WorldNode:
             self._publish_step(now)
 
     def tick(self, now: float) -> None:
-        """Realtime: one physics step of dt, on the simulation clock."""
+        """Realtime: physics up to the simulation time of `now`, then odometry.
+
+        Simulation time follows the wall clock (t = (now − wall0)·speed); a
+        tick that comes late integrates the steps it missed with the commands
+        then latched, as a robot base does between two control updates.
+        """
+        if self.phase != RUNNING or now < self.wall0:
+            return
+        target = min(
+            self.n_steps, int((now - self.wall0) * self.settings.speed / self.sc.dt + 1e-6)
+        )
+        while self.step < target and self.phase == RUNNING:
+            self._watchdog(now)
+            self._advance(now)
         if self.phase != RUNNING:
             return
+        self._watchdog(now)
         t = self.step * self.sc.dt
-        if now < self.wall0:
-            return
-        # the base's watchdog: no fresh command within `watchdog` wall seconds → stop
-        stale = now - self.cmd_wall > self.settings.watchdog
-        newly = stale & ~self._stopped_by_watchdog & (self.cmd_step >= 0)
-        for i in np.flatnonzero(newly):
-            self.watchdog_stops += 1
-            self.recorder.event(t, "watchdog_stop", robot=int(i))
-        self._stopped_by_watchdog = stale
-        self.cmd[stale] = 0.0
         for i in range(self.n):
             x, y, th = self.pose[i]
             self.bus.publish(
@@ -260,6 +277,16 @@ class WorldNode:
             )
         self.bus.publish(self.keys.clock(), encode(Clock(step=self.step, t=t, running=True)))
         self._advance(now)
+
+    def _watchdog(self, now: float) -> None:
+        """The base's watchdog: no fresh command within `watchdog` wall s → stop."""
+        stale = now - self.cmd_wall > self.settings.watchdog
+        newly = stale & ~self._stopped_by_watchdog & (self.cmd_step >= 0)
+        for i in np.flatnonzero(newly):
+            self.watchdog_stops += 1
+            self.recorder.event(self.step * self.sc.dt, "watchdog_stop", robot=int(i))
+        self._stopped_by_watchdog = stale
+        self.cmd[stale] = 0.0
 
     def _advance(self, now: float) -> None:
         """Record step k, detect collisions, integrate to k+1."""
@@ -351,6 +378,11 @@ class WorldNode:
         self.recorder.close()
         lat = self.latency()
         write_json(self.out / "latency.json", lat)
+        if self.recorder.samples == 0:
+            self.metrics = {"samples": 0, "error": "the run ended before its first step"}
+            write_json(self.out / "metrics.json", self.metrics)
+            self.phase = DONE
+            return
         tr, _ = load_record(self.out)
         extra = {
             "mode": self.settings.mode,

@@ -1,0 +1,52 @@
+"""The agent program: one robot, one process."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from launch.proc import add_node_args, stop_on_signals
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    add_node_args(p)
+    p.add_argument("--robot", type=int, required=True, help="robot id 0..N-1")
+    p.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=60.0,
+        help="give up if worldsim does not answer within this many seconds",
+    )
+
+
+def main(ns: argparse.Namespace) -> int:
+    from zenform.agent_node import AgentNode
+    from zenform.node import RunSettings
+    from zenform.runloop import serve
+    from zenform.scenario import load_scenario
+    from zenform.wire import Keys
+    from zenform.zenoh_bus import config_from_args, open_bus
+
+    sc = load_scenario(ns.scenario, ns.overrides)
+    stop = stop_on_signals()
+    bus = open_bus(config_from_args(ns), congestion=ns.congestion, connect_timeout=ns.ready_timeout)
+    node = AgentNode(bus, Keys(ns.namespace), sc, ns.robot, RunSettings())
+    try:
+        deadline = time.monotonic() + ns.ready_timeout
+        while not node.start(obstacle_timeout=1.0):
+            if stop.is_set() or time.monotonic() > deadline:
+                print(f"agent {ns.robot}: worldsim did not answer", file=sys.stderr)
+                return 1
+        serve(
+            node,
+            stop,
+            period=node.tick_period,
+            anchor=node.anchor,
+            finished=lambda: node.stopped,
+            stats=node.stats,
+        )
+    finally:
+        node.close()
+        bus.close()
+    return 0

@@ -1,0 +1,1 @@
+"""`python -m launch`: the launcher (zenform run / agents / router)."""

@@ -1,0 +1,339 @@
+"""The launcher: `zenform run`, `zenform agents` and `zenform router`.
+
+`run` starts an embedded Zenoh router in this process, then worldsim, the
+leader and one process per agent, each in its own process group; it shows
+live figures from worldsim's status messages and stops everything by pid
+group at the end or on Ctrl-C (worldsim first, so it writes what it has).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from launch.proc import (
+    Child,
+    add_run_settings_args,
+    parse_robots,
+    python_module,
+    stop_children,
+    stop_on_signals,
+)
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario value (repeatable)",
+    )
+    p.add_argument(
+        "--namespace", default=None, help="key prefix of the run (default zenform/run-<random>)"
+    )
+    p.add_argument(
+        "-c",
+        "--cfg",
+        dest="cfg",
+        default=None,
+        metavar="FILE",
+        help="Zenoh JSON5 config file handed to every process",
+    )
+
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    _add_common(p)
+    p.add_argument("--out", type=Path, default=Path("runs/run"), help="result folder")
+    add_run_settings_args(p, "--mode")
+    p.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="router endpoint(s) (default tcp/127.0.0.1:<free port>)",
+    )
+    p.add_argument("--robots", default=None, help="agents to start here, e.g. 0-7 (default all)")
+    p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer live")
+    p.add_argument("--no-rerun", action="store_true", help="do not record run.rrd")
+    p.add_argument("--no-report", action="store_true", help="skip report.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_agents_args(p: argparse.ArgumentParser) -> None:
+    _add_common(p)
+    p.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="the run's router, e.g. tcp/HOST:7447",
+    )
+    p.add_argument("--robots", required=True, help="robot ids to run here, e.g. 8-14")
+    p.add_argument("--log-dir", type=Path, default=None, help="per-agent logs")
+
+
+def add_router_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint(s), default tcp/0.0.0.0:7447",
+    )
+    p.add_argument("-c", "--cfg", dest="cfg", default=None, metavar="FILE", help="Zenoh config")
+
+
+def _client_endpoint(listen: str) -> str:
+    """Where a local child connects for a router listening on `listen`."""
+    return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+
+
+def _node_args(
+    ns: argparse.Namespace, namespace: str, connect: list[str], congestion: str = "block"
+) -> list[str]:
+    args = [str(ns.scenario), "--namespace", namespace, "--mode", "client"]
+    args += ["--congestion", congestion]
+    for e in connect:
+        args += ["--connect", e]
+    for o in ns.overrides:
+        args += ["--set", o]
+    if ns.cfg:
+        args += ["--cfg", str(ns.cfg)]
+    return args
+
+
+def _rerun_args(enabled: bool, rec_id: str, part: Path, url: str | None) -> list[str]:
+    if not enabled:
+        return []
+    args = ["--rerun-id", rec_id, "--rerun-save", str(part)]
+    return [*args, "--rerun-connect", url] if url else args
+
+
+def merge_rrd(parts: list[Path], out: Path) -> bool:
+    """Merge the processes' .rrd parts (one recording id) into out with rerun's CLI."""
+    parts = [p for p in parts if p.exists() and p.stat().st_size > 0]
+    if not parts:
+        return False
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    try:
+        subprocess.run(
+            [exe, "rrd", "merge", *map(str, parts), "-o", str(out)],
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return True
+
+
+def run(ns: argparse.Namespace) -> int:
+    from zenform.cli import console, metrics_table, progress_bar
+    from zenform.scenario import load_scenario
+    from zenform.wire import Control, Keys, safe_decode
+    from zenform.zenoh_bus import free_tcp_port, make_config, open_bus
+
+    sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
+    robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
+    namespace = ns.namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
+    keys = Keys(namespace)
+    out: Path = ns.out
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    listen = ns.listen or [f"tcp/127.0.0.1:{free_tcp_port()}"]
+    config = make_config(
+        "router", listen=listen, cfg_file=ns.cfg, multicast=False, extra={"scouting/delay": 0}
+    )
+    router = open_bus(config)
+    connect = [_client_endpoint(listen[0])]
+    stop = stop_on_signals()
+
+    viewer_url = None
+    if ns.viewer:
+        from zenform.rerun_log import spawn_viewer
+
+        viewer_url = spawn_viewer()
+    rec_id = uuid.uuid4().hex
+    use_rerun = not ns.no_rerun
+    parts_dir = out / "rrd-parts"
+    if use_rerun:
+        parts_dir.mkdir(exist_ok=True)
+    # lockstep must lose nothing; realtime streams drop the stale rather than wait
+    congestion = "block" if ns.run_mode == "lockstep" else "drop"
+    common = _node_args(ns, namespace, connect, congestion)
+    world_args = [
+        *common,
+        "--out",
+        str(out),
+        "--run-mode",
+        ns.run_mode,
+        "--speed",
+        str(ns.speed),
+        "--watchdog",
+        str(ns.watchdog),
+        "--step-timeout",
+        str(ns.step_timeout),
+        "--start-timeout",
+        str(ns.start_timeout),
+    ]
+    if ns.control_rate:
+        world_args += ["--control-rate", str(ns.control_rate)]
+    if ns.no_report:
+        world_args.append("--no-report")
+    world_args += _rerun_args(use_rerun, rec_id, parts_dir / "worldsim.rrd", viewer_url)
+
+    status: dict[str, Any] = {}
+    lock = threading.Lock()
+
+    def on_status(key: str, payload: bytes) -> None:
+        msg = safe_decode(payload, Control, key)
+        if msg is not None and msg.command == "status":
+            with lock:
+                status.update(msg.params)
+
+    sub = router.subscribe(keys.status(), on_status)
+    children: list[Child] = []
+    try:
+        world = Child("worldsim", python_module("worldsim", world_args), logs / "worldsim.log")
+        children.append(world)
+        children.append(Child("leader", python_module("leader", common), logs / "leader.log"))
+        for i in robots:
+            argv = python_module(
+                "agent",
+                [
+                    *common,
+                    "--robot",
+                    str(i),
+                    *_rerun_args(use_rerun, rec_id, parts_dir / f"agent-{i}.rrd", viewer_url),
+                ],
+            )
+            children.append(Child(f"agent-{i}", argv, logs / f"agent-{i}.log"))
+        with open(out / "pids.json", "w") as f:
+            json.dump({c.name: c.pid for c in children}, f)
+        interrupted = _watch(world, stop, status, lock, sc.n_steps, ns.quiet, progress_bar)
+    finally:
+        sub.close()
+        if any(c.alive() for c in children):
+            # worldsim first: it stops the run and writes what was recorded
+            world_child = children[0] if children else None
+            if world_child is not None and world_child.alive():
+                world_child.signal(signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    world_child.proc.wait(timeout=30)
+            stop_children(children)
+        router.close()
+    if use_rerun:
+        merged = merge_rrd(sorted(parts_dir.glob("*.rrd")), out / "run.rrd")
+        if merged:
+            shutil.rmtree(parts_dir, ignore_errors=True)
+    metrics_path = out / "metrics.json"
+    if metrics_path.exists():
+        metrics = json.loads(metrics_path.read_text())
+        console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
+    console.print(
+        f"results in [bold]{out}[/bold] (report.png, run.rrd, latency.json; "
+        f"open the recording with: rerun {out / 'run.rrd'})"
+    )
+    return 130 if interrupted else (0 if metrics_path.exists() else 1)
+
+
+def _watch(
+    world: Child,
+    stop: threading.Event,
+    status: dict[str, Any],
+    lock: threading.Lock,
+    n_steps: int,
+    quiet: bool,
+    progress_bar: Any,
+) -> bool:
+    """Wait for worldsim to finish, showing its live status; True if interrupted."""
+
+    def info() -> str:
+        with lock:
+            s = dict(status)
+        if not s:
+            return "waiting for agents"
+        return (
+            f"t={s.get('t', 0):.1f}s  collisions={s.get('collisions', 0)}  "
+            f"min dist={s.get('min_distance', -1):.2f}m  max err={s.get('max_error', -1):.2f}m  "
+            f"alive={s.get('alive', 0)}"
+        )
+
+    if quiet:
+        while world.alive() and not stop.is_set():
+            time.sleep(0.1)
+        return stop.is_set()
+    with progress_bar() as bar:
+        task = bar.add_task("run", total=n_steps, info="")
+        while world.alive() and not stop.is_set():
+            with lock:
+                step = int(status.get("step", 0))
+            bar.update(task, completed=step, info=info())
+            time.sleep(0.1)
+        bar.update(task, info=info())
+    return stop.is_set()
+
+
+def agents(ns: argparse.Namespace) -> int:
+    """Start agents for some robots here, joining a run whose router is elsewhere."""
+    from zenform.scenario import load_scenario
+
+    sc = load_scenario(ns.scenario, ns.overrides)
+    robots = parse_robots(ns.robots, sc.n_robots)
+    if not ns.namespace:
+        print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    common = _node_args(ns, ns.namespace, ns.connect)
+    if ns.log_dir:
+        ns.log_dir.mkdir(parents=True, exist_ok=True)
+    children = [
+        Child(
+            f"agent-{i}",
+            python_module("agent", [*common, "--robot", str(i)]),
+            ns.log_dir / f"agent-{i}.log" if ns.log_dir else None,
+        )
+        for i in robots
+    ]
+    try:
+        while any(c.alive() for c in children) and not stop.is_set():
+            time.sleep(0.2)
+    finally:
+        stop_children(children)
+    return 130 if stop.is_set() else 0
+
+
+def router(ns: argparse.Namespace) -> int:
+    """A standalone Zenoh router (for runs spread over several hosts)."""
+    from zenform.zenoh_bus import make_config, open_bus
+
+    stop = stop_on_signals()
+    listen = ns.listen or ["tcp/0.0.0.0:7447"]
+    bus = open_bus(
+        make_config(
+            "router", listen=listen, cfg_file=ns.cfg, multicast=False, extra={"scouting/delay": 0}
+        )
+    )
+    print(f"zenoh router listening on {', '.join(listen)}", flush=True)
+    try:
+        stop.wait()
+    finally:
+        bus.close()
+    return 0

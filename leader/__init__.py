@@ -1,0 +1,1 @@
+"""`python -m leader`: the virtual leader process (see zenform.leader_node)."""

@@ -1,0 +1,38 @@
+"""The leader program: publishes the virtual leader's state."""
+
+from __future__ import annotations
+
+import argparse
+
+from launch.proc import add_node_args, stop_on_signals
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    add_node_args(p)
+
+
+def main(ns: argparse.Namespace) -> int:
+    from zenform.leader_node import LeaderNode
+    from zenform.node import RunSettings
+    from zenform.runloop import serve
+    from zenform.scenario import load_scenario
+    from zenform.wire import Keys
+    from zenform.zenoh_bus import config_from_args, open_bus
+
+    sc = load_scenario(ns.scenario, ns.overrides)
+    stop = stop_on_signals()
+    bus = open_bus(config_from_args(ns), congestion=ns.congestion, connect_timeout=60.0)
+    node = LeaderNode(bus, Keys(ns.namespace), sc, RunSettings())
+    try:
+        node.start()
+        serve(
+            node,
+            stop,
+            period=node.tick_period,
+            anchor=node.anchor,
+            finished=lambda: node.stopped,
+        )
+    finally:
+        node.close()
+        bus.close()
+    return 0

@@ -1,0 +1,1 @@
+"""`python -m worldsim`: ground truth, clock and recorder (see zenform.world_node)."""
