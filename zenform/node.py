@@ -12,8 +12,8 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
-from collections import deque
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any
