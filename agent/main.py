@@ -30,8 +30,18 @@ def main(ns: argparse.Namespace) -> int:
 
     sc = load_scenario(ns.scenario, ns.overrides)
     stop = stop_on_signals()
-    bus = open_bus(config_from_args(ns), congestion=ns.congestion, connect_timeout=ns.ready_timeout)
-    node = AgentNode(bus, Keys(ns.namespace), sc, ns.robot, RunSettings())
+    bus = open_bus(
+        config_from_args(ns),
+        congestion=ns.congestion,
+        express=not ns.batch,
+        connect_timeout=ns.ready_timeout,
+    )
+    viz = None
+    if ns.rerun_id and (ns.rerun_save or ns.rerun_connect):
+        from zenform.rerun_log import open_logger  # only then: rerun is heavy
+
+        viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
+    node = AgentNode(bus, Keys(ns.namespace), sc, ns.robot, RunSettings(), viz=viz)
     try:
         deadline = time.monotonic() + ns.ready_timeout
         while not node.start(obstacle_timeout=1.0):

@@ -109,6 +109,8 @@ def _node_args(
 ) -> list[str]:
     args = [str(ns.scenario), "--namespace", namespace, "--mode", "client"]
     args += ["--congestion", congestion]
+    if congestion == "drop":
+        args.append("--batch")  # realtime: batched streams, see add_node_args
     for e in connect:
         args += ["--connect", e]
     for o in ns.overrides:
@@ -213,17 +215,15 @@ def run(ns: argparse.Namespace) -> int:
     try:
         world = Child("worldsim", python_module("worldsim", world_args), logs / "worldsim.log")
         children.append(world)
-        children.append(Child("leader", python_module("leader", common), logs / "leader.log"))
+        leader_args = [
+            *common,
+            *_rerun_args(use_rerun, rec_id, parts_dir / "leader.rrd", viewer_url),
+        ]
+        children.append(Child("leader", python_module("leader", leader_args), logs / "leader.log"))
         for i in robots:
-            argv = python_module(
-                "agent",
-                [
-                    *common,
-                    "--robot",
-                    str(i),
-                    *_rerun_args(use_rerun, rec_id, parts_dir / f"agent-{i}.rrd", viewer_url),
-                ],
-            )
+            # agents stream their series to worldsim, which logs them: no rerun
+            # (and its pyarrow) in every agent process; `--rerun-*` on an agent adds it
+            argv = python_module("agent", [*common, "--robot", str(i)])
             children.append(Child(f"agent-{i}", argv, logs / f"agent-{i}.log"))
         with open(out / "pids.json", "w") as f:
             json.dump({c.name: c.pid for c in children}, f)

@@ -62,6 +62,12 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
         help="Zenoh congestion control of puts: block (lossless, for lockstep) or "
         "drop (latest wins, for realtime)",
     )
+    p.add_argument(
+        "--batch",
+        action="store_true",
+        help="let Zenoh batch puts (≤1 ms added delay, far fewer wake-ups; "
+        "the launcher uses it in realtime) instead of sending each at once",
+    )
     add_zenoh_args(p)
 
 
@@ -136,6 +142,15 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
+def child_env() -> dict[str, str]:
+    """The environment of a node process: numpy's BLAS single-threaded, since a
+    node's arrays are tiny and idle BLAS threads only compete for the cores."""
+    env = dict(os.environ)
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    return env
+
+
 class Child:
     """A child process in its own process group, stopped by its own pid/group."""
 
@@ -145,6 +160,7 @@ class Child:
         self._log = open(log, "ab") if log else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(
             argv,
+            env=child_env(),
             stdin=subprocess.DEVNULL,
             stdout=self._log,
             stderr=subprocess.STDOUT,

@@ -21,8 +21,13 @@ def main(ns: argparse.Namespace) -> int:
 
     sc = load_scenario(ns.scenario, ns.overrides)
     stop = stop_on_signals()
-    bus = open_bus(config_from_args(ns), congestion=ns.congestion, connect_timeout=60.0)
-    node = LeaderNode(bus, Keys(ns.namespace), sc, RunSettings())
+    bus = open_bus(
+        config_from_args(ns), congestion=ns.congestion, express=not ns.batch, connect_timeout=60.0
+    )
+    from zenform.rerun_log import open_logger
+
+    viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
+    node = LeaderNode(bus, Keys(ns.namespace), sc, RunSettings(), viz=viz)
     try:
         node.start()
         serve(

@@ -36,7 +36,19 @@ K = Keys("zenform/run42")
 
 SAMPLES = [
     Pose(robot=3, step=7, t=0.07, t_wall=1.7e9, x=1.0, y=-2.0, theta=0.5),
-    Command(robot=3, step=7, t=0.07, t_wall=1.7e9, v=0.2, w=-0.1, t_sense_wall=1.7e9 - 0.01),
+    Command(
+        robot=3,
+        step=7,
+        t=0.07,
+        t_wall=1.7e9,
+        v=0.2,
+        w=-0.1,
+        t_sense_wall=1.7e9 - 0.01,
+        ref_x=1.0,
+        ref_y=-2.0,
+        ref_theta=0.5,
+        frozen=True,
+    ),
     LeaderState(step=1, t=0.01, t_wall=1.7e9, x=0.0, y=0.0, theta=0.0, v=0.2, w=0.0),
     Clock(step=100, t=1.0, t_wall=1.7e9, running=True),
     Telemetry(
@@ -245,8 +257,13 @@ BAD_PAYLOADS: list[tuple[str, bytes, type, str]] = [
     ("theta bool", raw(*header(1), 0.0, 0.0, True), Pose, "type"),
     ("theta None", raw(*header(1), 0.0, 0.0, None), Pose, "type"),
     ("x list", raw(*header(1), [0.0], 0.0, 0.0), Pose, "type"),
-    ("v str", raw(*header(2), "0.1", 0.0, 1.0), Command, "type"),
-    ("t_sense_wall nan", raw(*header(2), 0.1, 0.0, math.nan), Command, "nonfinite"),
+    ("v str", raw(*header(2), "0.1", 0.0, 1.0, 0.0, 0.0, 0.0, False), Command, "type"),
+    (
+        "t_sense_wall nan",
+        raw(*header(2), 0.1, 0.0, math.nan, 0.0, 0.0, 0.0, False),
+        Command,
+        "nonfinite",
+    ),
     (
         "leader w inf",
         raw(*header(3, robot=-1), 0.0, 0.0, 0.0, 0.0, math.inf),

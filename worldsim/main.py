@@ -33,7 +33,12 @@ def main(ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)
     expected = set(parse_robots(ns.robots, sc.n_robots)) if ns.robots else None
     stop = stop_on_signals()
-    bus = open_bus(config_from_args(ns), congestion=ns.congestion, connect_timeout=60.0)
+    bus = open_bus(
+        config_from_args(ns), congestion=ns.congestion, express=not ns.batch, connect_timeout=60.0
+    )
+    from zenform.rerun_log import open_logger
+
+    viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
     node = WorldNode(
         bus,
         Keys(ns.namespace),
@@ -42,7 +47,9 @@ def main(ns: argparse.Namespace) -> int:
         ns.out,
         expected=expected,
         report=not ns.no_report,
+        viz=viz,
     )
+
     try:
         node.start(time.time())
         serve(
@@ -55,6 +62,8 @@ def main(ns: argparse.Namespace) -> int:
         )
         if not node.done:  # the wind-down itself was cut short: keep what was recorded
             node.recorder.close()
+            if viz is not None:
+                viz.close()
     finally:
         node.close()
         bus.close()

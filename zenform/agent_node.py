@@ -69,7 +69,13 @@ class AgentNode:
     `tick(now)` in realtime) from the node's thread."""
 
     def __init__(
-        self, bus: Bus, keys: Keys, sc: Scenario, robot: int, settings: RunSettings
+        self,
+        bus: Bus,
+        keys: Keys,
+        sc: Scenario,
+        robot: int,
+        settings: RunSettings,
+        viz: Any = None,
     ) -> None:
         if not 0 <= robot < sc.n_robots:
             raise ValueError(f"robot {robot}: expected an id in 0..{sc.n_robots - 1}")
@@ -93,6 +99,8 @@ class AgentNode:
         self._disp = np.asarray(sc.displacements[robot : robot + 1])
         self.last_output: dict[str, float] = {}
         self._pose_dirty = False
+        self.viz = viz  # optional zenform.rerun_log.RerunLogger of this agent's own view
+        self.telemetry_every = max(1, round(0.05 / sc.dt))  # 20 Hz of sim time
 
     # --- set-up -------------------------------------------------------------
 
@@ -125,6 +133,8 @@ class AgentNode:
 
     def close(self) -> None:
         self.subs.close()
+        if self.viz is not None:
+            self.viz.close()
 
     # --- input ----------------------------------------------------------------
 
@@ -267,12 +277,14 @@ class AgentNode:
         o, ld = self.odom.msg, self.leader.msg
         ids = tuple(sorted(self.neighbours))
         bodies = np.empty((len(ids) + self.obstacles.shape[0], 2))
+        oldest = 0.0
         for n, j in enumerate(ids):
             p = self.neighbours[j].msg
             bodies[n] = (p.x, p.y)
             self.stats.pose_age_sim.add(t - p.t)
             if p.t_wall is not None:
                 self.stats.pose_age_wall.add(now - p.t_wall)
+                oldest = max(oldest, now - p.t_wall)
         bodies[len(ids) :] = self.obstacles[:, :2]
         pose = np.array([[o.x, o.y, o.theta]])
         grad, inside, _ = repulsion(pose[:, :2], bodies, self._pairs(ids))
@@ -285,28 +297,40 @@ class AgentNode:
         ref = out.ref[0]
         self.last_output = {"v": v, "w": w, "frozen": float(frozen)}
         self.stats.computes += 1
-        # telemetry first: worldsim records it with the command of the same step
-        tel = Telemetry(
+        cmd = Command(
             robot=self.i,
             step=step,
             t=t,
+            v=v,
+            w=w,
+            t_sense_wall=o.t_wall if o.t_wall is not None else math.nan,
+            ref_x=float(ref[0]),
+            ref_y=float(ref[1]),
+            ref_theta=float(ref[2]),
+            frozen=frozen,
             t_wall=now,
-            values={
-                "frozen": frozen,
-                "ref_x": float(ref[0]),
-                "ref_y": float(ref[1]),
-                "ref_theta": float(ref[2]),
-                "E_x": float(out.E[0, 0]),
-                "E_y": float(out.E[0, 1]),
-                "e_theta": float(out.e_theta[0]),
-                "neighbours": len(ids),
-            },
-        )
-        self.bus.publish(self.keys.telemetry(self.i), encode(tel))
-        cmd = Command(
-            robot=self.i, step=step, t=t, v=v, w=w, t_sense_wall=o.t_wall or math.nan, t_wall=now
         )
         self.bus.publish(self.keys.cmd(self.i), encode(cmd))
+        # the rest of the picture is a side stream, every telemetry_every-th step
+        if self.stats.computes % self.telemetry_every == 1 or self.telemetry_every == 1:
+            tel = Telemetry(
+                robot=self.i,
+                step=step,
+                t=t,
+                t_wall=now,
+                values={
+                    "E_x": float(out.E[0, 0]),
+                    "E_y": float(out.E[0, 1]),
+                    "e_theta": float(out.e_theta[0]),
+                    "neighbours": len(ids),
+                    "pose_age_ms": 1e3 * oldest,
+                },
+            )
+            self.bus.publish(self.keys.telemetry(self.i), encode(tel))
+            if self.viz is not None:
+                self.viz.log_scalars(
+                    t, self.i, {f"agent_{k}": float(v) for k, v in tel.values.items()}
+                )
         return cmd
 
     def summary(self, now: float) -> Telemetry:

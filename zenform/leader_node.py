@@ -16,7 +16,9 @@ from zenform.wire import Clock, Control, DropCounter, Keys, LeaderState, encode,
 
 
 class LeaderNode:
-    def __init__(self, bus: Bus, keys: Keys, sc: Scenario, settings: RunSettings) -> None:
+    def __init__(
+        self, bus: Bus, keys: Keys, sc: Scenario, settings: RunSettings, viz: Any = None
+    ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
         self.inbox = Inbox()
         self.subs = Subscriptions(bus)
@@ -25,6 +27,8 @@ class LeaderNode:
         self.stopped = False
         self.wall0 = 0.0
         self.published = 0
+        self.viz = viz  # a zenform.rerun_log.RerunLogger, or None
+        self._viz_every = max(1, round(0.1 / sc.dt))
 
     def start(self) -> None:
         cb = self.inbox.callback
@@ -34,6 +38,8 @@ class LeaderNode:
 
     def close(self) -> None:
         self.subs.close()
+        if self.viz is not None:
+            self.viz.close()
 
     def poll(self, now: float) -> None:
         for kind, key, payload, _ in self.inbox.drain():
@@ -71,6 +77,8 @@ class LeaderNode:
         )
         self.bus.publish(self.keys.leader(), encode(msg))
         self.published += 1
+        if self.viz is not None and step % self._viz_every == 0:
+            self.viz.log_leader(t, pose)
 
     def tick_period(self) -> float | None:
         if not self.started or self.stopped or self.settings.mode != "realtime":

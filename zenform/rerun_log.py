@@ -600,3 +600,16 @@ def trajectory_series(tr: Trajectory, sc: Scenario, samples: np.ndarray) -> dict
         "frozen": tr.frozen[samples].astype(np.float64),
         "min_distance": min_distances(pose, sc.obstacles),
     }
+
+
+def spawn_viewer(port: int = DEFAULT_PORT) -> str:
+    """Start a rerun viewer (rerun's own detached process); returns the URL to stream to."""
+    rr.spawn(port=port, connect=False)
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def open_logger(recording_id: str | None, save: Path | None, url: str | None) -> RerunLogger | None:
+    """The logger a node process was asked for on its command line, or None."""
+    if recording_id is None or (save is None and url is None):
+        return None
+    return RerunLogger(recording_id, save_path=save, connect_url=url)

@@ -34,7 +34,8 @@ on the wire)::
 
     kind  class        body
     1     Pose         x, y, theta                 (m, m, rad)
-    2     Command      v, w, t_sense_wall          (m/s, rad/s, s wall)
+    2     Command      v, w, t_sense_wall,         (m/s, rad/s, s wall)
+                       ref_x, ref_y, ref_theta, frozen   (tracked reference, Assumption 2)
     3     LeaderState  x, y, theta, v, w
     4     Clock        running                     (bool)
     5     Telemetry    values: {str: bool|int|float}
@@ -417,7 +418,12 @@ class Pose(_Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Command(_Message):
-    """Agent i's command; t_sense_wall: worldsim's wall time of the odom it used."""
+    """Agent i's command; t_sense_wall: worldsim's wall time of the odom it used.
+
+    It also carries the reference pose the command tracks and whether it was
+    frozen (Assumption 2), so worldsim records exactly what each command meant
+    without waiting for telemetry.
+    """
 
     KIND: ClassVar[int] = 2
     ROBOT_ONLY: ClassVar[bool] = True
@@ -425,11 +431,19 @@ class Command(_Message):
         ("v", _f),
         ("w", _f),
         ("t_sense_wall", _f),
+        ("ref_x", _f),
+        ("ref_y", _f),
+        ("ref_theta", _f),
+        ("frozen", _b),
     )
 
     v: float
     w: float
     t_sense_wall: float
+    ref_x: float = 0.0
+    ref_y: float = 0.0
+    ref_theta: float = 0.0
+    frozen: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)

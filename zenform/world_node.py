@@ -56,6 +56,8 @@ class WorldNode:
         expected: set[int] | None = None,
         drain_timeout: float = 2.0,
         report: bool = True,
+        viz: Any = None,
+        viz_period: float = 0.1,
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
         self.out = Path(out)
@@ -79,7 +81,6 @@ class WorldNode:
         self.summaries: dict[int, dict[str, Any]] = {}
         self.sense_act = Histogram()
         self.sense_act_robot = [Histogram() for _ in range(self.n)]
-        self.odom_wall = np.full(self.n, np.nan)
         self.step = 0
         self.n_steps = sc.n_steps
         self.phase = WAITING
@@ -100,6 +101,10 @@ class WorldNode:
         self._collision_radius = thr
         self.metrics: dict[str, Any] = {}
         self._last_status = -math.inf
+        # live view (a zenform.rerun_log.RerunLogger), every viz_period s of sim time
+        self.viz = viz
+        self._viz_every = max(1, round(viz_period / sc.dt))
+        self.tel_values: list[dict[str, Any]] = [{} for _ in range(self.n)]
 
     # --- set-up -----------------------------------------------------------------
 
@@ -120,7 +125,9 @@ class WorldNode:
         self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
         self.subs.add(self.bus.liveliness_token(k.world_alive()))
         self.phase_since = now
-        self.recorder.event(0.0, "world_started", robots=self.n, mode=self.settings.mode)
+        if self.viz is not None:
+            self.viz.log_static_world(self.sc)
+        self._event(0.0, "world_started", robots=self.n, mode=self.settings.mode)
 
     def close(self) -> None:
         self.subs.close()
@@ -138,7 +145,7 @@ class WorldNode:
         """End the run early (SIGINT/SIGTERM): tell everyone, then write results."""
         if self.phase in (DRAINING, DONE):
             return
-        self.recorder.event(self.step * self.sc.dt, "run_interrupted", reason=reason)
+        self._event(self.step * self.sc.dt, "run_interrupted", reason=reason)
         self.bus.publish(self.keys.control(), encode(Control(command="stop")))
         self.phase, self.phase_since = DRAINING, now
 
@@ -167,11 +174,11 @@ class WorldNode:
                 self.alive.add(j)
             elif j in self.alive:
                 self.alive.discard(j)
-                self.recorder.event(self.step * self.sc.dt, "agent_lost", robot=j)
+                self._event(self.step * self.sc.dt, "agent_lost", robot=j)
         elif kind == "leader_alive":
             self.leader_alive = bool(payload)
             if not payload:
-                self.recorder.event(self.step * self.sc.dt, "leader_lost")
+                self._event(self.step * self.sc.dt, "leader_lost")
         elif kind == "cmd":
             msg = safe_decode(payload, Command, key, self.drops)
             if msg is None or not 0 <= msg.robot < self.n:
@@ -182,6 +189,8 @@ class WorldNode:
                 return
             self.cmd[i] = (msg.v, msg.w)
             self.cmd_step[i] = msg.step
+            self.desired[i] = (msg.ref_x, msg.ref_y, msg.ref_theta)
+            self.frozen[i] = msg.frozen
             self.cmd_wall[i] = now
             if math.isfinite(msg.t_sense_wall):
                 lat = now - msg.t_sense_wall
@@ -197,10 +206,7 @@ class WorldNode:
                 return
             if msg.step >= self.tel_step[i]:
                 self.tel_step[i] = msg.step
-                self.frozen[i] = bool(vals.get("frozen", False))
-                self.desired[i] = [
-                    float(vals.get(f, math.nan)) for f in ("ref_x", "ref_y", "ref_theta")
-                ]
+                self.tel_values[i] = vals
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is not None and msg.step >= self.leader_step:
@@ -212,12 +218,12 @@ class WorldNode:
     def _begin(self, now: float, ready: bool) -> None:
         if not ready:
             missing = sorted(self.expected - self.alive)
-            self.recorder.event(0.0, "start_without", robots=missing, leader=self.leader_alive)
+            self._event(0.0, "start_without", robots=missing, leader=self.leader_alive)
         self.wall0 = now + (self.settings.start_delay if self.settings.mode == "realtime" else 0.0)
         params: dict[str, Any] = {**self.settings.to_params(), "wall0": self.wall0}
         self.bus.publish(self.keys.control(), encode(Control(command="start", params=params)))
         self.phase, self.phase_since = RUNNING, now
-        self.recorder.event(0.0, "run_started", alive=sorted(self.alive))
+        self._event(0.0, "run_started", alive=sorted(self.alive))
         if self.settings.mode == "lockstep":
             self._publish_step(now)
 
@@ -242,7 +248,7 @@ class WorldNode:
             if now - self.step_since < self.settings.step_timeout:
                 return
             self.step_timeouts += 1
-            self.recorder.event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
+            self._event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
         # a robot without a command for this step stands still (watchdog in steps)
         stale = self.cmd_step < k
         self.cmd[stale] = 0.0
@@ -284,7 +290,7 @@ class WorldNode:
         newly = stale & ~self._stopped_by_watchdog & (self.cmd_step >= 0)
         for i in np.flatnonzero(newly):
             self.watchdog_stops += 1
-            self.recorder.event(self.step * self.sc.dt, "watchdog_stop", robot=int(i))
+            self._event(self.step * self.sc.dt, "watchdog_stop", robot=int(i))
         self._stopped_by_watchdog = stale
         self.cmd[stale] = 0.0
 
@@ -292,6 +298,8 @@ class WorldNode:
         """Record step k, detect collisions, integrate to k+1."""
         k, t = self.step, self.step * self.sc.dt
         self._collisions(t)
+        if self.viz is not None and k % self._viz_every == 0:
+            self._log_viz(t)
         self.recorder.append(
             t, self.pose, self.desired, self.cmd[:, 0], self.cmd[:, 1], self.frozen, self.leader
         )
@@ -320,12 +328,47 @@ class WorldNode:
                     continue  # a robot pair is one collision, seen from the lower id
                 self.collisions += 1
                 other = f"robot {j}" if j < self.n else f"obstacle {j - self.n}"
-                self.recorder.event(
-                    t, "collision", robot=int(i), other=other, distance=float(d[i, j])
-                )
+                self._event(t, "collision", robot=int(i), other=other, distance=float(d[i, j]))
         self._in_collision = inside
         if self.n > 1 or self.sc.n_obstacles:
             self.min_distance = min(self.min_distance, float(d.min()))
+
+    def _log_viz(self, t: float) -> None:
+        sc = self.sc
+        self.viz.log_robots(
+            t,
+            self.pose,
+            np.arange(self.n),
+            sc.radius,
+            sc.range,
+            desired=self.desired,
+            frozen=self.frozen,
+        )
+        if np.isfinite(self.leader).all():
+            self.viz.log_leader(t, self.leader)
+        for i in range(self.n):
+            vals = self.tel_values[i]
+            series = {k: float(vals[k]) for k in ("E_x", "E_y", "e_theta") if k in vals}
+            series.update(
+                v=float(self.cmd[i, 0]), w=float(self.cmd[i, 1]), frozen=float(self.frozen[i])
+            )
+            if "pose_age_ms" in vals:
+                series["pose_age_ms"] = float(vals["pose_age_ms"])
+            self.viz.log_scalars(t, i, series)
+
+    def _event(self, t: float, kind: str, **data: Any) -> None:
+        """Record an event, and show it in the live view."""
+        self.recorder.event(t, kind, **data)
+        if self.viz is not None:
+            detail = ", ".join(f"{k}={v}" for k, v in data.items())
+            self.viz.log_event(
+                t,
+                f"{kind} {detail}".strip(),
+                level="WARN"
+                if kind
+                in ("collision", "watchdog_stop", "agent_lost", "leader_lost", "step_timeout")
+                else "INFO",
+            )
 
     def _status(self, now: float) -> None:
         self._last_status = now
@@ -374,8 +417,10 @@ class WorldNode:
         }
 
     def _finish(self, now: float) -> None:
-        self.recorder.event(self.step * self.sc.dt, "run_finished", collisions=self.collisions)
+        self._event(self.step * self.sc.dt, "run_finished", collisions=self.collisions)
         self.recorder.close()
+        if self.viz is not None:
+            self.viz.close()
         lat = self.latency()
         write_json(self.out / "latency.json", lat)
         if self.recorder.samples == 0:

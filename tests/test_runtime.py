@@ -1,0 +1,223 @@
+"""The distributed runtime for real: `zenform run` over Zenoh on loopback.
+
+Each test starts the launcher as a child in its own process group, bounds
+it in time, and kills the group if anything is left.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+
+from tests.conftest import SCENARIOS, small_raw
+from zenform.metrics import compute_metrics
+from zenform.recording import load_record, read_events
+from zenform.scenario import load_scenario
+from zenform.simulate import Trajectory, simulate
+from zenform.wire import Keys, Pose, encode
+from zenform.zenoh_bus import free_tcp_port, make_config, open_bus
+
+pytestmark = pytest.mark.zenoh
+
+
+def _launch(args: list[str]) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "zenform.cli", "run", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def _finish(p: subprocess.Popen[bytes], timeout: float) -> tuple[int, str]:
+    try:
+        out, _ = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        out, _ = p.communicate(timeout=10)
+        pytest.fail(f"zenform run did not finish in {timeout} s:\n{out.decode()[-3000:]}")
+    return p.returncode, out.decode()
+
+
+def _no_process_left(pids: dict[str, int]) -> list[str]:
+    left = []
+    for name, pid in pids.items():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        left.append(name)
+        os.killpg(pid, signal.SIGKILL)  # clean up whatever a failing test leaves
+    return left
+
+
+@pytest.fixture
+def tiny(tmp_path: Path) -> Path:
+    f = tmp_path / "tiny.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=4, duration=3.0, obstacles=[[-2.0, 0.0]])))
+    return f
+
+
+def test_lockstep_run_equals_the_reference_simulator(tmp_path: Path, tiny: Path) -> None:
+    out = tmp_path / "run"
+    p = _launch([str(tiny), "--out", str(out), "--mode", "lockstep", "--quiet"])
+    code, log = _finish(p, 120)
+    assert code == 0, log
+    ref = simulate(load_scenario(tiny))
+    tr = Trajectory.load(out / "trajectory.npz")
+    assert tr.pose.shape == ref.pose.shape
+    assert np.abs(tr.pose - ref.pose).max() <= 1e-9
+    assert np.array_equal(tr.frozen, ref.frozen) and np.allclose(tr.desired, ref.desired, atol=1e-9)
+    lat = json.loads((out / "latency.json").read_text())
+    assert lat["step_timeouts"] == 0 and lat["sense_act_ms"]["count"] == 4 * 300
+    assert {"report.png", "run.rrd", "metrics.json", "scenario.toml"} <= {
+        f.name for f in out.iterdir()
+    }
+    assert _no_process_left(json.loads((out / "pids.json").read_text())) == []
+
+
+def test_the_recording_is_one_rerun_recording_of_the_whole_run(tmp_path: Path, tiny: Path) -> None:
+    rr_chunk = pytest.importorskip("rerun.chunk")
+    out = tmp_path / "run"
+    code, log = _finish(_launch([str(tiny), "--out", str(out), "--quiet", "--no-report"]), 120)
+    assert code == 0, log
+    reader = rr_chunk.RrdReader(out / "run.rrd")
+    recs = reader.recordings()
+    assert len(recs) == 1  # worldsim's and the leader's parts share the launcher's id
+    paths = {c.entity_path for c in reader.stream(store=recs[0])}
+    assert {"/world/robots/0/body", "/world/leader/body", "/world/obstacles/range"} <= paths
+    assert any(p.startswith("/robots/3/series/") for p in paths)
+
+
+def test_ctrl_c_leaves_no_process_and_a_readable_recording(tmp_path: Path) -> None:
+    f = tmp_path / "long.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=3, duration=600.0, dt=0.02)))
+    out = tmp_path / "run"
+    p = _launch([str(f), "--out", str(out), "--mode", "realtime", "--quiet", "--no-report"])
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # wait until steps are being recorded
+        if (out / "record").exists() and any((out / "record").glob("chunk-*.npz")):
+            break
+        time.sleep(0.2)
+    else:
+        os.killpg(p.pid, signal.SIGKILL)
+        pytest.fail("the run never started recording")
+    pids = json.loads((out / "pids.json").read_text())
+    p.send_signal(signal.SIGINT)
+    code, log = _finish(p, 60)
+    assert code == 130, log
+    assert _no_process_left(pids) == []
+    tr, bad = load_record(out)
+    assert bad == 0 and tr.t.size >= 200
+    assert "run_interrupted" in [e["kind"] for e in read_events(out)]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["samples"] == tr.t.size  # worldsim wrote results from what it had
+
+
+def test_malformed_messages_on_the_run_keys_are_counted_and_ignored(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    f = tmp_path / "s.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=3, duration=4.0)))
+    out = tmp_path / "run"
+    ns = "zenform/fuzzed"
+    p = _launch(
+        [
+            str(f),
+            "--out",
+            str(out),
+            "--mode",
+            "lockstep",
+            "--quiet",
+            "--no-report",
+            "--namespace",
+            ns,
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ]
+    )
+    keys = Keys(ns)
+    bus = open_bus(make_config("client", connect=[f"tcp/127.0.0.1:{port}"]), connect_timeout=30)
+    try:
+        deadline = time.monotonic() + 30
+        while not bus.wait_subscribers(keys.cmd(0), timeout=0.5):
+            assert time.monotonic() < deadline, "worldsim never subscribed"
+        bad = [
+            b"\x00garbage",
+            b"\x96\x01\x02",
+            encode(Pose(robot=2, step=0, t=0.0, x=0, y=0, theta=0)),
+        ]
+        for _ in range(20):
+            for key in (keys.cmd(0), keys.pose(1), keys.leader(), keys.telemetry(1)):
+                for payload in bad:
+                    bus.publish(key, payload)
+            time.sleep(0.02)
+    finally:
+        bus.close()
+    code, log = _finish(p, 120)
+    assert code == 0, log
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["dropped_messages"] > 0 and m["collisions"] == 0
+    tr = Trajectory.load(out / "trajectory.npz")
+    assert tr.t.size == 400 and np.isfinite(tr.pose).all()
+
+
+def test_two_namespaces_never_cross(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    ends = [f"tcp/127.0.0.1:{port}"]
+    a = open_bus(make_config("router", listen=ends, extra={"scouting/delay": 0}))
+    b = open_bus(make_config("client", connect=ends), connect_timeout=10)
+    c = open_bus(make_config("client", connect=ends), connect_timeout=10)
+    try:
+        seen: list[str] = []
+        ka, kb = Keys("zenform/run-a"), Keys("zenform/run-b")
+        b.subscribe(ka.everything(), lambda key, payload: seen.append(key))
+        assert c.wait_subscribers(ka.pose(0), timeout=5)
+        for i in range(5):
+            c.publish(kb.pose(i), b"x")
+            c.publish(kb.cmd(i), b"x")
+        c.publish(ka.pose(0), b"x")  # the control: run a's own key does arrive
+        deadline = time.monotonic() + 5
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+        assert seen == [ka.pose(0)]
+    finally:
+        for bus in (c, b, a):
+            bus.close()
+
+
+@pytest.mark.slow
+def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = _launch(
+        [
+            str(SCENARIOS / "paper.toml"),
+            "--set",
+            "scenario.duration=90",
+            "--out",
+            str(out),
+            "--mode",
+            "realtime",
+            "--speed",
+            "1",
+            "--quiet",
+            "--no-rerun",
+            "--no-report",
+        ]
+    )
+    code, log = _finish(p, 240)
+    assert code == 0, log
+    sc = load_scenario(out / "scenario.toml")
+    tr = Trajectory.load(out / "trajectory.npz")
+    m = compute_metrics(tr, sc)
+    assert m["collisions"] == 0, m
+    assert m["settled"] and m["final_max_position_error"] < 0.1, m
