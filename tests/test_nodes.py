@@ -113,3 +113,60 @@ def test_other_namespace_is_invisible():
     stranger.publish(kb.odom(0), encode(Pose(robot=0, step=0, t=0.0, x=0.0, y=0.0, theta=0.0)))
     a.poll(0.0)
     assert a.neighbours == {} and a.odom is None
+
+
+def _impaired(net: dict, **kw) -> "parse_scenario":
+    raw = small_raw(n=4, duration=kw.pop("duration", 8.0), obstacles=[[-2.0, 0.0]])
+    raw["network"] = net
+    raw.update(kw)
+    return parse_scenario(raw)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_injected_delay_shows_in_the_measured_pose_ages(tmp_path, mode):
+    sc = _impaired({"kinds": {"neighbour_pose": {"delay": 0.1}}})
+    run_inproc(sc, RunSettings(mode=mode), tmp_path)
+    ages = json.loads((tmp_path / "latency.json").read_text())["agents"]["1"]
+    key = "pose_age_sim_ms" if mode == "lockstep" else "pose_age_ms"
+    # 100 ms of delay, plus at most one control period (10 ms) of sampling
+    assert 100.0 <= ages[key]["p50"] <= 111.0, ages
+
+
+def test_impaired_lockstep_is_deterministic_and_loss_is_real(tmp_path):
+    sc = _impaired({"delay": 0.03, "jitter": 0.02, "loss": 0.3, "duplicate": 0.1})
+    a = run_inproc(sc, RunSettings(mode="lockstep"), tmp_path / "a")
+    b = run_inproc(sc, RunSettings(mode="lockstep"), tmp_path / "b")
+    ta, _ = load_record(tmp_path / "a")
+    tb, _ = load_record(tmp_path / "b")
+    assert np.array_equal(ta.pose, tb.pose) and np.array_equal(ta.v, tb.v)
+    ref = simulate(sc)
+    assert not np.allclose(ta.pose, ref.pose)  # the impairment changed the run
+    assert a.step_timeouts == 0 and b.net.lost == a.net.lost > 0
+
+
+def test_agent_clock_offset_shifts_the_excitation(tmp_path):
+    # φ(t) is a 4 s pulse, on 80 %: a 2 s offset moves robot 0's pulse edges
+    sc = _impaired({}, runtime={"agents": {"0": {"clock_offset": 2.0}}})
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    tr, _ = load_record(tmp_path)
+    ref = simulate(sc)
+    assert not np.allclose(tr.w[:, 0], ref.w[:, 0])  # robot 0 runs on its own clock
+    assert np.allclose(tr.w[:50, 1], ref.w[:50, 1])  # the others did not move, at first
+
+
+def test_without_a_leader_agents_hold_their_reference(tmp_path):
+    sc = parse_scenario(small_raw(n=3, duration=12.0, dt=0.02))
+    gone = {}
+
+    def kill_leader(now, world, agents, leader):
+        if not gone and world.step * sc.dt >= 4.0:
+            leader.close()  # liveliness gone, no more states
+            leader.stopped = True
+            gone["k"] = world.step
+
+    run_inproc(sc, RunSettings(mode="realtime"), tmp_path, hook=kill_leader)
+    tr, _ = load_record(tmp_path)
+    k = gone["k"] + 20
+    assert tr.frozen[k:].all()  # held, as frozen
+    held = tr.desired[k:, :, :2]
+    assert np.allclose(held, held[0], atol=1e-9)  # and the reference does not move

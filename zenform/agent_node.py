@@ -14,7 +14,6 @@ noted, never used to forget it).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,7 +22,7 @@ import numpy as np
 from zenform.bus import Bus
 from zenform.control import FreezeState, PairSet, control_step, repulsion
 from zenform.kinematics import FloatArray
-from zenform.node import Histogram, Inbox, RunSettings, Subscriptions
+from zenform.node import Histogram, Inbox, NetFilter, RunSettings, Subscriptions, agent_clock
 from zenform.scenario import Scenario
 from zenform.simulate import live_desired
 from zenform.wire import (
@@ -99,8 +98,19 @@ class AgentNode:
         self._disp = np.asarray(sc.displacements[robot : robot + 1])
         self.last_output: dict[str, float] = {}
         self._pose_dirty = False
+        self._pose_sent = -1
         self.viz = viz  # optional zenform.rerun_log.RerunLogger of this agent's own view
         self.telemetry_every = max(1, round(0.05 / sc.dt))  # 20 Hz of sim time
+        self.clock = agent_clock(sc, robot)
+        self.net = NetFilter(sc, robot, settings.mode)
+        # the newest step that physically arrived, before impairment: lockstep
+        # waits on these, so what impairment lets through is decided the same way
+        # in every run of a seed
+        self.arrived_odom = -1
+        self.arrived_leader = -1
+        self.arrived: dict[int, int] = {}
+        self.leader_alive = True
+        self.last_cmd: tuple[float, float] = (0.0, 0.0)
 
     # --- set-up -------------------------------------------------------------
 
@@ -128,6 +138,7 @@ class AgentNode:
         self.subs.add(self.bus.subscribe(k.leader(), cb("leader")))
         self.subs.add(self.bus.subscribe(k.control(), cb("control")))
         self.subs.add(self.bus.watch_liveliness(k.all_alive(), cb("alive")))
+        self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
         self.subs.add(self.bus.liveliness_token(k.alive(self.i)))
         return True
 
@@ -142,11 +153,27 @@ class AgentNode:
         """Handle everything that arrived; in lockstep, compute when ready."""
         for kind, key, payload, arrival in self.inbox.drain():
             self._handle(kind, key, payload, arrival)
-        if self._pose_dirty and self.odom is not None:
-            # our localisation, shared with the neighbours (the latest only)
+        lockstep = self.settings.mode == "lockstep"
+        if lockstep and self.arrived_odom >= 0:
+            self._deliver(self.net.due(now, self.arrived_odom), now)
+        elif not lockstep:
+            self._deliver(self.net.due(now, 0), now)
+        # our localisation, shared with the neighbours: in lockstep one pose per
+        # step as soon as that step's odometry arrives (the neighbours wait on it),
+        # in realtime the latest one at each tick
+        step = self.arrived_odom if lockstep else (self.odom.msg.step if self.odom else -1)
+        if step >= 0 and (step > self._pose_sent or self._pose_dirty):
             self._pose_dirty = False
-            o = self.odom.msg
-            out = Pose(robot=self.i, step=o.step, t=o.t, x=o.x, y=o.y, theta=o.theta, t_wall=now)
+            self._pose_sent = step
+            # before any odometry got through, the robot knows where it was placed
+            x, y, th = (
+                (self.odom.msg.x, self.odom.msg.y, self.odom.msg.theta)
+                if self.odom is not None
+                else tuple(float(c) for c in self.sc.poses[self.i])
+            )
+            t = step * self.sc.dt
+            out = Pose(robot=self.i, step=step, t=t, x=x, y=y, theta=th, t_wall=now)
+
             self.bus.publish(self.keys.pose(self.i), encode(out))
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
@@ -162,11 +189,15 @@ class AgentNode:
                 self.dead.add(j)
                 self.stats.liveliness_lost[j] = self._sim_time(now)
             return
+        if kind == "leader_alive":
+            self.leader_alive = bool(payload)
+            return
         if kind == "odom":
             msg = safe_decode(payload, Pose, key, self.drops)
-            if msg is not None and (self.odom is None or msg.step >= self.odom.msg.step):
-                self.odom = _Heard(msg, now)
-                self._pose_dirty = True
+            if msg is None:
+                return
+            self.arrived_odom = max(self.arrived_odom, msg.step)
+            self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
         elif kind == "pose":
             j = self.keys.robot_of(key)
             if j == self.i:
@@ -177,13 +208,15 @@ class AgentNode:
             if not 0 <= msg.robot < self.sc.n_robots:
                 self.drops.count("unknown_robot")
                 return
-            old = self.neighbours.get(msg.robot)
-            if old is None or msg.step >= old.msg.step:  # never step back in time
-                self.neighbours[msg.robot] = _Heard(msg, now)
+            self.arrived[msg.robot] = max(self.arrived.get(msg.robot, -1), msg.step)
+            item = ("pose", msg)
+            self._deliver(self.net.admit("neighbour_pose", msg.robot, item, msg.step, now), now)
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
-            if msg is not None and (self.leader is None or msg.step >= self.leader.msg.step):
-                self.leader = _Heard(msg, now)
+            if msg is None:
+                return
+            self.arrived_leader = max(self.arrived_leader, msg.step)
+            self._deliver(self.net.admit("leader", None, ("leader", msg), msg.step, now), now)
         elif kind == "control":
             msg = safe_decode(payload, Control, key, self.drops)
             if msg is None:
@@ -195,8 +228,23 @@ class AgentNode:
                     self.settings = self.settings.with_params(dict(msg.params))
                 except (TypeError, ValueError):
                     self.drops.count("bad_start")
+                self.net.mode = self.settings.mode
             elif msg.command == "stop":
                 self._stop(now)
+
+    def _deliver(self, items: list[tuple[str, Any]], now: float) -> None:
+        """Take in messages the (impaired) network has delivered; never step back."""
+        for kind, msg in items:
+            if kind == "odom":
+                if self.odom is None or msg.step >= self.odom.msg.step:
+                    self.odom = _Heard(msg, now)
+                    self._pose_dirty = True
+            elif kind == "pose":
+                old = self.neighbours.get(msg.robot)
+                if old is None or msg.step >= old.msg.step:
+                    self.neighbours[msg.robot] = _Heard(msg, now)
+            elif kind == "leader" and (self.leader is None or msg.step >= self.leader.msg.step):
+                self.leader = _Heard(msg, now)
 
     def _stop(self, now: float) -> None:
         if self.stopped:
@@ -206,11 +254,17 @@ class AgentNode:
 
     # --- clocks -----------------------------------------------------------------
 
-    def _sim_time(self, now: float) -> float:
-        """The agent's own simulation clock (realtime): wall time since start × speed."""
+    def _sim_time(self, now: float, step: int | None = None) -> float:
+        """The agent's own simulation clock: the run's time through its offset and drift.
+
+        Lockstep: the run's time is that of the step being computed; realtime:
+        wall time since the start times the speed.
+        """
         if self.settings.mode == "lockstep":
-            return self.odom.msg.t if self.odom else 0.0
-        return max(0.0, (now - self.wall0) * self.settings.speed)
+            t = (step if step is not None else max(self.arrived_odom, 0)) * self.sc.dt
+        else:
+            t = max(0.0, (now - self.wall0) * self.settings.speed)
+        return self.clock.time(t)
 
     def tick_period(self) -> float | None:
         """For the serve loop: None until started, and in lockstep."""
@@ -224,43 +278,66 @@ class AgentNode:
 
     def control_period(self) -> float:
         """Wall seconds between two control ticks in realtime."""
-        rate = self.settings.control_rate or 1.0 / self.sc.dt
-        return 1.0 / (rate * self.settings.speed)
+        return 1.0 / (self.rate() * self.settings.speed)
+
+    def rate(self) -> float:
+        """Control rate, Hz of simulation time: this agent's, the run's, or 1/dt."""
+        return self.clock.control_rate or self.settings.control_rate or 1.0 / self.sc.dt
 
     # --- control ----------------------------------------------------------------
 
     def _lockstep_ready(self, now: float) -> None:
-        k = self.next_step
-        if self.odom is None or self.odom.msg.step < k:
+        if self.arrived_odom < self.next_step:
             self.wait_since = None
             return
-        k = self.odom.msg.step  # a skipped step (worldsim timed out on us) is not replayed
+        k = self.arrived_odom  # a step worldsim skipped (timed out on us) is not replayed
         if self.wait_since is None:
             self.wait_since = now
-        have_leader = self.leader is not None and self.leader.msg.step >= k
+        have_leader = not self.leader_alive or self.arrived_leader >= k
         missing = [
             j
             for j in range(self.sc.n_robots)
-            if j != self.i
-            and j not in self.dead
-            and (j not in self.neighbours or self.neighbours[j].msg.step < k)
+            if j != self.i and j not in self.dead and self.arrived.get(j, -1) < k
         ]
         if not have_leader or missing:
             if now - self.wait_since < self.settings.step_timeout:
                 return
             self.stats.waits_timed_out += 1
-            if self.leader is None:
-                return  # never heard of the leader: nothing to track yet
-        self.compute(k, self.odom.msg.t, now)
+        self._deliver(self.net.due(now, k), now)
+        every = max(1, round(1.0 / (self.rate() * self.sc.dt)))
+        if self.odom is None or self.leader is None or (k % every and self.stats.computes):
+            self._hold(k, now)  # nothing to act on yet, or between two control updates
+        else:
+            self.compute(k, self._sim_time(now, k), now)
         self.next_step = k + 1
         self.wait_since = None
+
+    def _hold(self, step: int, now: float) -> None:
+        """Re-send the last command for this step (zero-order hold at the agent)."""
+        o = self.odom.msg if self.odom is not None else None
+        v, w = self.last_cmd
+        ref = self.freeze.held[0] if self.freeze.frozen[0] else np.zeros(3)
+        cmd = Command(
+            robot=self.i,
+            step=step,
+            t=step * self.sc.dt,
+            v=v,
+            w=w,
+            t_sense_wall=o.t_wall if o is not None and o.t_wall is not None else 0.0,
+            ref_x=float(ref[0]),
+            ref_y=float(ref[1]),
+            ref_theta=float(ref[2]),
+            frozen=bool(self.freeze.frozen[0]),
+            t_wall=now,
+        )
+        self.bus.publish(self.keys.cmd(self.i), encode(cmd))
 
     def tick(self, now: float) -> None:
         """Realtime: one control tick on the agent's own clock."""
         if not self.started or self.stopped or self.odom is None or self.leader is None:
             return
-        t = self._sim_time(now)
-        self.compute(int(t / self.sc.dt), t, now)
+        t_run = max(0.0, (now - self.wall0) * self.settings.speed)
+        self.compute(int(t_run / self.sc.dt + 1e-9), self.clock.time(t_run), now)
 
     def _pairs(self, ids: tuple[int, ...]) -> PairSet:
         if self._pairs_cache is None or self._pairs_cache[0] != ids:
@@ -288,11 +365,14 @@ class AgentNode:
         bodies[len(ids) :] = self.obstacles[:, :2]
         pose = np.array([[o.x, o.y, o.theta]])
         grad, inside, _ = repulsion(pose[:, :2], bodies, self._pairs(ids))
+        if not self.leader_alive:
+            inside = np.ones(1, dtype=bool)  # no leader: hold the reference, as if frozen
         live = live_desired(np.array([ld.x, ld.y, ld.theta]), self._disp)
         out, self.freeze = control_step(
             pose, live, ld.v, ld.w, grad, inside, self.freeze, t, self.sc.control
         )
         v, w = float(out.v[0]), float(out.w[0])
+        self.last_cmd = (v, w)
         frozen = bool(self.freeze.frozen[0])
         ref = out.ref[0]
         self.last_output = {"v": v, "w": w, "frozen": float(frozen)}
@@ -303,7 +383,7 @@ class AgentNode:
             t=t,
             v=v,
             w=w,
-            t_sense_wall=o.t_wall if o.t_wall is not None else math.nan,
+            t_sense_wall=o.t_wall if o.t_wall is not None else 0.0,
             ref_x=float(ref[0]),
             ref_y=float(ref[1]),
             ref_theta=float(ref[2]),

@@ -181,3 +181,109 @@ class Subscriptions:
         while self._subs:
             with contextlib.suppress(Exception):
                 self._subs.pop().close()
+
+
+class NetFilter:
+    """The scenario's network impairment, applied by one receiver to what it decodes.
+
+    `admit` hands back the items usable right away and parks the others;
+    `due` releases the parked ones whose time has come. In realtime the
+    delays are wall seconds from arrival; in lockstep a message of step s with
+    a delay of d steps becomes usable at step s + d, which keeps lockstep runs
+    deterministic (see zenform.impair for the model and its seeding).
+    """
+
+    def __init__(self, sc: Any, receiver: int | str, mode: str) -> None:
+        from zenform.impair import DelayQueue, Impairment, network_of
+
+        self.imp = Impairment(network_of(sc), sc.seed, receiver)
+        self.perfect = self.imp.is_perfect
+        self.mode = mode
+        self.dt = sc.dt
+        self.queue: Any = DelayQueue()
+        self.lost = 0
+        self.copies = 0
+
+    def admit(
+        self, kind: str, sender: int | None, item: Any, step: int, arrival: float
+    ) -> list[Any]:
+        if self.perfect:
+            return [item]
+        if self.mode == "lockstep":
+            delays: list[Any] = self.imp.deliveries_steps(kind, sender, self.dt)
+            at: float = step
+        else:
+            delays = self.imp.deliveries(kind, sender)
+            at = arrival
+        if not delays:
+            self.lost += 1
+            return []
+        self.copies += len(delays)
+        self.queue.push(item, at, delays)
+        return self.queue.pop_due(at)  # a zero delay is usable at once
+
+    def due(self, now: float, step: int) -> list[Any]:
+        if self.perfect or not len(self.queue):
+            return []
+        return self.queue.pop_due(step if self.mode == "lockstep" else now)
+
+
+@dataclass(frozen=True)
+class AgentClock:
+    """An agent's own clock and rate (scenario [runtime.agents.<i>]).
+
+    Its simulation time is t_agent = t·(1 + drift) + offset, where t is the
+    run's time; Assumption 2's freeze/refresh clock and φ(t) run on it.
+    control_rate (Hz of simulation time, None: 1/dt) sets how often it computes.
+    """
+
+    offset: float = 0.0
+    drift: float = 0.0
+    control_rate: float | None = None
+
+    def time(self, t: float) -> float:
+        return t * (1.0 + self.drift) + self.offset
+
+
+def agent_clock(sc: Any, robot: int) -> AgentClock:
+    """Robot `robot`'s clock settings from the scenario's [runtime] section."""
+    from zenform.scenario import ScenarioError
+
+    rt = sc.extra.get("runtime", {})
+    if not isinstance(rt, dict):
+        raise ScenarioError(f"runtime = {rt!r}: expected a table")
+    unknown = set(rt) - {"control_rate", "agents"}
+    if unknown:
+        raise ScenarioError(
+            f"runtime.{sorted(unknown)[0]}: unknown key; expected control_rate, agents"
+        )
+    per = rt.get("agents", {})
+    if not isinstance(per, dict):
+        raise ScenarioError(f"runtime.agents = {per!r}: expected a table of robot ids")
+    mine = per.get(str(robot), {})
+    values: dict[str, float | None] = {"control_rate": rt.get("control_rate")}
+    for key in ("clock_offset", "clock_drift", "control_rate"):
+        if key in mine:
+            values[key] = mine[key]
+    for k in set(mine) - {"clock_offset", "clock_drift", "control_rate"}:
+        raise ScenarioError(
+            f"runtime.agents.{robot}.{k}: unknown key; "
+            "expected clock_offset, clock_drift, control_rate"
+        )
+    for key, v in values.items():
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ScenarioError(f"runtime.agents.{robot}.{key} = {v!r}: expected a finite number")
+        if key == "control_rate" and v <= 0:
+            raise ScenarioError(f"runtime ... control_rate = {v!r}: expected a rate > 0 (Hz)")
+        if key == "clock_drift" and not -0.5 < v < 0.5:
+            raise ScenarioError(
+                f"runtime.agents.{robot}.clock_drift = {v!r}: expected |drift| < 0.5"
+            )
+    rate = values.get("control_rate")
+    return AgentClock(
+        offset=float(values.get("clock_offset") or 0.0),
+        drift=float(values.get("clock_drift") or 0.0),
+        control_rate=float(rate) if rate is not None else None,
+    )

@@ -418,7 +418,9 @@ class Pose(_Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Command(_Message):
-    """Agent i's command; t_sense_wall: worldsim's wall time of the odom it used.
+    """Agent i's command; t_sense_wall: worldsim's wall time of the odom it used
+    (0 when the agent had none).
+
 
     It also carries the reference pose the command tracks and whether it was
     frozen (Assumption 2), so worldsim records exactly what each command meant

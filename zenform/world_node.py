@@ -20,7 +20,7 @@ import numpy as np
 
 from zenform.bus import Bus
 from zenform.kinematics import integrate_unicycle
-from zenform.node import Histogram, Inbox, RunSettings, Subscriptions
+from zenform.node import Histogram, Inbox, NetFilter, RunSettings, Subscriptions
 from zenform.recording import Recorder, load_record
 from zenform.results import write_json, write_results
 from zenform.scenario import Scenario
@@ -71,6 +71,11 @@ class WorldNode:
         self.cmd = np.zeros((self.n, 2))
         self.cmd_step = np.full(self.n, -1, dtype=np.int64)
         self.cmd_wall = np.full(self.n, -math.inf)
+        self.arrived_cmd = np.full(self.n, -1, dtype=np.int64)  # before impairment
+        self.net = NetFilter(sc, "world", settings.mode)
+        # lockstep's watchdog counts steps: the base stops a robot whose newest
+        # usable command is older than `watchdog` seconds of simulation time
+        self.watchdog_steps = max(1, math.ceil(settings.watchdog / sc.dt - 1e-9))
         self.desired = np.full((self.n, 3), np.nan)
         self.frozen = np.zeros(self.n, dtype=bool)
         self.tel_step = np.full(self.n, -1, dtype=np.int64)
@@ -165,6 +170,23 @@ class WorldNode:
             if not waiting_for or now - self.phase_since > self.drain_timeout:
                 self._finish(now)
 
+    def _latch(self, msg: Command, now: float) -> None:
+        """A command reaches the base: it holds it until the next (or the watchdog)."""
+        i = msg.robot
+        if msg.step < self.cmd_step[i]:
+            self.drops.count("stale")
+            return
+        self.cmd[i] = (msg.v, msg.w)
+        self.cmd_step[i] = msg.step
+        self.desired[i] = (msg.ref_x, msg.ref_y, msg.ref_theta)
+        self.frozen[i] = msg.frozen
+        self.cmd_wall[i] = now
+        if msg.t_sense_wall > 0.0:  # 0: the agent had no odometry to sense from
+            lat = now - msg.t_sense_wall
+
+            self.sense_act.add(lat)
+            self.sense_act_robot[i].add(lat)
+
     def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
         if kind == "alive":
             j = self.keys.robot_of(key)
@@ -183,19 +205,9 @@ class WorldNode:
             msg = safe_decode(payload, Command, key, self.drops)
             if msg is None or not 0 <= msg.robot < self.n:
                 return
-            i = msg.robot
-            if msg.step < self.cmd_step[i]:
-                self.drops.count("stale")
-                return
-            self.cmd[i] = (msg.v, msg.w)
-            self.cmd_step[i] = msg.step
-            self.desired[i] = (msg.ref_x, msg.ref_y, msg.ref_theta)
-            self.frozen[i] = msg.frozen
-            self.cmd_wall[i] = now
-            if math.isfinite(msg.t_sense_wall):
-                lat = now - msg.t_sense_wall
-                self.sense_act.add(lat)
-                self.sense_act_robot[i].add(lat)
+            self.arrived_cmd[msg.robot] = max(self.arrived_cmd[msg.robot], msg.step)
+            for m in self.net.admit("command", msg.robot, msg, msg.step, now):
+                self._latch(m, now)
         elif kind == "telemetry":
             msg = safe_decode(payload, Telemetry, key, self.drops)
             if msg is None or not 0 <= msg.robot < self.n:
@@ -242,15 +254,22 @@ class WorldNode:
     def _lockstep_advance(self, now: float) -> None:
         k = self.step
         live = self.expected & self.alive
-        pending = [i for i in live if self.cmd_step[i] < k]
+        pending = [i for i in live if self.arrived_cmd[i] < k]
         leader_pending = self.leader_alive and self.leader_step < k
         if pending or leader_pending:
             if now - self.step_since < self.settings.step_timeout:
                 return
             self.step_timeouts += 1
             self._event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
-        # a robot without a command for this step stands still (watchdog in steps)
-        stale = self.cmd_step < k
+        for m in self.net.due(now, k):
+            self._latch(m, now)
+        # the watchdog, in steps: a robot whose newest command is too old stops
+        stale = k - self.cmd_step >= self.watchdog_steps
+        newly = stale & ~self._stopped_by_watchdog & (self.cmd_step >= 0)
+        for i in np.flatnonzero(newly):
+            self.watchdog_stops += 1
+            self._event(k * self.sc.dt, "watchdog_stop", robot=int(i))
+        self._stopped_by_watchdog = stale
         self.cmd[stale] = 0.0
         self._advance(now)
         if self.phase == RUNNING:
@@ -265,6 +284,8 @@ class WorldNode:
         """
         if self.phase != RUNNING or now < self.wall0:
             return
+        for m in self.net.due(now, 0):
+            self._latch(m, now)
         target = min(
             self.n_steps, int((now - self.wall0) * self.settings.speed / self.sc.dt + 1e-6)
         )
