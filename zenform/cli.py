@@ -164,6 +164,8 @@ for _name, _module, _fn, _help in (
     ("agent", "agent.main", "main", "one robot's agent process"),
     ("worldsim", "worldsim.main", "main", "the world: ground truth, clock, watchdog, recording"),
     ("leader", "leader.main", "main", "the virtual leader"),
+    ("sweep", "launch.sweep", "main", "parameter sweep: a scenario over a grid of values × seeds"),
+    ("secure", "launch.secure", "main", "create TLS certificates, credentials and ACL for a run"),
 ):
     _args_fn = {"run": "add_run_args", "agents": "add_agents_args", "router": "add_router_args"}
     COMMANDS[_name] = (
