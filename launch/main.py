@@ -26,6 +26,7 @@ from launch.proc import (
     add_run_settings_args,
     parse_robots,
     python_module,
+    settings_from_args,
     stop_children,
     stop_on_signals,
 )
@@ -71,6 +72,27 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-rerun", action="store_true", help="do not record run.rrd")
     p.add_argument("--no-report", action="store_true", help="skip report.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--transport",
+        choices=["zenoh", "memory"],
+        default="zenoh",
+        help="zenoh: one process per node (default); memory: the same nodes in this one "
+        "process over the in-memory bus (deterministic, for fast lockstep sweeps)",
+    )
+
+    p.add_argument(
+        "--batch",
+        dest="batch",
+        action="store_true",
+        default=None,
+        help="let Zenoh batch messages (default in realtime)",
+    )
+    p.add_argument(
+        "--no-batch",
+        dest="batch",
+        action="store_false",
+        help="send every message at once (default in lockstep)",
+    )
 
 
 def add_agents_args(p: argparse.ArgumentParser) -> None:
@@ -105,12 +127,17 @@ def _client_endpoint(listen: str) -> str:
 
 
 def _node_args(
-    ns: argparse.Namespace, namespace: str, connect: list[str], congestion: str = "block"
+    ns: argparse.Namespace,
+    namespace: str,
+    connect: list[str],
+    congestion: str = "block",
+    batch: bool = False,
 ) -> list[str]:
     args = [str(ns.scenario), "--namespace", namespace, "--mode", "client"]
     args += ["--congestion", congestion]
-    if congestion == "drop":
-        args.append("--batch")  # realtime: batched streams, see add_node_args
+    if batch:
+        args.append("--batch")
+
     for e in connect:
         args += ["--connect", e]
     for o in ns.overrides:
@@ -152,7 +179,10 @@ def run(ns: argparse.Namespace) -> int:
     from zenform.zenoh_bus import free_tcp_port, make_config, open_bus
 
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
+    if ns.transport == "memory":
+        return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
+
     namespace = ns.namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
     keys = Keys(namespace)
     out: Path = ns.out
@@ -179,7 +209,9 @@ def run(ns: argparse.Namespace) -> int:
         parts_dir.mkdir(exist_ok=True)
     # lockstep must lose nothing; realtime streams drop the stale rather than wait
     congestion = "block" if ns.run_mode == "lockstep" else "drop"
-    common = _node_args(ns, namespace, connect, congestion)
+    batch = ns.batch if ns.batch is not None else ns.run_mode == "realtime"
+    common = _node_args(ns, namespace, connect, congestion, batch)
+
     world_args = [
         *common,
         "--out",
@@ -252,6 +284,19 @@ def run(ns: argparse.Namespace) -> int:
         f"open the recording with: rerun {out / 'run.rrd'})"
     )
     return 130 if interrupted else (0 if metrics_path.exists() else 1)
+
+
+def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
+    """worldsim, leader and agents as nodes of this process over the in-memory bus."""
+    from zenform.cli import console, metrics_table
+    from zenform.inproc import run_inproc
+
+    settings = settings_from_args(ns)
+    world = run_inproc(
+        sc, settings, ns.out, report=not ns.no_report, namespace=ns.namespace or "zenform/memory"
+    )
+    console.print(metrics_table(world.metrics, f"{sc.name}: in-memory, {settings.mode}"))
+    return 0 if world.done else 1
 
 
 def _watch(

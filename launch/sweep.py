@@ -79,6 +79,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
         help="for --runner run: lockstep (default) or realtime",
     )
     p.add_argument(
+        "--transport",
+        choices=["zenoh", "memory"],
+        default="zenoh",
+        help="for --runner run: zenoh (processes) or memory (the same nodes in one process)",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=None,
@@ -130,6 +136,8 @@ def _argv(
         argv += ["--set", o]
     if ns.runner == "run":
         argv += ["--quiet", "--no-rerun", "--mode", ns.run_mode or "lockstep"]
+        argv += ["--transport", ns.transport]
+
         if namespace:
             argv += ["--namespace", namespace]
     if not ns.reports:

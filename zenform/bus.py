@@ -181,6 +181,10 @@ class InMemoryHub:
         # key -> list of token entries alive on that key (reference-counted:
         # alive=True on the first, alive=False when the last is dropped)
         self._tokens: dict[str, list[_Entry]] = {}
+        # concrete key -> the subscriptions it reaches; matching every
+        # expression on every publish dominated in-memory runs. Cleared whenever
+        # a subscription comes or goes.
+        self._routes: dict[str, list[_Entry]] = {}
 
     def client(self) -> InMemoryBus:
         """A new bus handle on this hub (like a new Zenoh session)."""
@@ -248,13 +252,16 @@ class InMemoryBus:
         with self.hub._lock:
             registry.append(e)
             self._mine.append(e)
+            self.hub._routes.clear()
         return e
 
     def _remove(self, registry: list[_Entry], e: _Entry) -> None:
         with self.hub._lock:
             e.closed = True
+            self.hub._routes.clear()
             if e in registry:
                 registry.remove(e)
+
             if e in self._mine:
                 self._mine.remove(e)
 
@@ -263,11 +270,15 @@ class InMemoryBus:
         self._check_open()
         check_key(key)
         data = bytes(payload)
-        with self.hub._lock:
-            targets = list(self.hub._subs)
+        hub = self.hub
+        with hub._lock:
+            targets = hub._routes.get(key)
+            if targets is None:
+                targets = [s for s in hub._subs if keyexpr_intersects(s.expr, key)]
+                hub._routes[key] = targets
         for s in targets:
-            if not s.closed and keyexpr_intersects(s.expr, key):
-                self.hub._call(s.fn, key, data)
+            if not s.closed:
+                hub._call(s.fn, key, data)
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
         self._check_open()

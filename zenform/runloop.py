@@ -11,6 +11,7 @@ whole period behind, is a missed deadline.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -47,6 +48,7 @@ def serve(
     stats: LoopStats | None = None,
     on_stop: Callable[[float], None] | None = None,
     stop_grace: float = 20.0,
+    coalesce: float = float(os.environ.get("ZENFORM_COALESCE", "0.0005")),
 ) -> LoopStats:
     """Run `node` until `finished()`, or until `stop` is set.
 
@@ -70,9 +72,13 @@ def serve(
         p = period()
         if p is None:
             node.inbox.wait(idle_wait)
+            if coalesce > 0 and len(node.inbox):
+                # a step's inputs come as a burst: take it whole, not one wake-up each
+                time.sleep(coalesce)
             node.poll(clock())
             k = None
             continue
+
         t0 = anchor()
         now = clock()
         if k is None:

@@ -253,6 +253,8 @@ def _is_np_bool(v: Any) -> bool:
 def _float(
     v: Any, where: str, coerce: bool, lo: float | None = None, lo_open: bool = False
 ) -> float:
+    if type(v) is float and math.isfinite(v) and lo is None:
+        return v  # the common case on every message: decided without the checks below
     if isinstance(v, bool) or _is_np_bool(v):
         raise _fail(where, v, "a number (not a bool)", TYPE)
     if isinstance(v, float):
@@ -272,6 +274,8 @@ def _float(
 
 
 def _int(v: Any, where: str, coerce: bool, lo: int, hi: int) -> int:
+    if type(v) is int and lo <= v <= hi:
+        return v  # fast path: exactly an int in range (bool is a subclass, not the type)
     if isinstance(v, bool) or _is_np_bool(v):
         raise _fail(where, v, "an integer (not a bool)", TYPE)
     if isinstance(v, int):
