@@ -30,6 +30,7 @@ from launch.proc import (
     stop_children,
     stop_on_signals,
 )
+from zenform.faults import PROCESS_KINDS, faults_of
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -259,7 +260,11 @@ def run(ns: argparse.Namespace) -> int:
             children.append(Child(f"agent-{i}", argv, logs / f"agent-{i}.log"))
         with open(out / "pids.json", "w") as f:
             json.dump({c.name: c.pid for c in children}, f)
-        interrupted = _watch(world, stop, status, lock, sc.n_steps, ns.quiet, progress_bar)
+        argvs = {c.name: c.argv for c in children}
+        faults = FaultRunner(faults_of(sc), children, argvs, logs, out / "pids.json")
+        interrupted = _watch(
+            world, stop, status, lock, sc.n_steps, ns.quiet, progress_bar, faults.tick
+        )
     finally:
         sub.close()
         if any(c.alive() for c in children):
@@ -299,6 +304,61 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     return 0 if world.done else 1
 
 
+class FaultRunner:
+    """Carries out the process faults of [[faults]] as the run's clock passes them.
+
+    The network faults (partition, cut_pose_feed) are carried out by the nodes
+    themselves; worldsim records every fault in events.jsonl.
+    """
+
+    def __init__(
+        self,
+        faults: tuple[Any, ...],
+        children: list[Child],
+        argvs: dict[str, list[str]],
+        logs: Path,
+        pids_file: Path,
+    ) -> None:
+        self.todo = [f for f in faults if f.kind in PROCESS_KINDS]
+        self.resume: list[tuple[float, Child]] = []  # (sim time, stopped child) to SIGCONT
+        self.children, self.argvs, self.logs, self.pids_file = children, argvs, logs, pids_file
+        self.done: list[str] = []
+
+    def _child(self, name: str) -> Child | None:
+        alive = [c for c in self.children if c.name == name and c.alive()]
+        return alive[-1] if alive else None
+
+    def _restart(self, name: str) -> None:
+        old = self._child(name)
+        if old is not None:
+            old.signal(signal.SIGKILL)
+            old.proc.wait(timeout=10)
+        self.children.append(Child(name, self.argvs[name], self.logs / f"{name}.log"))
+        with open(self.pids_file, "w") as f:
+            json.dump({c.name: c.pid for c in self.children if c.alive()}, f)
+
+    def tick(self, t: float) -> None:
+        for when, child in [r for r in self.resume if r[0] <= t]:
+            child.signal(signal.SIGCONT)
+            self.resume.remove((when, child))
+        while self.todo and self.todo[0].at <= t:
+            f = self.todo.pop(0)
+            name = "leader" if "leader" in f.kind else f"agent-{f.robot}"
+            child = self._child(name)
+            if f.kind in ("kill_agent", "kill_leader") and child is not None:
+                child.signal(signal.SIGKILL)
+            elif f.kind == "stop_agent" and child is not None:
+                child.signal(signal.SIGSTOP)
+                self.resume.append((f.at + f.duration, child))
+            elif f.kind in ("restart_agent", "restart_leader"):
+                self._restart(name)
+            self.done.append(f.describe())
+
+    def finish(self) -> None:
+        for _, child in self.resume:  # never leave a process stopped
+            child.signal(signal.SIGCONT)
+
+
 def _watch(
     world: Child,
     stop: threading.Event,
@@ -307,8 +367,19 @@ def _watch(
     n_steps: int,
     quiet: bool,
     progress_bar: Any,
+    on_time: Any = None,
 ) -> bool:
-    """Wait for worldsim to finish, showing its live status; True if interrupted."""
+    """Wait for worldsim to finish, showing its live status; True if interrupted.
+
+    on_time(t) is called with the run's simulation time (the fault schedule).
+    """
+
+    def sim_time() -> None:
+        if on_time is not None:
+            with lock:
+                t = status.get("t")
+            if t is not None:
+                on_time(float(t))
 
     def info() -> str:
         with lock:
@@ -323,7 +394,8 @@ def _watch(
 
     if quiet:
         while world.alive() and not stop.is_set():
-            time.sleep(0.1)
+            sim_time()
+            time.sleep(0.05)
         return stop.is_set()
     with progress_bar() as bar:
         task = bar.add_task("run", total=n_steps, info="")
@@ -331,7 +403,8 @@ def _watch(
             with lock:
                 step = int(status.get("step", 0))
             bar.update(task, completed=step, info=info())
-            time.sleep(0.1)
+            sim_time()
+            time.sleep(0.05)
         bar.update(task, info=info())
     return stop.is_set()
 

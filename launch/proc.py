@@ -188,7 +188,9 @@ def stop_children(children: Sequence[Child], grace: float = 5.0) -> None:
     """SIGTERM every child's group, wait up to `grace` s, then SIGKILL the rest."""
     for c in children:
         c.signal(signal.SIGTERM)
+        c.signal(signal.SIGCONT)  # a stopped process must run to handle its SIGTERM
     deadline = time.monotonic() + grace
+
     for c in children:
         with contextlib.suppress(subprocess.TimeoutExpired):
             c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))

@@ -21,6 +21,7 @@ import numpy as np
 
 from zenform.bus import Bus
 from zenform.control import FreezeState, PairSet, control_step, repulsion
+from zenform.faults import faults_of, partitioned
 from zenform.kinematics import FloatArray
 from zenform.node import Histogram, Inbox, NetFilter, RunSettings, Subscriptions, agent_clock
 from zenform.scenario import Scenario
@@ -111,6 +112,7 @@ class AgentNode:
         self.arrived: dict[int, int] = {}
         self.leader_alive = True
         self.last_cmd: tuple[float, float] = (0.0, 0.0)
+        self.faults = faults_of(sc)
 
     # --- set-up -------------------------------------------------------------
 
@@ -131,6 +133,9 @@ class AgentNode:
                 break
             if self.obstacles is None:
                 return False
+        # joining a run already under way (a restarted agent): take its start now
+        for data in self.bus.query(self.keys.run_state(), timeout=obstacle_timeout):
+            self.inbox.put("control", self.keys.control(), data)
         k = self.keys
         cb = self.inbox.callback
         self.subs.add(self.bus.subscribe(k.odom(self.i), cb("odom")))
@@ -209,6 +214,10 @@ class AgentNode:
                 self.drops.count("unknown_robot")
                 return
             self.arrived[msg.robot] = max(self.arrived.get(msg.robot, -1), msg.step)
+            t = msg.step * self.sc.dt if self.settings.mode == "lockstep" else self._run_time(now)
+            if self.faults and partitioned(self.faults, t, self.i, msg.robot):
+                self.drops.count("partition")  # the scripted partition: not heard
+                return
             item = ("pose", msg)
             self._deliver(self.net.admit("neighbour_pose", msg.robot, item, msg.step, now), now)
         elif kind == "leader":
@@ -265,6 +274,10 @@ class AgentNode:
         else:
             t = max(0.0, (now - self.wall0) * self.settings.speed)
         return self.clock.time(t)
+
+    def _run_time(self, now: float) -> float:
+        """The run's simulation time (not the agent's own clock), realtime."""
+        return max(0.0, (now - self.wall0) * self.settings.speed)
 
     def tick_period(self) -> float | None:
         """For the serve loop: None until started, and in lockstep."""

@@ -35,6 +35,8 @@ class LeaderNode:
         self.subs.add(self.bus.subscribe(self.keys.clock(), cb("clock")))
         self.subs.add(self.bus.subscribe(self.keys.control(), cb("control")))
         self.subs.add(self.bus.liveliness_token(self.keys.leader_alive()))
+        for data in self.bus.query(self.keys.run_state(), timeout=1.0):  # a restarted leader
+            self.inbox.put("control", self.keys.control(), data)
 
     def close(self) -> None:
         self.subs.close()

@@ -309,6 +309,29 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
     return np.array(pos).reshape(-1, 2), np.array(rad), np.array(rng_)
 
 
+def _check_extra_sections(raw: Mapping[str, Any], n: int) -> None:
+    """Validate [network], [[faults]] and [runtime] now, not in a running process."""
+    from zenform.faults import parse_faults
+    from zenform.impair import parse_network
+
+    parse_network(raw.get("network"), n_robots=n)
+    parse_faults(raw.get("faults"), n)
+    rt = raw.get("runtime", {})
+    if not isinstance(rt, dict):
+        raise _fail("runtime", rt, "a table")
+    agents = rt.get("agents", {})
+    if not isinstance(agents, dict):
+        raise _fail("runtime.agents", agents, "a table of robot ids")
+    for key in agents:
+        if not (key.isdigit() and int(key) < n):
+            raise ScenarioError(f"runtime.agents.{key}: expected a robot id in 0..{n - 1}")
+    from zenform.node import agent_clock
+
+    probe = type("_S", (), {"extra": {"runtime": rt}, "n_robots": n})()
+    for i in range(n):
+        agent_clock(probe, i)
+
+
 def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
     """Validate a scenario mapping (as read from TOML) and resolve its generators."""
     if not isinstance(raw, Mapping):
@@ -332,7 +355,9 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
     leader = _parse_leader(raw)
     radius, rng_, disp, poses = _parse_robots(raw, seed)
     obs, orad, orng = _parse_obstacles(raw)
+    _check_extra_sections(raw, n=disp.shape[0])
     arrays = (radius, rng_, disp, poses, obs, orad, orng)
+
     for a in arrays:
         a.setflags(write=False)
     return Scenario(

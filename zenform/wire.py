@@ -200,6 +200,10 @@ class Keys:
     def control(self) -> str:
         return f"{self.namespace}/world/control"
 
+    def run_state(self) -> str:
+        """Queryable: worldsim's start message while the run is on (for rejoining)."""
+        return f"{self.namespace}/world/run"
+
     def status(self) -> str:
         """worldsim's periodic run status (progress, collisions, min distance)."""
         return f"{self.namespace}/world/status"

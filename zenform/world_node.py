@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from zenform.bus import Bus
+from zenform.faults import faults_of, pose_feed_cut
 from zenform.kinematics import integrate_unicycle
 from zenform.node import Histogram, Inbox, NetFilter, RunSettings, Subscriptions
 from zenform.recording import Recorder, load_record
@@ -76,6 +77,9 @@ class WorldNode:
         # lockstep's watchdog counts steps: the base stops a robot whose newest
         # usable command is older than `watchdog` seconds of simulation time
         self.watchdog_steps = max(1, math.ceil(settings.watchdog / sc.dt - 1e-9))
+        self.faults = faults_of(sc)
+        self._start_msg: bytes | None = None
+        self._frozen_odom: dict[int, np.ndarray] = {}  # lockstep pose-feed cuts
         self.desired = np.full((self.n, 3), np.nan)
         self.frozen = np.zeros(self.n, dtype=bool)
         self.tel_step = np.full(self.n, -1, dtype=np.int64)
@@ -123,6 +127,8 @@ class WorldNode:
         )
         reply = encode(Obstacles(step=0, t=0.0, obstacles=obstacles))
         self.subs.add(self.bus.queryable(k.obstacles(), lambda key, payload: reply))
+        # a process (re)started mid-run asks how the run goes: the start message
+        self.subs.add(self.bus.queryable(k.run_state(), lambda key, payload: self._start_msg))
         self.subs.add(self.bus.subscribe(k.all_cmds(), cb("cmd")))
         self.subs.add(self.bus.subscribe(k.all_telemetry(), cb("telemetry")))
         self.subs.add(self.bus.subscribe(k.leader(), cb("leader")))
@@ -233,7 +239,8 @@ class WorldNode:
             self._event(0.0, "start_without", robots=missing, leader=self.leader_alive)
         self.wall0 = now + (self.settings.start_delay if self.settings.mode == "realtime" else 0.0)
         params: dict[str, Any] = {**self.settings.to_params(), "wall0": self.wall0}
-        self.bus.publish(self.keys.control(), encode(Control(command="start", params=params)))
+        self._start_msg = encode(Control(command="start", params=params))
+        self.bus.publish(self.keys.control(), self._start_msg)
         self.phase, self.phase_since = RUNNING, now
         self._event(0.0, "run_started", alive=sorted(self.alive))
         if self.settings.mode == "lockstep":
@@ -243,7 +250,7 @@ class WorldNode:
         """Send every robot its pose at the current step, then the clock."""
         k, t = self.step, self.step * self.sc.dt
         for i in range(self.n):
-            x, y, th = self.pose[i]
+            x, y, th = self._odometry(i, t, lockstep=True)
             self.bus.publish(
                 self.keys.odom(i),
                 encode(Pose(robot=i, step=k, t=t, x=x, y=y, theta=th, t_wall=now)),
@@ -297,6 +304,8 @@ class WorldNode:
         self._watchdog(now)
         t = self.step * self.sc.dt
         for i in range(self.n):
+            if pose_feed_cut(self.faults, t, i):
+                continue  # the feed to this robot is cut: it hears nothing
             x, y, th = self.pose[i]
             self.bus.publish(
                 self.keys.odom(i),
@@ -304,6 +313,24 @@ class WorldNode:
             )
         self.bus.publish(self.keys.clock(), encode(Clock(step=self.step, t=t, running=True)))
         self._advance(now)
+
+    def _odometry(self, i: int, t: float, lockstep: bool) -> tuple[float, float, float]:
+        """Robot i's measured pose; while its feed is cut in lockstep, the pose of
+        the cut's start (the estimate freezes: lockstep cannot skip a message)."""
+        if lockstep and pose_feed_cut(self.faults, t, i):
+            frozen = self._frozen_odom.setdefault(i, self.pose[i].copy())
+            return float(frozen[0]), float(frozen[1]), float(frozen[2])
+        self._frozen_odom.pop(i, None)
+        return float(self.pose[i, 0]), float(self.pose[i, 1]), float(self.pose[i, 2])
+
+    def _fault_events(self, t: float) -> None:
+        """Record the scripted faults that begin or end in [t, t + dt)."""
+        dt = self.sc.dt
+        for f in self.faults:
+            if t <= f.at < t + dt:
+                self._event(f.at, "fault", what=f.describe())
+            if f.duration and t <= f.at + f.duration < t + dt:
+                self._event(f.at + f.duration, "fault_end", what=f.describe())
 
     def _watchdog(self, now: float) -> None:
         """The base's watchdog: no fresh command within `watchdog` wall s → stop."""
@@ -319,6 +346,8 @@ class WorldNode:
         """Record step k, detect collisions, integrate to k+1."""
         k, t = self.step, self.step * self.sc.dt
         self._collisions(t)
+        if self.faults:
+            self._fault_events(t)
         if self.viz is not None and k % self._viz_every == 0:
             self._log_viz(t)
         self.recorder.append(

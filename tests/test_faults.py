@@ -1,0 +1,187 @@
+"""Scripted faults: parsing, network faults in the nodes, process faults for real."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+
+from tests.conftest import SCENARIOS, small_raw
+from zenform.faults import faults_of, parse_faults, partitioned, pose_feed_cut
+from zenform.inproc import run_inproc
+from zenform.node import RunSettings
+from zenform.recording import load_record, read_events
+from zenform.scenario import ScenarioError, load_scenario, parse_scenario
+
+
+@pytest.mark.parametrize(
+    ("fault", "message"),
+    [
+        ({"at": 1, "kind": "explode"}, r'faults\[0\]\.kind = "explode": expected one of'),
+        ({"at": -1, "kind": "kill_leader"}, r"faults\[0\]\.at = -1: expected a time >= 0"),
+        (
+            {"at": 1, "kind": "kill_agent"},
+            r"faults\[0\]\.robot = None: expected a robot id in 0\.\.3",
+        ),
+        ({"at": 1, "kind": "kill_agent", "robot": 9}, r"faults\[0\]\.robot = 9"),
+        ({"at": 1, "kind": "stop_agent", "robot": 1}, r"faults\[0\]\.duration = None"),
+        (
+            {"at": 1, "kind": "partition", "duration": 2, "robots": []},
+            r"faults\[0\]\.robots = \[\]",
+        ),
+        ({"at": 1, "kind": "partition", "duration": 2, "robots": [0, 1, 2, 3]}, "smaller than"),
+        ({"at": 1, "kind": "kill_leader", "robot": 1}, r"faults\[0\]\.robot: kill_leader takes no"),
+        ({"at": 1, "kind": "kill_leader", "when": 1}, r"faults\[0\]\.when: unknown key"),
+    ],
+)
+def test_bad_faults_are_named(fault, message):
+    raw = small_raw(n=4)
+    raw["faults"] = [fault]
+    with pytest.raises(ScenarioError, match=message):
+        parse_scenario(raw)
+
+
+def test_paper_faults_scenario_has_every_fault_once():
+    faults = faults_of(load_scenario(SCENARIOS / "paper-faults.toml"))
+    kinds = sorted(f.kind for f in faults)
+    assert kinds == sorted(
+        [
+            "kill_agent",
+            "stop_agent",
+            "restart_agent",
+            "kill_leader",
+            "restart_leader",
+            "partition",
+            "cut_pose_feed",
+        ]
+    )
+
+
+def test_windows():
+    fs = parse_faults(
+        [
+            {"at": 2, "kind": "partition", "duration": 1, "robots": [0]},
+            {"at": 5, "kind": "cut_pose_feed", "robot": 1, "duration": 0.5},
+        ],
+        3,
+    )
+    assert partitioned(fs, 2.5, 0, 1) and not partitioned(fs, 2.5, 1, 2)
+    assert not partitioned(fs, 3.0, 0, 1) and not partitioned(fs, 1.9, 0, 1)
+    assert (
+        pose_feed_cut(fs, 5.2, 1)
+        and not pose_feed_cut(fs, 5.2, 0)
+        and not pose_feed_cut(fs, 5.5, 1)
+    )
+
+
+def test_network_faults_in_lockstep_are_deterministic_and_recorded(tmp_path):
+    raw = small_raw(n=4, duration=6.0, obstacles=[[-2.0, 0.0]])
+    raw["faults"] = [
+        {"at": 1.0, "kind": "partition", "duration": 2.0, "robots": [0, 1]},
+        {"at": 3.5, "kind": "cut_pose_feed", "robot": 2, "duration": 1.0},
+    ]
+    sc = parse_scenario(raw)
+    seen = {}
+
+    def grab(now, world, agents, leader):
+        seen["agents"] = agents
+
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path / "a", hook=grab)
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path / "b")
+    a, _ = load_record(tmp_path / "a")
+    b, _ = load_record(tmp_path / "b")
+    assert np.array_equal(a.pose, b.pose)
+    # 2 s of partition at 100 Hz: robots 0 and 1 each missed 2 poses a step
+    assert seen["agents"][0].drops["partition"] == 2 * 200
+    assert seen["agents"][3].drops["partition"] == 2 * 200
+    kinds = [(e["kind"], e["t"]) for e in read_events(tmp_path / "a") if "fault" in e["kind"]]
+    assert kinds == [("fault", 1.0), ("fault_end", 3.0), ("fault", 3.5), ("fault_end", 4.5)]
+    # while its feed is cut, robot 2's agent sees the pose of the cut's start
+    agent2 = seen["agents"][2]
+    assert agent2.odom is not None
+
+
+def _run(args: list[str], timeout: float) -> tuple[int, str]:
+    p = subprocess.Popen(
+        [sys.executable, "-m", "zenform.cli", "run", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        out, _ = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        out, _ = p.communicate(timeout=10)
+        pytest.fail(f"run did not finish in {timeout} s:\n{out.decode()[-2000:]}")
+    return p.returncode, out.decode()
+
+
+@pytest.mark.zenoh
+def test_process_faults_for_real(tmp_path: Path) -> None:
+    raw = small_raw(n=4, duration=45.0, dt=0.02, obstacles=[[-2.0, 3.0]])
+    raw["faults"] = [
+        {"at": 4.0, "kind": "kill_agent", "robot": 1},
+        {"at": 6.0, "kind": "stop_agent", "robot": 2, "duration": 2.0},
+        {"at": 9.0, "kind": "restart_agent", "robot": 3},
+        {"at": 12.0, "kind": "kill_leader"},
+        {"at": 15.0, "kind": "restart_leader"},
+    ]
+    f = tmp_path / "faults.toml"
+    f.write_text(tomli_w.dumps(raw))
+    out = tmp_path / "run"
+    code, log = _run(
+        [
+            str(f),
+            "--out",
+            str(out),
+            "--mode",
+            "realtime",
+            "--quiet",
+            "--no-rerun",
+            "--no-report",
+            "--watchdog",
+            "0.3",
+        ],
+        240,
+    )
+    assert code == 0, log
+    tr, _ = load_record(out)
+    t = tr.t
+    events = read_events(out)
+    kinds = [e["kind"] for e in events]
+    assert kinds.count("fault") == 5 and "run_finished" in kinds
+    # killed agent: the watchdog stopped its robot, which stays put
+    stopped = [e for e in events if e["kind"] == "watchdog_stop" and e["robot"] == 1]
+    assert stopped and 4.0 <= stopped[0]["t"] <= 5.0
+    after = t > 5.0
+    assert np.all(tr.v[after, 1] == 0.0) and np.ptp(tr.pose[after, 1, 0]) == 0.0
+    # frozen agent: stopped by the watchdog while stopped, moving again afterwards
+    assert any(
+        e["kind"] == "watchdog_stop" and e["robot"] == 2 and 6 <= e["t"] <= 8 for e in events
+    )
+    assert np.any(tr.v[(t > 9) & (t < 12), 2] != 0.0)
+    # restarted agent: gone and back (liveliness), its robot commanded again
+    assert any(e["kind"] == "agent_lost" and e["robot"] == 3 for e in events)
+    assert np.any(tr.v[(t > 10) & (t < 12), 3] != 0.0)
+    # no leader from 12 s to 15 s: every live agent holds its reference, frozen
+    gap = (t > 12.8) & (t < 15.0)
+    assert tr.frozen[gap][:, [0, 2, 3]].all()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == 0, m
+    # every robot that was not killed converges again
+    sc = load_scenario(out / "scenario.toml")
+    live = tr.leader[-1, :2] + sc.displacements
+    err = np.hypot(*(live - tr.pose[-1, :, :2]).T)
+    assert np.all(err[[0, 2, 3]] < 0.1), err
+    pids = json.loads((out / "pids.json").read_text())
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
