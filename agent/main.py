@@ -6,12 +6,18 @@ import argparse
 import sys
 import time
 
-from launch.proc import add_node_args, stop_on_signals
+from launch.proc import add_node_args, node_config, stop_on_signals
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
     add_node_args(p)
-    p.add_argument("--robot", type=int, required=True, help="robot id 0..N-1")
+    p.add_argument(
+        "--robot",
+        type=int,
+        default=None,
+        help="robot id 0..N-1 (default: claim a free slot from worldsim)",
+    )
+
     p.add_argument(
         "--ready-timeout",
         type=float,
@@ -21,17 +27,20 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def main(ns: argparse.Namespace) -> int:
-    from zenform.agent_node import AgentNode
+    from zenform.agent_node import AgentNode, claim_slot
     from zenform.node import RunSettings
     from zenform.runloop import serve
     from zenform.scenario import load_scenario
     from zenform.wire import Keys
-    from zenform.zenoh_bus import config_from_args, open_bus
+    from zenform.zenoh_bus import open_bus
 
     sc = load_scenario(ns.scenario, ns.overrides)
+    if ns.secure is not None and ns.robot is None and ns.identity is None:
+        print("agent: --secure needs --robot (the certificate is per robot)", file=sys.stderr)
+        return 2
     stop = stop_on_signals()
     bus = open_bus(
-        config_from_args(ns),
+        node_config(ns, f"agent-{ns.robot}"),
         congestion=ns.congestion,
         express=not ns.batch,
         connect_timeout=ns.ready_timeout,
@@ -41,7 +50,17 @@ def main(ns: argparse.Namespace) -> int:
         from zenform.rerun_log import open_logger  # only then: rerun is heavy
 
         viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
-    node = AgentNode(bus, Keys(ns.namespace), sc, ns.robot, RunSettings(), viz=viz)
+    robot = ns.robot
+    if robot is None:  # an identical replica: ask worldsim which robot to be
+        try:
+            robot = claim_slot(bus, Keys(ns.namespace), timeout=ns.ready_timeout)
+        except (TimeoutError, RuntimeError) as exc:
+            print(f"agent: {exc}", file=sys.stderr)
+            bus.close()
+            return 1
+        print(f"agent: claimed robot {robot}", file=sys.stderr, flush=True)
+    node = AgentNode(bus, Keys(ns.namespace), sc, robot, RunSettings(), viz=viz)
+
     try:
         deadline = time.monotonic() + ns.ready_timeout
         while not node.start(obstacle_timeout=1.0):

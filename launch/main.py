@@ -70,6 +70,13 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--robots", default=None, help="agents to start here, e.g. 0-7 (default all)")
     p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer live")
+    p.add_argument(
+        "--secure",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run secured with a dir from `zenform secure init` (TLS, auth, ACL)",
+    )
     p.add_argument("--no-rerun", action="store_true", help="do not record run.rrd")
     p.add_argument("--no-report", action="store_true", help="skip report.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -145,6 +152,8 @@ def _node_args(
         args += ["--set", o]
     if ns.cfg:
         args += ["--cfg", str(ns.cfg)]
+    if getattr(ns, "secure", None) is not None:
+        args += ["--secure", str(ns.secure)]
     return args
 
 
@@ -184,16 +193,31 @@ def run(ns: argparse.Namespace) -> int:
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
 
-    namespace = ns.namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
+    secure = None
+    if ns.secure is not None:
+        from zenform.security import SecureLayout, secure_overrides
+
+        secure = SecureLayout.load(ns.secure)  # its ACL is written for one namespace
+        if ns.namespace and ns.namespace != secure.namespace:
+            print(
+                f"zenform run: --namespace {ns.namespace} is not the secure dir's "
+                f"{secure.namespace}",
+                file=sys.stderr,
+            )
+            return 2
+    namespace = ns.namespace or (secure.namespace if secure else None)
+    namespace = namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
     keys = Keys(namespace)
     out: Path = ns.out
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    listen = ns.listen or [f"tcp/127.0.0.1:{free_tcp_port()}"]
-    config = make_config(
-        "router", listen=listen, cfg_file=ns.cfg, multicast=False, extra={"scouting/delay": 0}
-    )
+    proto = "tls" if secure else "tcp"
+    listen = ns.listen or [f"{proto}/127.0.0.1:{free_tcp_port()}"]
+    extra: dict[str, Any] = {"scouting/delay": 0}
+    if secure is not None:
+        extra.update(secure_overrides(secure, "router", "router"))
+    config = make_config("router", listen=listen, cfg_file=ns.cfg, multicast=False, extra=extra)
     router = open_bus(config)
     connect = [_client_endpoint(listen[0])]
     stop = stop_on_signals()

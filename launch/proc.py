@@ -68,6 +68,18 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
         help="let Zenoh batch puts (≤1 ms added delay, far fewer wake-ups; "
         "the launcher uses it in realtime) instead of sending each at once",
     )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a dir from `zenform secure init`: TLS, credentials, ACL",
+    )
+    p.add_argument(
+        "--identity",
+        default=None,
+        help="this process's identity in --secure DIR (default: agent-<robot>, worldsim or leader)",
+    )
     add_zenoh_args(p)
 
 
@@ -106,6 +118,18 @@ def add_run_settings_args(p: argparse.ArgumentParser, mode_flag: str = "--mode")
         default=60.0,
         help="wall seconds worldsim waits for every agent to come alive",
     )
+
+
+def node_config(ns: argparse.Namespace, identity: str) -> object:
+    """The Zenoh config of a node process: its flags, plus --secure's settings."""
+    from zenform.zenoh_bus import config_from_args
+
+    extra = None
+    if ns.secure is not None:
+        from zenform.security import secure_overrides
+
+        extra = secure_overrides(ns.secure, ns.identity or identity, "client")
+    return config_from_args(ns, extra)
 
 
 def settings_from_args(ns: argparse.Namespace) -> RunSettings:

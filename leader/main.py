@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from launch.proc import add_node_args, stop_on_signals
+from launch.proc import add_node_args, node_config, stop_on_signals
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -17,12 +17,15 @@ def main(ns: argparse.Namespace) -> int:
     from zenform.runloop import serve
     from zenform.scenario import load_scenario
     from zenform.wire import Keys
-    from zenform.zenoh_bus import config_from_args, open_bus
+    from zenform.zenoh_bus import open_bus
 
     sc = load_scenario(ns.scenario, ns.overrides)
     stop = stop_on_signals()
     bus = open_bus(
-        config_from_args(ns), congestion=ns.congestion, express=not ns.batch, connect_timeout=60.0
+        node_config(ns, "leader"),
+        congestion=ns.congestion,
+        express=not ns.batch,
+        connect_timeout=60.0,
     )
     from zenform.rerun_log import open_logger
 

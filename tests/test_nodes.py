@@ -14,6 +14,7 @@ from zenform.recording import load_record, read_events
 from zenform.scenario import parse_scenario
 from zenform.simulate import Trajectory, simulate
 from zenform.wire import Keys, Pose, encode
+from zenform.world_node import WorldNode
 
 
 def test_lockstep_equals_the_reference_simulator(tmp_path):
@@ -170,3 +171,28 @@ def test_without_a_leader_agents_hold_their_reference(tmp_path):
     assert tr.frozen[k:].all()  # held, as frozen
     held = tr.desired[k:, :, :2]
     assert np.allclose(held, held[0], atol=1e-9)  # and the reference does not move
+
+
+def test_slot_claims_never_share_a_slot_and_free_slots_return(tmp_path):
+    from zenform.agent_node import claim_slot
+
+    hub = InMemoryBus.create_hub()
+    sc = parse_scenario(small_raw(n=3))
+    keys = Keys("zenform/slots")
+    world = WorldNode(hub.client(), keys, sc, RunSettings(), tmp_path)
+    world.start(0.0)
+    got = [claim_slot(hub.client(), keys, timeout=1) for _ in range(3)]
+    assert sorted(got) == [0, 1, 2]
+    with pytest.raises(RuntimeError, match="taken"):
+        claim_slot(hub.client(), keys, timeout=1)
+    # agent 1 comes alive, then dies: its slot can be claimed again
+    token = hub.client().liveliness_token(keys.alive(1))
+    world.poll(1.0)
+    for r in list(world._reserved):
+        if r != 1:
+            world._reserved[r] = (world._reserved[r][0], 0.0)  # let the others lapse
+    token.close()
+    world.poll(2.0)
+    again = {claim_slot(hub.client(), keys, timeout=1) for _ in range(3)}
+    assert again == {0, 1, 2}
+    world.close()

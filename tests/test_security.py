@@ -521,3 +521,51 @@ def test_a_lockstep_run_works_under_the_acl(
     finally:
         for node in nodes:
             node.close()
+
+
+@pytest.mark.zenoh
+def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    import numpy as np
+    import tomli_w
+
+    from tests.conftest import small_raw
+    from zenform.simulate import Trajectory
+
+    f = tmp_path / "s.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=3, duration=2.0, obstacles=[[-2.0, 0.0]])))
+    sec = tmp_path / "secure"
+    cli = [sys.executable, "-m", "zenform.cli"]
+    subprocess.run(
+        [*cli, "secure", "init", str(sec), "--robots", "3", "--namespace", "zenform/secured"],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    runs = {}
+    for name, extra in (("open", []), ("secure", ["--secure", str(sec)])):
+        out = tmp_path / name
+        p = subprocess.run(
+            [
+                *cli,
+                "run",
+                str(f),
+                "--out",
+                str(out),
+                "--mode",
+                "lockstep",
+                "--quiet",
+                "--no-report",
+                "--no-rerun",
+                *extra,
+            ],
+            capture_output=True,
+            timeout=180,
+            start_new_session=True,
+        )
+        assert p.returncode == 0, p.stdout.decode()[-2000:]
+        runs[name] = Trajectory.load(out / "trajectory.npz")
+    for field in Trajectory.FIELDS:
+        assert np.array_equal(getattr(runs["open"], field), getattr(runs["secure"], field)), field

@@ -445,3 +445,28 @@ class AgentNode:
                     values[f"{name}_{q}"] = float(h[q])
         step = self.odom.msg.step if self.odom else 0
         return Telemetry(robot=self.i, step=step, t=self._sim_time(now), values=values)
+
+
+def claim_slot(bus: Bus, keys: Keys, timeout: float = 60.0, retry: float = 1.0) -> int:
+    """Ask worldsim for a free robot slot (an agent started without --robot).
+
+    Returns the robot id; raises TimeoutError when no worldsim answers, or
+    RuntimeError when every slot is taken.
+    """
+    import time
+    import uuid
+
+    token = uuid.uuid4().hex
+    claim = encode(Control(command="claim", params={"token": token}))
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for data in bus.query(keys.slots(), claim, timeout=retry):
+            msg = safe_decode(data, Control)
+            if msg is None or msg.params.get("token") != token:
+                continue
+            if msg.command == "full":
+                raise RuntimeError("every robot slot of the run is taken")
+            robot = msg.params.get("robot")
+            if msg.command == "slot" and isinstance(robot, int) and not isinstance(robot, bool):
+                return robot
+    raise TimeoutError(f"no worldsim answered a slot claim on {keys.slots()} in {timeout} s")

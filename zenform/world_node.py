@@ -13,6 +13,8 @@ command arrived and was latched (a robot base applies a command on receipt).
 from __future__ import annotations
 
 import math
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +81,11 @@ class WorldNode:
         self.watchdog_steps = max(1, math.ceil(settings.watchdog / sc.dt - 1e-9))
         self.faults = faults_of(sc)
         self._start_msg: bytes | None = None
+        # slot claiming: robot -> (claim token, wall time the reservation lapses);
+        # claims are answered on Zenoh's thread, hence the lock
+        self._slots_lock = threading.Lock()
+        self._reserved: dict[int, tuple[str, float]] = {}
+        self.slot_hold = 15.0  # s a claimed slot waits for its agent to come alive
         self._frozen_odom: dict[int, np.ndarray] = {}  # lockstep pose-feed cuts
         self.desired = np.full((self.n, 3), np.nan)
         self.frozen = np.zeros(self.n, dtype=bool)
@@ -129,6 +136,7 @@ class WorldNode:
         self.subs.add(self.bus.queryable(k.obstacles(), lambda key, payload: reply))
         # a process (re)started mid-run asks how the run goes: the start message
         self.subs.add(self.bus.queryable(k.run_state(), lambda key, payload: self._start_msg))
+        self.subs.add(self.bus.queryable(k.slots(), self._claim))
         self.subs.add(self.bus.subscribe(k.all_cmds(), cb("cmd")))
         self.subs.add(self.bus.subscribe(k.all_telemetry(), cb("telemetry")))
         self.subs.add(self.bus.subscribe(k.leader(), cb("leader")))
@@ -176,6 +184,25 @@ class WorldNode:
             if not waiting_for or now - self.phase_since > self.drain_timeout:
                 self._finish(now)
 
+    def _claim(self, key: str, payload: bytes) -> bytes | None:
+        """Answer a slot claim: the lowest expected robot with no live agent and
+        no fresh reservation; every claim gets its own slot."""
+        msg = safe_decode(payload, Control, None, self.drops)
+        if msg is None or msg.command != "claim":
+            return None
+        token = str(msg.params.get("token", ""))
+        now = time.time()
+        with self._slots_lock:
+            for i, (tok, _) in self._reserved.items():
+                if tok == token:  # a repeated claim (a retried query) gets the same slot
+                    return encode(Control(command="slot", params={"robot": i, "token": token}))
+            taken = self.alive | {i for i, (_, until) in self._reserved.items() if until > now}
+            free = sorted(self.expected - taken)
+            if not free:
+                return encode(Control(command="full", params={"token": token}))
+            self._reserved[free[0]] = (token, now + self.slot_hold)
+        return encode(Control(command="slot", params={"robot": free[0], "token": token}))
+
     def _latch(self, msg: Command, now: float) -> None:
         """A command reaches the base: it holds it until the next (or the watchdog)."""
         i = msg.robot
@@ -198,11 +225,16 @@ class WorldNode:
             j = self.keys.robot_of(key)
             if j is None or not 0 <= j < self.n:
                 return
-            if payload:
-                self.alive.add(j)
-            elif j in self.alive:
-                self.alive.discard(j)
+            with self._slots_lock:
+                was_alive = j in self.alive
+                if payload:
+                    self.alive.add(j)
+                    self._reserved.pop(j, None)  # the claimant arrived
+                else:
+                    self.alive.discard(j)
+            if not payload and was_alive:
                 self._event(self.step * self.sc.dt, "agent_lost", robot=j)
+
         elif kind == "leader_alive":
             self.leader_alive = bool(payload)
             if not payload:

@@ -369,8 +369,11 @@ def make_config(
     return conf
 
 
-def config_from_args(ns: argparse.Namespace) -> zenoh.Config:
-    """The config for flags added by add_zenoh_args.
+def config_from_args(
+    ns: argparse.Namespace, extra: Mapping[str, Any] | None = None
+) -> zenoh.Config:
+    """The config for flags added by add_zenoh_args (extra: further overrides,
+    e.g. a secured run's TLS and credentials).
 
     Multicast scouting is off unless --multicast-scouting; with --cfg and
     neither flag, the file's setting is kept.
@@ -378,7 +381,7 @@ def config_from_args(ns: argparse.Namespace) -> zenoh.Config:
     multicast = ns.multicast_scouting
     if multicast is None and ns.cfg is None:
         multicast = False
-    return make_config(ns.mode, ns.connect or (), ns.listen or (), ns.cfg, multicast)
+    return make_config(ns.mode, ns.connect or (), ns.listen or (), ns.cfg, multicast, extra)
 
 
 def open_bus(config: zenoh.Config, *, connect_timeout: float = 0.0, **bus_kwargs: Any) -> ZenohBus:
