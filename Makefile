@@ -21,8 +21,12 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# The paper's Section 5, distributed: one process per robot over Zenoh, in
+# realtime at 1x (about 4.5 minutes here), then the summary and where the
+# report and the rerun recording are.
 demo: $(STAMP)
-	$(BIN)/zenform simulate scenarios/paper.toml --out $(OUT)
+	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --mode realtime --speed 1
+
 
 simulate: $(STAMP)
 	$(BIN)/zenform simulate scenarios/paper.toml --out runs/simulate

@@ -221,3 +221,32 @@ def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path
     m = compute_metrics(tr, sc)
     assert m["collisions"] == 0, m
     assert m["settled"] and m["final_max_position_error"] < 0.1, m
+
+
+def test_killing_worldsim_mid_run_leaves_a_prefix_that_report_rebuilds(tmp_path: Path) -> None:
+    f = tmp_path / "long.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=3, duration=600.0, dt=0.02)))
+    out = tmp_path / "run"
+    p = _launch([str(f), "--out", str(out), "--mode", "realtime", "--quiet", "--no-report"])
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if (out / "record").exists() and len(list((out / "record").glob("chunk-*.npz"))) >= 2:
+            break
+        time.sleep(0.2)
+    else:
+        os.killpg(p.pid, signal.SIGKILL)
+        pytest.fail("the run never recorded two chunks")
+    pids = json.loads((out / "pids.json").read_text())
+    os.kill(pids["worldsim"], signal.SIGKILL)  # no chance to write anything more
+    code, _ = _finish(p, 60)
+    assert code != 0 and not (out / "trajectory.npz").exists()
+
+    assert _no_process_left(pids) == []
+    rebuilt = subprocess.run(
+        [sys.executable, "-m", "zenform.cli", "report", str(out)], capture_output=True, timeout=120
+    )
+    assert rebuilt.returncode == 0, rebuilt.stderr.decode()[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    tr = Trajectory.load(out / "trajectory.npz")
+    assert m["samples"] == tr.t.size >= 400 and (out / "report.png").exists()
+    assert np.allclose(np.diff(tr.t), 0.02)  # a clean prefix, no gap

@@ -64,7 +64,14 @@ def rebuild(out: str | Path, *, report: bool = True) -> dict[str, Any]:
     """Recompute metrics.json (and report.png) from a folder's recorded data."""
     out = Path(out)
     sc = load_scenario(out / "scenario.toml")
-    tr = Trajectory.load(out / "trajectory.npz")
+    if (out / "trajectory.npz").exists():
+        tr = Trajectory.load(out / "trajectory.npz")
+    else:  # worldsim died before writing it: stitch what it recorded
+        from zenform.recording import load_record
+
+        tr, _ = load_record(out)
+        tr.save(out / "trajectory.npz")
+
     old: dict[str, Any] = {}
     if (out / "metrics.json").exists():
         try:

@@ -26,7 +26,7 @@ from zenform.kinematics import integrate_unicycle
 from zenform.node import Histogram, Inbox, NetFilter, RunSettings, Subscriptions
 from zenform.recording import Recorder, load_record
 from zenform.results import write_json, write_results
-from zenform.scenario import Scenario
+from zenform.scenario import Scenario, dump_scenario
 from zenform.wire import (
     Clock,
     Command,
@@ -125,7 +125,10 @@ class WorldNode:
     # --- set-up -----------------------------------------------------------------
 
     def start(self, now: float) -> None:
+        # first of all, what the recording means: a killed run can still be rebuilt
+        (self.out / "scenario.toml").write_text(dump_scenario(self.sc))
         k, cb = self.keys, self.inbox.callback
+
         obstacles = tuple(
             (float(p[0]), float(p[1]), float(r), float(R))
             for p, r, R in zip(
