@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from launch.proc import add_node_args, node_config, stop_on_signals
+from launch.proc import add_node_args, open_node_bus, stop_on_signals
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -32,19 +32,13 @@ def main(ns: argparse.Namespace) -> int:
     from zenform.runloop import serve
     from zenform.scenario import load_scenario
     from zenform.wire import Keys
-    from zenform.zenoh_bus import open_bus
 
     sc = load_scenario(ns.scenario, ns.overrides)
     if ns.secure is not None and ns.robot is None and ns.identity is None:
         print("agent: --secure needs --robot (the certificate is per robot)", file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    bus = open_bus(
-        node_config(ns, f"agent-{ns.robot}"),
-        congestion=ns.congestion,
-        express=not ns.batch,
-        connect_timeout=ns.ready_timeout,
-    )
+    bus = open_node_bus(ns, f"agent-{ns.robot}", ns.ready_timeout)
     viz = None
     if ns.rerun_id and (ns.rerun_save or ns.rerun_connect):
         from zenform.rerun_log import open_logger  # only then: rerun is heavy

@@ -34,15 +34,9 @@ from zenform.faults import PROCESS_KINDS, faults_of
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", type=Path, help="scenario TOML file")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario value (repeatable)",
-    )
+    from zenform.cli import add_scenario_args
+
+    add_scenario_args(p)
     p.add_argument(
         "--namespace", default=None, help="key prefix of the run (default zenform/run-<random>)"
     )

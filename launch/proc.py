@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from zenform.node import MODES, RunSettings
 
@@ -36,17 +37,10 @@ def stop_on_signals() -> threading.Event:
 
 def add_node_args(p: argparse.ArgumentParser) -> None:
     """Arguments every node program (agent, worldsim, leader) takes."""
+    from zenform.cli import add_scenario_args
     from zenform.zenoh_bus import add_zenoh_args
 
-    p.add_argument("scenario", type=Path, help="scenario TOML file (the same for every process)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario value (repeatable)",
-    )
+    add_scenario_args(p)  # the same scenario file (and --set) for every process
     p.add_argument(
         "--namespace",
         default="zenform/default",
@@ -130,6 +124,18 @@ def node_config(ns: argparse.Namespace, identity: str) -> object:
 
         extra = secure_overrides(ns.secure, ns.identity or identity, "client")
     return config_from_args(ns, extra)
+
+
+def open_node_bus(ns: argparse.Namespace, identity: str, connect_timeout: float = 60.0) -> Any:
+    """The ZenohBus of a node process, as its flags (and --secure) say."""
+    from zenform.zenoh_bus import open_bus
+
+    return open_bus(
+        node_config(ns, identity),
+        congestion=ns.congestion,
+        express=not ns.batch,
+        connect_timeout=connect_timeout,
+    )
 
 
 def settings_from_args(ns: argparse.Namespace) -> RunSettings:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from launch.proc import add_node_args, node_config, stop_on_signals
+from launch.proc import add_node_args, open_node_bus, stop_on_signals
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -17,16 +17,10 @@ def main(ns: argparse.Namespace) -> int:
     from zenform.runloop import serve
     from zenform.scenario import load_scenario
     from zenform.wire import Keys
-    from zenform.zenoh_bus import open_bus
 
     sc = load_scenario(ns.scenario, ns.overrides)
     stop = stop_on_signals()
-    bus = open_bus(
-        node_config(ns, "leader"),
-        congestion=ns.congestion,
-        express=not ns.batch,
-        connect_timeout=60.0,
-    )
+    bus = open_node_bus(ns, "leader")
     from zenform.rerun_log import open_logger
 
     viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)

@@ -9,7 +9,7 @@ from pathlib import Path
 from launch.proc import (
     add_node_args,
     add_run_settings_args,
-    node_config,
+    open_node_bus,
     parse_robots,
     settings_from_args,
     stop_on_signals,
@@ -29,17 +29,11 @@ def main(ns: argparse.Namespace) -> int:
     from zenform.scenario import load_scenario
     from zenform.wire import Keys
     from zenform.world_node import WorldNode
-    from zenform.zenoh_bus import open_bus
 
     sc = load_scenario(ns.scenario, ns.overrides)
     expected = set(parse_robots(ns.robots, sc.n_robots)) if ns.robots else None
     stop = stop_on_signals()
-    bus = open_bus(
-        node_config(ns, "worldsim"),
-        congestion=ns.congestion,
-        express=not ns.batch,
-        connect_timeout=60.0,
-    )
+    bus = open_node_bus(ns, "worldsim")
     from zenform.rerun_log import open_logger
 
     viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
