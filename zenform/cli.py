@@ -13,13 +13,27 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.table import Table
-
 from zenform.scenario import ScenarioError, load_scenario
 
-console = Console(stderr=True)
+
+class _Console:
+    """rich's Console, made on first use: agent processes never print a table,
+    and rich is a few MB of every agent's memory otherwise."""
+
+    _real: Any = None
+
+    def get(self) -> Any:
+        if _Console._real is None:
+            from rich.console import Console
+
+            _Console._real = Console(stderr=True)
+        return _Console._real
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.get(), name)
+
+
+console: Any = _Console()
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -36,7 +50,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def metrics_table(metrics: Mapping[str, Any], title: str) -> Table:
+def metrics_table(metrics: Mapping[str, Any], title: str) -> Any:
+    from rich.table import Table
+
     table = Table(title=title, show_header=True, header_style="bold")
     table.add_column("metric")
     table.add_column("value", justify="right")
@@ -48,7 +64,15 @@ def metrics_table(metrics: Mapping[str, Any], title: str) -> Table:
     return table
 
 
-def progress_bar() -> Progress:
+def progress_bar() -> Any:
+    from rich.progress import (
+        BarColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -56,7 +80,7 @@ def progress_bar() -> Progress:
         TextColumn("{task.fields[info]}"),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
-        console=console,
+        console=console.get(),
         transient=False,
     )
 
