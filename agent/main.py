@@ -69,6 +69,8 @@ def main(ns: argparse.Namespace) -> int:
             finished=lambda: node.stopped,
             stats=node.stats,
         )
+        if node.stopped:
+            time.sleep(0.3)  # let Zenoh flush the end-of-run summary before the session goes
     finally:
         node.close()
         bus.close()

@@ -50,8 +50,8 @@ class RunSettings:
     # realtime loops share one schedule anchored at the run's wall0: worldsim
     # ticks at phase 0, the leader and the agents a fraction of a period later,
     # so each acts on inputs of the same period (a time-triggered design)
-    leader_phase: float = 0.1
-    agent_phase: float = 0.3
+    leader_phase: float = 0.05
+    agent_phase: float = 0.2
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
