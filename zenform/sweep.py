@@ -272,7 +272,9 @@ def row_from_run(
     `error` is what the runner saw going wrong (non-zero exit, timeout); a run
     without a usable metrics.json fails too. Metrics found are kept even for a
     failed run. pose_age_* are medians over the agents of their p50 / p99
-    (latency.json, distributed runs only; None for simulate).
+    (latency.json, distributed runs only; None for simulate), in simulation
+    time for lockstep runs and wall time for realtime runs.
+
     """
     run_dir = Path(run_dir)
     row: dict[str, Any] = {"run_id": spec.run_id, **dict(spec.params), "seed": spec.seed}
@@ -293,7 +295,11 @@ def row_from_run(
     lat = _read_json(run_dir / "latency.json")
     if lat is not None:
         agents = lat.get("agents") or {}
-        ages = [a.get("pose_age_ms") or {} for a in agents.values() if isinstance(a, dict)]
+        # lockstep ages are counted in simulation time (the wall clock of a
+        # lockstep or in-memory run says nothing about the network); realtime in wall time
+        which = "pose_age_sim_ms" if lat.get("mode") == "lockstep" else "pose_age_ms"
+        ages = [a.get(which) or {} for a in agents.values() if isinstance(a, dict)]
+
         row["pose_age_p50_ms"] = _median(a.get("p50") for a in ages)
         row["pose_age_p99_ms"] = _median(a.get("p99") for a in ages)
         sa = lat.get("sense_act_ms")
