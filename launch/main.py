@@ -109,6 +109,21 @@ def add_agents_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--robots", required=True, help="robot ids to run here, e.g. 8-14")
     p.add_argument("--log-dir", type=Path, default=None, help="per-agent logs")
+    p.add_argument(
+        "--mode",
+        dest="run_mode",
+        choices=["lockstep", "realtime"],
+        default="lockstep",
+        help="the run's mode (as given to zenform run): it picks the same Zenoh "
+        "congestion control and batching, so a lost host never blocks the router",
+    )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a dir from `zenform secure init` (this host's agents' identities)",
+    )
 
 
 def add_router_args(p: argparse.ArgumentParser) -> None:
@@ -136,7 +151,7 @@ def _node_args(
     batch: bool = False,
 ) -> list[str]:
     args = [str(ns.scenario), "--namespace", namespace, "--mode", "client"]
-    args += ["--congestion", congestion]
+    args += ["--congestion", congestion, "--no-multicast-scouting"]
     if batch:
         args.append("--batch")
 
@@ -437,7 +452,9 @@ def agents(ns: argparse.Namespace) -> int:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    common = _node_args(ns, ns.namespace, ns.connect)
+    realtime = ns.run_mode == "realtime"
+    common = _node_args(ns, ns.namespace, ns.connect, "drop" if realtime else "block", realtime)
+
     if ns.log_dir:
         ns.log_dir.mkdir(parents=True, exist_ok=True)
     children = [
