@@ -287,7 +287,9 @@ class AgentNode:
 
     def anchor(self) -> float:
         """Wall time of tick 0: the run's start, shifted by the agents' phase."""
-        return self.wall0 + self.settings.agent_phase * self.control_period()
+        s = self.settings
+        phase = s.agent_phase + s.agent_spread * self.i / max(1, self.sc.n_robots)
+        return self.wall0 + phase * self.control_period()
 
     def control_period(self) -> float:
         """Wall seconds between two control ticks in realtime."""

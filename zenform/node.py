@@ -51,7 +51,10 @@ class RunSettings:
     # ticks at phase 0, the leader and the agents a fraction of a period later,
     # so each acts on inputs of the same period (a time-triggered design)
     leader_phase: float = 0.05
-    agent_phase: float = 0.2
+    agent_phase: float = 0.15
+    # agents are spread over this much of the period (robot i at i/N of it), so
+    # they do not all wake at one instant and queue for the cores
+    agent_spread: float = 0.5
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
