@@ -37,8 +37,12 @@ def test_realtime_converges_without_collisions(tmp_path):
     assert m["collisions"] == 0 and m["final_max_position_error"] < 0.05
     lat = json.loads((tmp_path / "latency.json").read_text())
     assert all(a["summary_received"] for a in lat["agents"].values())
-    # one control period of the fake clock: what an agent's neighbour pose is old
-    assert lat["agents"]["0"]["pose_age_ms"]["p50"] == pytest.approx(20.0, rel=0.02)
+    # the phase-shifted schedule decides it: agent 0 hears robot j's pose of the
+    # period before, (1 - spread·j/N) of a 20 ms period old; the median is j = 2
+    s = RunSettings()
+    expected = (1 - s.agent_spread * 2 / 4) * 20.0
+    assert lat["agents"]["0"]["pose_age_ms"]["p50"] == pytest.approx(expected, rel=0.02)
+
 
 
 def test_watchdog_stops_a_robot_whose_agent_died_and_the_others_avoid_it(tmp_path):
