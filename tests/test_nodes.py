@@ -44,7 +44,6 @@ def test_realtime_converges_without_collisions(tmp_path):
     assert lat["agents"]["0"]["pose_age_ms"]["p50"] == pytest.approx(expected, rel=0.02)
 
 
-
 def test_watchdog_stops_a_robot_whose_agent_died_and_the_others_avoid_it(tmp_path):
     sc = parse_scenario(small_raw(n=4, duration=20.0, dt=0.02))
     killed = {}
