@@ -195,14 +195,13 @@ def test_scenario_section_and_set_overrides() -> None:
     sc = parse_scenario(apply_overrides(raw, ["network.robots.3.loss=0.5", "network.jitter=0.01"]))
     cfg = network_of(sc)
     assert cfg.params("leader", 3, None) == LinkParams(delay=0.05, jitter=0.01, loss=0.5)
-    bad = parse_scenario(apply_overrides(raw, ["network.delay=-1"]))
+    # a scenario is rejected when it is read, not later in a running process
     with pytest.raises(ScenarioError, match=r"^network\.delay = -1: expected a number >= 0"):
-        network_of(bad)
-    far = parse_scenario(apply_overrides(raw, ["network.robots.4.loss=0.5"]))
+        parse_scenario(apply_overrides(raw, ["network.delay=-1"]))
     with pytest.raises(
         ScenarioError, match=r"^network\.robots\.4: .* out of range; expected 0\.\.3"
     ):
-        network_of(far)
+        parse_scenario(apply_overrides(raw, ["network.robots.4.loss=0.5"]))
 
 
 # --- resolution ------------------------------------------------------------------------
