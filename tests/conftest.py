@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -38,3 +42,24 @@ def small_raw(
 @pytest.fixture
 def small() -> Scenario:
     return parse_scenario(small_raw())
+
+
+def launch_run(args: list[str]) -> subprocess.Popen[bytes]:
+    """`zenform run ARGS` as a child in its own process group."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "zenform.cli", "run", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def finish_run(p: subprocess.Popen[bytes], timeout: float) -> tuple[int, str]:
+    """Wait for a launched run; past `timeout` s kill its group and fail."""
+    try:
+        out, _ = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        out, _ = p.communicate(timeout=10)
+        pytest.fail(f"zenform run did not finish in {timeout} s:\n{out.decode()[-3000:]}")
+    return p.returncode, out.decode()

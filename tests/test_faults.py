@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import tomli_w
 
-from tests.conftest import SCENARIOS, small_raw
+from tests.conftest import SCENARIOS, finish_run, launch_run, small_raw
 from zenform.faults import faults_of, parse_faults, partitioned, pose_feed_cut
 from zenform.inproc import run_inproc
 from zenform.node import RunSettings
@@ -109,19 +106,7 @@ def test_network_faults_in_lockstep_are_deterministic_and_recorded(tmp_path):
 
 
 def _run(args: list[str], timeout: float) -> tuple[int, str]:
-    p = subprocess.Popen(
-        [sys.executable, "-m", "zenform.cli", "run", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    try:
-        out, _ = p.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(p.pid, signal.SIGKILL)
-        out, _ = p.communicate(timeout=10)
-        pytest.fail(f"run did not finish in {timeout} s:\n{out.decode()[-2000:]}")
-    return p.returncode, out.decode()
+    return finish_run(launch_run(args), timeout)
 
 
 @pytest.mark.zenoh

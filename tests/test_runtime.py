@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from tests.conftest import SCENARIOS, small_raw
+from tests.conftest import SCENARIOS, finish_run, launch_run, small_raw
 from zenform.metrics import compute_metrics
 from zenform.recording import load_record, read_events
 from zenform.scenario import load_scenario
@@ -29,23 +29,7 @@ from zenform.zenoh_bus import free_tcp_port, make_config, open_bus
 pytestmark = pytest.mark.zenoh
 
 
-def _launch(args: list[str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "zenform.cli", "run", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-
-
-def _finish(p: subprocess.Popen[bytes], timeout: float) -> tuple[int, str]:
-    try:
-        out, _ = p.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(p.pid, signal.SIGKILL)
-        out, _ = p.communicate(timeout=10)
-        pytest.fail(f"zenform run did not finish in {timeout} s:\n{out.decode()[-3000:]}")
-    return p.returncode, out.decode()
+_launch, _finish = launch_run, finish_run
 
 
 def _no_process_left(pids: dict[str, int]) -> list[str]:

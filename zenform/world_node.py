@@ -360,11 +360,12 @@ class WorldNode:
 
     def _fault_events(self, t: float) -> None:
         """Record the scripted faults that begin or end in [t, t + dt)."""
-        dt = self.sc.dt
+        # compare step numbers, not float times: t + dt can round onto the next step
+        k, dt = self.step, self.sc.dt
         for f in self.faults:
-            if t <= f.at < t + dt:
+            if max(0, math.ceil(f.at / dt - 1e-9)) == k:
                 self._event(f.at, "fault", what=f.describe())
-            if f.duration and t <= f.at + f.duration < t + dt:
+            if f.duration and math.ceil((f.at + f.duration) / dt - 1e-9) == k:
                 self._event(f.at + f.duration, "fault_end", what=f.describe())
 
     def _watchdog(self, now: float) -> None:
