@@ -97,7 +97,6 @@ class AgentNode:
         self.wait_since: float | None = None
         self._pairs_cache: tuple[tuple[int, ...], PairSet] | None = None
         self._disp = np.asarray(sc.displacements[robot : robot + 1])
-        self.last_output: dict[str, float] = {}
         self._pose_dirty = False
         self._pose_sent = -1
         self.viz = viz  # optional zenform.rerun_log.RerunLogger of this agent's own view
@@ -390,7 +389,6 @@ class AgentNode:
         self.last_cmd = (v, w)
         frozen = bool(self.freeze.frozen[0])
         ref = out.ref[0]
-        self.last_output = {"v": v, "w": w, "frozen": float(frozen)}
         self.stats.computes += 1
         cmd = Command(
             robot=self.i,

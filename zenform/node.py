@@ -250,9 +250,13 @@ class AgentClock:
 
 def agent_clock(sc: Any, robot: int) -> AgentClock:
     """Robot `robot`'s clock settings from the scenario's [runtime] section."""
+    return parse_agent_clock(sc.extra.get("runtime", {}), robot)
+
+
+def parse_agent_clock(rt: Any, robot: int) -> AgentClock:
+    """Robot `robot`'s clock settings from a raw [runtime] table (validated)."""
     from zenform.scenario import ScenarioError
 
-    rt = sc.extra.get("runtime", {})
     if not isinstance(rt, dict):
         raise ScenarioError(f"runtime = {rt!r}: expected a table")
     unknown = set(rt) - {"control_rate", "agents"}

@@ -11,7 +11,6 @@ whole period behind, is a missed deadline.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -48,7 +47,6 @@ def serve(
     stats: LoopStats | None = None,
     on_stop: Callable[[float], None] | None = None,
     stop_grace: float = 20.0,
-    coalesce: float = float(os.environ.get("ZENFORM_COALESCE", "0.0005")),
 ) -> LoopStats:
     """Run `node` until `finished()`, or until `stop` is set.
 
@@ -72,9 +70,6 @@ def serve(
         p = period()
         if p is None:
             node.inbox.wait(idle_wait)
-            if coalesce > 0 and len(node.inbox):
-                # a step's inputs come as a burst: take it whole, not one wake-up each
-                time.sleep(coalesce)
             node.poll(clock())
             k = None
             continue

@@ -325,11 +325,10 @@ def _check_extra_sections(raw: Mapping[str, Any], n: int) -> None:
     for key in agents:
         if not (key.isdigit() and int(key) < n):
             raise ScenarioError(f"runtime.agents.{key}: expected a robot id in 0..{n - 1}")
-    from zenform.node import agent_clock
+    from zenform.node import parse_agent_clock
 
-    probe = type("_S", (), {"extra": {"runtime": rt}, "n_robots": n})()
     for i in range(n):
-        agent_clock(probe, i)
+        parse_agent_clock(rt, i)
 
 
 def parse_scenario(raw: Mapping[str, Any]) -> Scenario:

@@ -358,8 +358,8 @@ class WorldNode:
         self._frozen_odom.pop(i, None)
         return float(self.pose[i, 0]), float(self.pose[i, 1]), float(self.pose[i, 2])
 
-    def _fault_events(self, t: float) -> None:
-        """Record the scripted faults that begin or end in [t, t + dt)."""
+    def _fault_events(self) -> None:
+        """Record the scripted faults that begin or end at the current step."""
         # compare step numbers, not float times: t + dt can round onto the next step
         k, dt = self.step, self.sc.dt
         for f in self.faults:
@@ -383,7 +383,7 @@ class WorldNode:
         k, t = self.step, self.step * self.sc.dt
         self._collisions(t)
         if self.faults:
-            self._fault_events(t)
+            self._fault_events()
         if self.viz is not None and k % self._viz_every == 0:
             self._log_viz(t)
         self.recorder.append(
