@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -501,3 +502,55 @@ def test_fuzz_oversize(extra: int) -> None:
     c = DropCounter()
     assert safe_decode(b"\x91" + b"\x00" * (MAX_PAYLOAD + extra), Pose, None, c) is None
     assert c.snapshot() == {"oversize": 1}
+
+
+def _outcome(fn: Any, *args: Any) -> object:
+    try:
+        return fn(*args)
+    except WireError as e:
+        return e.reason
+
+
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@st.composite
+def pose_or_command_arrays(draw: st.DrawFn) -> tuple[list[Any], type]:
+    """[version, kind, header, body] of a Pose or Command with any floats,
+    ints or bools in the numeric fields: valid, huge, non-finite or mistyped."""
+    kind = draw(st.sampled_from([Pose, Command, wire.LeaderState]))
+    num = st.one_of(any_float, st.floats(min_value=1e307, max_value=1.7e308), st.integers(-5, 5))
+    n_float = sum(1 for _, check in kind.BODY if check is wire._f)
+    body = [draw(num) for _ in range(n_float)]
+    body += [draw(st.one_of(st.booleans(), st.integers(0, 1))) for _ in kind.BODY[n_float:]]
+    robot = draw(st.one_of(st.integers(-2, 10000), st.booleans()))
+    step = draw(st.one_of(st.integers(-1, 2**63 - 1), st.booleans()))
+    head = [robot, step, draw(num), draw(num)]
+    return [wire.WIRE_VERSION, kind.KIND, *head, *body], kind
+
+
+@FUZZ
+@given(case=pose_or_command_arrays(), key=ROBOT_KEYS)
+def test_fast_path_agrees_with_the_field_by_field_check(
+    case: tuple[list[Any], type], key: str | None
+) -> None:
+    arr, kind = case
+    data = msgpack.packb(arr, use_bin_type=True)
+    want = _outcome(wire._decode_checked, msgpack.unpackb(data), kind, key)
+    got = _outcome(decode, data, kind, key)
+    assert got == want
+    if isinstance(got, wire._Message):  # and the fields have the checked types
+        assert [type(v) for v in vars(got).values()] == [type(v) for v in vars(want).values()]
+
+
+@settings(max_examples=300, deadline=None, database=None)
+@given(v=finite, w=finite, ref=st.tuples(finite, finite, finite), frozen=st.booleans())
+def test_fast_encode_equals_the_coercing_path(
+    v: float, w: float, ref: tuple[float, float, float], frozen: bool
+) -> None:
+    kw = dict(robot=2, step=7, t=0.07, t_wall=5.0, v=v, w=w, t_sense_wall=4.5, frozen=frozen)
+    plain = Command(**kw, ref_x=ref[0], ref_y=ref[1], ref_theta=ref[2])
+    # numpy scalars are not exactly float: they take the coercing path
+    numpy_typed = Command(**kw, ref_x=np.float64(ref[0]), ref_y=ref[1], ref_theta=ref[2])
+    assert encode(plain) == encode(numpy_typed)
+    assert decode(encode(plain), Command) == plain

@@ -112,6 +112,7 @@ class AgentNode:
         self.leader_alive = True
         self.last_cmd: tuple[float, float] = (0.0, 0.0)
         self.faults = faults_of(sc)
+        self._key_ids: dict[str, int | None] = {}
 
     # --- set-up -------------------------------------------------------------
 
@@ -184,7 +185,7 @@ class AgentNode:
 
     def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
         if kind == "alive":
-            j = self.keys.robot_of(key)
+            j = self._robot_of(key)
             if j is None or j == self.i:
                 return
             if payload:
@@ -203,7 +204,7 @@ class AgentNode:
             self.arrived_odom = max(self.arrived_odom, msg.step)
             self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
         elif kind == "pose":
-            j = self.keys.robot_of(key)
+            j = self._robot_of(key)
             if j == self.i:
                 return
             msg = safe_decode(payload, Pose, key, self.drops)
@@ -213,10 +214,12 @@ class AgentNode:
                 self.drops.count("unknown_robot")
                 return
             self.arrived[msg.robot] = max(self.arrived.get(msg.robot, -1), msg.step)
-            t = msg.step * self.sc.dt if self.settings.mode == "lockstep" else self._run_time(now)
-            if self.faults and partitioned(self.faults, t, self.i, msg.robot):
-                self.drops.count("partition")  # the scripted partition: not heard
-                return
+            if self.faults:
+                lockstep = self.settings.mode == "lockstep"
+                t = msg.step * self.sc.dt if lockstep else self._run_time(now)
+                if partitioned(self.faults, t, self.i, msg.robot):
+                    self.drops.count("partition")  # the scripted partition: not heard
+                    return
             item = ("pose", msg)
             self._deliver(self.net.admit("neighbour_pose", msg.robot, item, msg.step, now), now)
         elif kind == "leader":
@@ -239,6 +242,16 @@ class AgentNode:
                 self.net.mode = self.settings.mode
             elif msg.command == "stop":
                 self._stop(now)
+
+    def _robot_of(self, key: str) -> int | None:
+        """keys.robot_of, remembered: a run has a few keys, heard many times."""
+        try:
+            return self._key_ids[key]
+        except KeyError:
+            j = self.keys.robot_of(key)
+            if len(self._key_ids) < 4 * self.sc.n_robots + 16:  # made-up keys: not kept
+                self._key_ids[key] = j
+            return j
 
     def _deliver(self, items: list[tuple[str, Any]], now: float) -> None:
         """Take in messages the (impaired) network has delivered; never step back."""

@@ -268,13 +268,14 @@ class InMemoryBus:
     # -- pub/sub
     def publish(self, key: str, payload: bytes) -> None:
         self._check_open()
-        check_key(key)
         data = bytes(payload)
         hub = self.hub
         with hub._lock:
             targets = hub._routes.get(key)
-            if targets is None:
+            if targets is None:  # a key routed before was checked then
+                check_key(key)
                 targets = [s for s in hub._subs if keyexpr_intersects(s.expr, key)]
+
                 hub._routes[key] = targets
         for s in targets:
             if not s.closed:

@@ -104,7 +104,10 @@ class Inbox:
 
     def put(self, kind: str, key: str, payload: Any) -> None:
         self._q.append((kind, key, payload, self.clock()))  # deque.append is atomic
-        self._event.set()
+        # set() takes a lock and notifies; once set it stays so until drain()
+        # clears it BEFORE popping, so an append after the clear sets it again
+        if not self._event.is_set():
+            self._event.set()
 
     def callback(self, kind: str) -> Any:
         return lambda key, payload: self.put(kind, key, payload)
@@ -124,38 +127,61 @@ class Inbox:
 
 
 class Histogram:
-    """Log-spaced histogram of positive durations (s), 1 % resolution, 1 µs–1000 s.
+    """Log-spaced histogram of durations (s), 1 % resolution, 1 µs–1000 s.
 
     Constant memory whatever the run length; percentiles are read off the
-    bin edges (within 1 %).
+    bin edges (within 1 %). Negative values count as 0, non-finite ones are
+    ignored. `add` only appends to a buffer (it runs for every neighbour at
+    every control tick); the buffer is binned with numpy every FLUSH values
+    and before any read.
     """
 
     LO, HI, RATIO = 1e-6, 1e3, 1.01
+    FLUSH = 4096
 
     def __init__(self) -> None:
         self.n_bins = math.ceil(math.log(self.HI / self.LO) / math.log(self.RATIO)) + 2
         self.counts = np.zeros(self.n_bins, dtype=np.int64)
-        self.count = 0
-        self.max = 0.0
+        self._count = 0
+        self._max = 0.0
+        self._buf: list[float] = []
 
     def add(self, x: float) -> None:
-        if not math.isfinite(x):
+        self._buf.append(x)
+        if len(self._buf) >= self.FLUSH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._buf:
             return
-        x = max(x, 0.0)
-        self.count += 1
-        self.max = max(self.max, x)
-        if x <= self.LO:
-            b = 0
-        else:
-            b = min(self.n_bins - 1, 1 + int(math.log(x / self.LO) / math.log(self.RATIO)))
-        self.counts[b] += 1
+        x = np.asarray(self._buf, dtype=np.float64)
+        self._buf = []
+        x = np.maximum(x[np.isfinite(x)], 0.0)
+        if not x.size:
+            return
+        self._count += int(x.size)
+        self._max = max(self._max, float(x.max()))
+        b = np.zeros(x.size, dtype=np.int64)
+        up = x > self.LO
+        b[up] = 1 + (np.log(x[up] / self.LO) / math.log(self.RATIO)).astype(np.int64)
+        np.add.at(self.counts, np.minimum(b, self.n_bins - 1), 1)
+
+    @property
+    def count(self) -> int:
+        self._flush()
+        return self._count
+
+    @property
+    def max(self) -> float:
+        self._flush()
+        return self._max
 
     def quantile(self, q: float) -> float | None:
         if self.count == 0:
             return None
         b = int(np.searchsorted(np.cumsum(self.counts), q * self.count, side="left"))
         if b == 0:
-            return self.LO
+            return min(self.max, self.LO)
         return min(self.max, self.LO * self.RATIO**b)
 
     def summary(self, scale: float = 1e3) -> dict[str, float | int | None]:

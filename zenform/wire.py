@@ -125,6 +125,8 @@ def parse_robot_id(chunk: str) -> int | None:
 
 
 def _check_robot_index(i: Any) -> int:
+    if type(i) is int and 0 <= i <= MAX_ROBOT_ID:
+        return i  # the common case, without the (slow) abstract-class check
     if isinstance(i, bool) or not isinstance(i, numbers.Integral) or not 0 <= i <= MAX_ROBOT_ID:
         raise ValueError(f"robot id = {_fmt(i)}: expected an integer in 0..{MAX_ROBOT_ID}")
     return int(i)
@@ -536,6 +538,54 @@ _HEADER_LEN = 6
 M = TypeVar("M", bound=_Message)
 
 
+@dataclass(frozen=True)
+class _FastLayout:
+    """A kind whose body is floats then bools (Pose, Command, LeaderState,
+    Clock): a message of exactly the expected Python types, in range and
+    finite, is valid as it stands, which one pass of type checks decides.
+    Anything else takes the full field-by-field path (which names the culprit).
+    """
+
+    names: tuple[str, ...]  # robot, step, t, t_wall, *body
+    types: tuple[type, ...]
+    float_end: int  # fields [2:float_end] are the floats
+    robot_lo: int
+
+
+def _fast_layout(cls: type[_Message]) -> _FastLayout | None:
+    kinds = [{_f: float, _b: bool}.get(check) for _, check in cls.BODY]
+    if None in kinds or kinds != sorted(kinds, key=lambda k: k is bool):
+        return None
+    n_float = sum(k is float for k in kinds)
+    return _FastLayout(
+        names=("robot", "step", "t", "t_wall", *(name for name, _ in cls.BODY)),
+        types=(int, int, float, float, *kinds),  # type: ignore[arg-type]
+        float_end=4 + n_float,
+        robot_lo=0 if cls.ROBOT_ONLY else NO_ROBOT,
+    )
+
+
+_FAST: dict[type[_Message], _FastLayout] = {
+    c: lay for c in KINDS.values() if (lay := _fast_layout(c)) is not None
+}
+
+
+def _fast_ok(vals: list[Any], lay: _FastLayout) -> bool:
+    """True if vals (robot, step, t, t_wall, *body) are valid as they stand.
+
+    The floats are checked through their sum: NaN or ±inf anywhere makes it
+    non-finite; a sum that overflows from finite values only sends the
+    message down the full path, which accepts it.
+    """
+    return (
+        tuple(map(type, vals)) == lay.types
+        and lay.robot_lo <= vals[0] <= MAX_ROBOT_ID
+        and 0 <= vals[1] <= MAX_STEP
+        and vals[2] >= 0.0
+        and math.isfinite(sum(vals[2 : lay.float_end]))
+    )
+
+
 def _kind_name(k: Any) -> str:
     c = KINDS.get(k) if isinstance(k, int) and not isinstance(k, bool) else None
     return f"{k} ({c.__name__})" if c else _fmt(k)
@@ -552,15 +602,35 @@ def _header(cls: type[_Message], robot: Any, step: Any, t: Any, t_wall: Any, coe
     )
 
 
+# key → the robot id it names (-1: a robot key without a valid id, None: not a
+# robot key); a run has few keys, the bound only guards against a flood of
+# made-up ones
+_KEY_IDS: dict[str, int | None] = {}
+_KEY_IDS_MAX = 4096
+
+
+def _key_robot(key: str) -> int | None:
+    try:
+        return _KEY_IDS[key]
+    except KeyError:
+        pass
+    kid = robot_id_in_key(key) if _is_robot_key(key) else None
+    value = (-1 if kid is None else kid) if _is_robot_key(key) else None
+    if len(_KEY_IDS) >= _KEY_IDS_MAX:
+        _KEY_IDS.clear()
+    _KEY_IDS[key] = value
+    return value
+
+
 def _check_key(cls: type[_Message], robot: int, key: str | None) -> None:
     if key is None:
         return
     if not isinstance(key, str):
         raise _fail("key", key, "a string", TYPE)
-    if not _is_robot_key(key):
+    kid = _key_robot(key)
+    if kid is None:
         return
-    kid = robot_id_in_key(key)
-    if kid is None or kid != robot:
+    if kid < 0 or kid != robot:
         raise WireError(
             f"{cls.__name__}.robot = {robot}: does not match key {_fmt(key)}", ID_MISMATCH, "robot"
         )
@@ -575,6 +645,15 @@ def encode(msg: _Message, *, key: str | None = None) -> bytes:
     cls = type(msg)
     if KINDS.get(getattr(cls, "KIND", None)) is not cls:
         raise _fail("message", msg, "a wire message (Pose, Command, ...)", TYPE)
+    lay = _FAST.get(cls)
+    if lay is not None:
+        d = msg.__dict__
+        vals = [d[name] for name in lay.names]
+        if vals[3] is None:
+            vals[3] = time.time()
+        if _fast_ok(vals, lay):  # a few dozen bytes: no size check needed
+            _check_key(cls, vals[0], key)
+            return msgpack.packb([WIRE_VERSION, cls.KIND, *vals], use_bin_type=True)
     t_wall = time.time() if msg.t_wall is None else msg.t_wall
     head = _header(cls, msg.robot, msg.step, msg.t, t_wall, True)
     _check_key(cls, head[0], key)
@@ -630,6 +709,33 @@ def decode(data: bytes, expected_kind: type[M], key: str | None = None) -> M:
     if KINDS.get(getattr(cls, "KIND", None)) is not cls:
         raise _fail("expected_kind", cls, "a wire message class", TYPE)
     arr = _unpack(data)
+    msg = _decode_fast(arr, cls, key)
+    return msg if msg is not None else _decode_checked(arr, cls, key)
+
+
+def _decode_fast(arr: Any, cls: type[M], key: str | None) -> M | None:
+    """The message if `arr` is a valid one of a _FastLayout kind as it stands, else None."""
+    lay = _FAST.get(cls)
+    if (
+        lay is not None
+        and type(arr) is list
+        and len(arr) == len(lay.names) + 2
+        and type(arr[0]) is int
+        and arr[0] == WIRE_VERSION
+        and type(arr[1]) is int
+        and arr[1] == cls.KIND
+    ):
+        vals = arr[2:]
+        if _fast_ok(vals, lay):
+            _check_key(cls, vals[0], key)
+            msg = object.__new__(cls)  # the fields are valid: skip the frozen __init__
+            msg.__dict__.update(zip(lay.names, vals, strict=True))
+            return msg
+    return None
+
+
+def _decode_checked(arr: Any, cls: type[M], key: str | None) -> M:
+    """Field-by-field validation of an unpacked message; raises WireError naming the field."""
     if not isinstance(arr, list) or len(arr) < 2:
         raise _fail("payload", arr, "an array [version, kind, ...]", MALFORMED)
     version, kind = arr[0], arr[1]
