@@ -130,6 +130,27 @@ def test_publish_delivers_inline_in_order() -> None:
     assert all(type(p) is bytes for _, _, p in got)
 
 
+def test_deferred_subscription_waits_for_pump_and_keeps_the_latest() -> None:
+    hub = InMemoryHub()
+    a, b = hub.client(), hub.client()
+    got: list[tuple[str, bytes]] = []
+    inline: list[bytes] = []
+    sub = b.subscribe(K.all_poses(), lambda k, p: got.append((k, p)), deferred=2)
+    b.subscribe(K.all_poses(), lambda k, p: inline.append(p))
+    for n in range(3):
+        a.publish(K.pose(n), b"%d" % n)
+    assert got == [] and inline == [b"0", b"1", b"2"]
+    assert a.pump() == 0  # another handle's ring is not a's to empty
+    assert b.pump() == 2 and got == [(K.pose(1), b"1"), (K.pose(2), b"2")]
+    assert b.pump() == 0
+    a.publish(K.pose(5), b"5")
+    sub.close()
+    assert b.pump() == 0 and len(got) == 2  # closed: what waited is gone with it
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match="deferred = "):
+            b.subscribe(K.all_poses(), lambda k, p: None, deferred=bad)  # type: ignore[arg-type]
+
+
 def test_publish_requires_concrete_key() -> None:
     bus = InMemoryBus()
     with pytest.raises(ValueError, match="concrete"):

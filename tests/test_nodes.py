@@ -13,7 +13,7 @@ from zenform.node import RunSettings
 from zenform.recording import load_record, read_events
 from zenform.scenario import parse_scenario
 from zenform.simulate import Trajectory, simulate
-from zenform.wire import Keys, Pose, encode
+from zenform.wire import Control, Keys, Obstacles, Pose, encode
 from zenform.world_node import WorldNode
 
 
@@ -42,6 +42,40 @@ def test_realtime_converges_without_collisions(tmp_path):
     s = RunSettings()
     expected = (1 - s.agent_spread * 2 / 4) * 20.0
     assert lat["agents"]["0"]["pose_age_ms"]["p50"] == pytest.approx(expected, rel=0.02)
+
+
+@pytest.mark.parametrize(
+    ("mode", "network", "deferred"),
+    [("realtime", None, True), ("lockstep", None, False), ("realtime", {"delay": 0.05}, False)],
+)
+def test_agent_reads_its_inputs_at_its_ticks_only_in_unimpaired_realtime(mode, network, deferred):
+    raw = small_raw(n=3, duration=5.0)
+    if network:
+        raw["network"] = network
+    sc = parse_scenario(raw)
+    hub = InMemoryBus.create_hub()
+    world, bus = hub.client(), hub.client()
+    k = Keys("zenform/defer")
+    obstacles = encode(Obstacles(step=0, t=0.0, obstacles=((5.0, 5.0, 0.3, 1.2),)))
+    world.queryable(k.obstacles(), lambda key, req: obstacles)
+    agent = AgentNode(bus, k, sc, 1, RunSettings())
+    clock = [0.0]
+    agent.inbox.clock = lambda: clock[0]  # arrivals on the test's clock
+    assert agent.start()
+    start = Control(command="start", params={**RunSettings(mode=mode).to_params(), "wall0": 0.0})
+    world.publish(k.control(), encode(start))
+    agent.poll(0.0)
+    pose = Pose(robot=0, step=1, t=0.01, x=1.0, y=2.0, theta=0.0, t_wall=0.01)
+    clock[0] = 0.01
+    world.publish(k.pose(0), encode(pose))
+    # deferred: waiting in the bus until the agent's next poll, not in its inbox
+    assert len(agent.inbox) == (0 if deferred else 1)
+    agent.poll(0.02)
+    if network:  # held by the injected delay, counted from the stamped arrival
+        assert 0 not in agent.neighbours
+        clock[0] = 0.1
+        agent.poll(0.1)
+    assert agent.neighbours[0].msg.x == 1.0
 
 
 def test_watchdog_stops_a_robot_whose_agent_died_and_the_others_avoid_it(tmp_path):

@@ -116,6 +116,34 @@ def test_wildcard_subscription(pair: tuple[ZenohBus, ZenohBus]) -> None:
     assert sorted(got) == [K.pose(7), K.pose(8), K.pose(9)]
 
 
+def test_deferred_subscription_waits_for_pump_and_keeps_the_latest(
+    pair: tuple[ZenohBus, ZenohBus],
+) -> None:
+    a, b = pair
+    got: list[bytes] = []
+    thread: list[int] = []
+
+    def on(k: str, p: bytes) -> None:
+        got.append(p)
+        thread.append(threading.get_ident())
+
+    sub = b.subscribe(K.all_poses(), on, deferred=3)
+    assert a.wait_subscribers(K.pose(1), WAIT)
+    for n in range(5):
+        a.publish(K.pose(1), b"%d" % n)
+    time.sleep(0.3)  # long enough for a callback subscriber to have seen all five
+    assert got == []
+    assert b.pump() == 3 and got == [b"2", b"3", b"4"]  # the ring kept the newest
+    assert set(thread) == {threading.get_ident()}  # handed over in the pumping thread
+    assert b.pump() == 0
+    sub.close()
+    a.publish(K.pose(1), b"late")
+    time.sleep(0.2)
+    assert b.pump() == 0 and got == [b"2", b"3", b"4"]
+    with pytest.raises(ValueError, match="deferred = -1"):
+        b.subscribe(K.all_poses(), on, deferred=-1)
+
+
 def test_callback_exception_is_counted_not_raised(pair: tuple[ZenohBus, ZenohBus]) -> None:
     a, b = pair
     got: list[bytes] = []

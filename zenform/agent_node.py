@@ -113,6 +113,8 @@ class AgentNode:
         self.last_cmd: tuple[float, float] = (0.0, 0.0)
         self.faults = faults_of(sc)
         self._key_ids: dict[str, int | None] = {}
+        self._inputs: dict[str, Any] = {}  # the input subscriptions by kind
+        self._inputs_deferred = False
 
     # --- set-up -------------------------------------------------------------
 
@@ -138,14 +140,33 @@ class AgentNode:
             self.inbox.put("control", self.keys.control(), data)
         k = self.keys
         cb = self.inbox.callback
-        self.subs.add(self.bus.subscribe(k.odom(self.i), cb("odom")))
-        self.subs.add(self.bus.subscribe(k.all_poses(), cb("pose")))
-        self.subs.add(self.bus.subscribe(k.leader(), cb("leader")))
+        self._subscribe_inputs(deferred=False)
         self.subs.add(self.bus.subscribe(k.control(), cb("control")))
         self.subs.add(self.bus.watch_liveliness(k.all_alive(), cb("alive")))
         self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
         self.subs.add(self.bus.liveliness_token(k.alive(self.i)))
         return True
+
+    def _subscribe_inputs(self, deferred: bool) -> None:
+        """Own pose, neighbour poses, leader: as callbacks (lockstep, which
+        waits on their arrival) or deferred (realtime, which reads them at its
+        ticks: no wake-up per sample). A switch declares the new subscriptions
+        before it closes the old ones, so nothing in between is missed."""
+        k, cb = self.keys, self.inbox.callback
+        ring = (lambda n: n) if deferred else (lambda n: 0)
+        per_tick = self.sc.n_robots + 2  # what can arrive in one control period
+        new = {
+            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=ring(8)),
+            "pose": self.bus.subscribe(k.all_poses(), cb("pose"), deferred=ring(8 * per_tick)),
+            "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=ring(8)),
+        }
+        for name, sub in new.items():
+            self.subs.add(sub)
+            old = self._inputs.pop(name, None)
+            if old is not None:
+                old.close()
+        self._inputs = new
+        self._inputs_deferred = deferred
 
     def close(self) -> None:
         self.subs.close()
@@ -156,6 +177,7 @@ class AgentNode:
 
     def poll(self, now: float) -> None:
         """Handle everything that arrived; in lockstep, compute when ready."""
+        self.bus.pump()  # the deferred inputs (realtime), stamped as arriving now
         for kind, key, payload, arrival in self.inbox.drain():
             self._handle(kind, key, payload, arrival)
         lockstep = self.settings.mode == "lockstep"
@@ -240,6 +262,10 @@ class AgentNode:
                 except (TypeError, ValueError):
                     self.drops.count("bad_start")
                 self.net.mode = self.settings.mode
+                # an impaired network delays from the true arrival: keep its stamps
+                realtime = self.settings.mode == "realtime"
+                if realtime and self.net.perfect and not self._inputs_deferred:
+                    self._subscribe_inputs(deferred=True)
             elif msg.command == "stop":
                 self._stop(now)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import itertools
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -43,8 +44,21 @@ class Bus(Protocol):
         """Send payload on a concrete key (best effort)."""
         ...
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
-        """callback(key, payload) for every sample on a key matching key_expr."""
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, *, deferred: int = 0
+    ) -> Subscription:
+        """callback(key, payload) for every sample on a key matching key_expr.
+
+        deferred = n > 0: samples wait in a ring of the latest n (older ones
+        are dropped) until `pump()` hands them to callback in the caller's
+        thread; a node that reads its inputs at its own ticks is then not
+        woken once per sample.
+        """
+        ...
+
+    def pump(self) -> int:
+        """Hand every deferred subscription's waiting samples to its callback,
+        here and now; the number of samples handed."""
         ...
 
     def queryable(self, key: str, handler: QueryHandler) -> Subscription:
@@ -86,6 +100,12 @@ def _chunks(expr: str, what: str) -> tuple[str, ...]:
                 "are supported, and '?', '#' are not allowed"
             )
     return parts
+
+
+def check_deferred(n: object) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"deferred = {n!r}: expected a ring size >= 0 (0: not deferred)")
+    return n
 
 
 def is_concrete(key: str) -> bool:
@@ -144,6 +164,7 @@ class _Entry:
     fn: Callable
     seq: int
     closed: bool = False
+    ring: deque[tuple[str, bytes]] | None = None  # a deferred subscription's samples
 
 
 class _Handle:
@@ -278,14 +299,35 @@ class InMemoryBus:
 
                 hub._routes[key] = targets
         for s in targets:
-            if not s.closed:
+            if s.closed:
+                continue
+            if s.ring is not None:
+                s.ring.append((key, data))  # a full ring drops its oldest
+            else:
                 hub._call(s.fn, key, data)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, *, deferred: int = 0
+    ) -> Subscription:
         self._check_open()
         _chunks(key_expr, "key_expr")
+        deferred = check_deferred(deferred)
         e = self._add(self.hub._subs, key_expr, callback)
+        if deferred:
+            e.ring = deque(maxlen=deferred)
         return _Handle(lambda: self._remove(self.hub._subs, e))
+
+    def pump(self) -> int:
+        n = 0
+        with self.hub._lock:
+            rings = [e for e in self._mine if e.ring is not None and not e.closed]
+        for e in rings:
+            ring = e.ring
+            while ring and not e.closed:
+                key, data = ring.popleft()
+                self.hub._call(e.fn, key, data)
+                n += 1
+        return n
 
     # -- query/reply
     def queryable(self, key: str, handler: QueryHandler) -> Subscription:

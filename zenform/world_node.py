@@ -140,9 +140,12 @@ class WorldNode:
         # a process (re)started mid-run asks how the run goes: the start message
         self.subs.add(self.bus.queryable(k.run_state(), lambda key, payload: self._start_msg))
         self.subs.add(self.bus.queryable(k.slots(), self._claim))
+        # commands are stamped on arrival (sense→act); in realtime the side
+        # streams wait in rings for the next tick, with no wake-up per sample
+        side = 16 * self.n + 16 if self.settings.mode == "realtime" else 0
         self.subs.add(self.bus.subscribe(k.all_cmds(), cb("cmd")))
-        self.subs.add(self.bus.subscribe(k.all_telemetry(), cb("telemetry")))
-        self.subs.add(self.bus.subscribe(k.leader(), cb("leader")))
+        self.subs.add(self.bus.subscribe(k.all_telemetry(), cb("telemetry"), deferred=side))
+        self.subs.add(self.bus.subscribe(k.leader(), cb("leader"), deferred=side and 16))
         self.subs.add(self.bus.watch_liveliness(k.all_alive(), cb("alive")))
         self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
         self.subs.add(self.bus.liveliness_token(k.world_alive()))
@@ -174,6 +177,7 @@ class WorldNode:
     # --- input --------------------------------------------------------------------
 
     def poll(self, now: float) -> None:
+        self.bus.pump()
         for kind, key, payload, arrival in self.inbox.drain():
             self._handle(kind, key, payload, arrival)
         if self.phase == WAITING:

@@ -4,6 +4,10 @@
 
 * publish: one Publisher cached per key, congestion control DROP and express
   (no batching) by default, for latency; both configurable;
+* subscribe(..., deferred=n): a ring channel of the latest n samples that
+  `pump()` empties in the caller's thread, so a node reading its inputs at
+  its ticks costs no Python thread wake-up per sample (measured: bench/
+  agent_load.py);
 * subscribe / watch_liveliness: callback subscribers; a user callback never
   raises into a zenoh thread (exceptions are counted in `callback_errors` and
   the first few logged);
@@ -30,7 +34,7 @@ import logging
 import socket
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +46,7 @@ from zenform.bus import (
     QueryHandler,
     SampleCallback,
     Subscription,
+    check_deferred,
     check_key,
     is_concrete,
 )
@@ -106,6 +111,7 @@ class ZenohBus:
         self._closed = False
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: set[_Declared] = set()
+        self._rings: dict[_Declared, tuple[Any, Callable[[Any], None], int]] = {}
 
     # -- plumbing
     @property
@@ -133,6 +139,7 @@ class ZenohBus:
     def _forget(self, d: _Declared) -> None:
         with self._lock:
             self._declared.discard(d)
+            self._rings.pop(d, None)
 
     # -- pub/sub
     def _publisher(self, key: str) -> zenoh.Publisher:
@@ -174,8 +181,11 @@ class ZenohBus:
             time.sleep(0.005)
         return True
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, *, deferred: int = 0
+    ) -> Subscription:
         self._check_open()
+        deferred = check_deferred(deferred)
 
         def on_sample(sample: zenoh.Sample) -> None:
             if self._closed or sample.kind != zenoh.SampleKind.PUT:
@@ -185,7 +195,31 @@ class ZenohBus:
             except Exception as e:
                 self._error(f"subscriber {key_expr!r}", e)
 
-        return self._keep(self.session.declare_subscriber(key_expr, on_sample))
+        if not deferred:
+            # a Python callback: zenoh hands each sample to a thread of its own
+            return self._keep(self.session.declare_subscriber(key_expr, on_sample))
+        # a ring zenoh fills without waking any Python thread; pump() empties it
+        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(deferred))
+        d = self._keep(sub)
+        with self._lock:
+            self._rings[d] = (sub, on_sample, deferred)
+        return d
+
+    def pump(self) -> int:
+        with self._lock:
+            rings = list(self._rings.items())
+        n = 0
+        for d, (sub, on_sample, size) in rings:
+            # at most two ringfuls: a publisher faster than us cannot keep us here
+            for _ in range(2 * size):
+                if d._done:
+                    break
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                on_sample(sample)
+                n += 1
+        return n
 
     # -- query/reply
     def queryable(self, key: str, handler: QueryHandler) -> Subscription:
