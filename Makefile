@@ -4,6 +4,9 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
+# the robots' bases limited to 2 m/s, as real ones are (README, "Performance");
+# `make demo DEMO_SET=` runs the paper's unlimited law
+DEMO_SET ?= control.v_max=2.0
 
 .PHONY: help venv demo simulate test lint format bench clean
 
@@ -25,7 +28,8 @@ venv: $(STAMP)
 # realtime at 1x (about 4.5 minutes here), then the summary and where the
 # report and the rerun recording are.
 demo: $(STAMP)
-	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --mode realtime --speed 1
+	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --mode realtime --speed 1 \
+		$(if $(DEMO_SET),--set $(DEMO_SET))
 
 
 simulate: $(STAMP)
@@ -44,6 +48,8 @@ test: lint
 
 bench: $(STAMP)
 	$(BIN)/python bench/reference.py
+	$(BIN)/python bench/agent_load.py
+	$(BIN)/python bench/runtime.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache .hypothesis

@@ -172,25 +172,12 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
-# One worker thread in each of Zenoh's runtimes: a node moves a few hundred
-# small messages a second, and with the default pools a message often crosses
-# worker threads, each crossing a wake-up (bench/agent_load.py: ~15 % less CPU
-# per agent with 14 neighbours arriving apart). RON, as zenoh-runtime reads it.
-NODE_ZENOH_RUNTIME = (
-    "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
-    "net: (worker_threads: 1), acc: (worker_threads: 1))"
-)
-
-
 def child_env() -> dict[str, str]:
     """The environment of a node process: numpy's BLAS single-threaded, since a
-    node's arrays are tiny and idle BLAS threads only compete for the cores, and
-    Zenoh's runtimes one thread each (NODE_ZENOH_RUNTIME); a value already in the
-    environment wins."""
+    node's arrays are tiny and idle BLAS threads only compete for the cores."""
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")
-    env.setdefault("ZENOH_RUNTIME", NODE_ZENOH_RUNTIME)
     return env
 
 

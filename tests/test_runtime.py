@@ -179,21 +179,25 @@ def test_two_namespaces_never_cross(tmp_path: Path) -> None:
             bus.close()
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(
-    os.environ.get("ZENFORM_SLOW") != "1",
-    reason="opt-in (ZENFORM_SLOW=1): on this 2-core machine 17 processes at 100 Hz saturate "
-    "the CPU, p99 sense→act is 60-100 ms (bench/runtime.py) and the paper's unsaturated "
-    "12 m/s peaks then collide in some runs; see README 'Performance'",
-)
-def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path: Path) -> None:
+# The robots' bases are limited to 2 m/s (control.v_max), as real bases are.
+# Unlimited, the paper's law commands 13 m/s through the barrier, and its APF
+# gradient grows without bound as two bodies near r: on this 2-core machine,
+# where 17 processes at 100 Hz see tens of ms of sense→act latency, one late
+# command near contact was seen to ask for 87 km/s (README, "Performance").
+# The reference simulator with the same limit has no collision (test_simulate).
+PAPER_REALTIME_V_MAX = 2.0
 
+
+@pytest.mark.slow
+def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path: Path) -> None:
     out = tmp_path / "run"
     p = _launch(
         [
             str(SCENARIOS / "paper.toml"),
             "--set",
             "scenario.duration=90",
+            "--set",
+            f"control.v_max={PAPER_REALTIME_V_MAX}",
             "--out",
             str(out),
             "--mode",

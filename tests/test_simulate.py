@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from tests.conftest import SCENARIOS, small_raw
 from zenform.metrics import compute_metrics, position_error
@@ -58,3 +59,13 @@ def test_paper_section_5_headline_results():
     assert m["final_max_position_error"] < 0.1
     # the velocity peaks happen near obstacles, inside an APF range
     assert m["max_abs_v"] > 1.0 and m["max_abs_v_obstacle_distance"] < 1.2
+
+
+def test_paper_scenario_with_bases_limited_to_2_m_s_still_avoids_and_converges():
+    """The limit the realtime runtime test uses (tests/test_runtime.py): it
+    takes the 13 m/s peaks away, not the avoidance or the convergence."""
+    sc = load_scenario(SCENARIOS / "paper.toml", ["control.v_max=2.0", "scenario.duration=90"])
+    m = compute_metrics(simulate(sc), sc)
+    assert m["max_abs_v"] == pytest.approx(2.0)
+    assert m["collisions"] == 0 and m["min_robot_distance"] > 0.4
+    assert m["settled"] and m["final_max_position_error"] < 0.05

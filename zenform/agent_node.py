@@ -153,12 +153,13 @@ class AgentNode:
         ticks: no wake-up per sample). A switch declares the new subscriptions
         before it closes the old ones, so nothing in between is missed."""
         k, cb = self.keys, self.inbox.callback
-        ring = (lambda n: n) if deferred else (lambda n: 0)
-        per_tick = self.sc.n_robots + 2  # what can arrive in one control period
+        # rings of ~8 periods of samples: room for a tick or two running late
+        own = 8 if deferred else 0
+        poses = 8 * (self.sc.n_robots + 2) if deferred else 0
         new = {
-            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=ring(8)),
-            "pose": self.bus.subscribe(k.all_poses(), cb("pose"), deferred=ring(8 * per_tick)),
-            "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=ring(8)),
+            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=own),
+            "pose": self.bus.subscribe(k.all_poses(), cb("pose"), deferred=poses),
+            "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=own),
         }
         for name, sub in new.items():
             self.subs.add(sub)

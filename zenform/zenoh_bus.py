@@ -6,8 +6,7 @@
   (no batching) by default, for latency; both configurable;
 * subscribe(..., deferred=n): a ring channel of the latest n samples that
   `pump()` empties in the caller's thread, so a node reading its inputs at
-  its ticks costs no Python thread wake-up per sample (measured: bench/
-  agent_load.py);
+  its ticks costs no Python thread wake-up per sample;
 * subscribe / watch_liveliness: callback subscribers; a user callback never
   raises into a zenoh thread (exceptions are counted in `callback_errors` and
   the first few logged);

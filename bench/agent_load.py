@@ -1,0 +1,236 @@
+"""What one agent process costs per control tick, and why (the profile behind
+the README's "Performance" section).
+
+    .venv/bin/python bench/agent_load.py [--rate 100] [--seconds 8] [--repeat 3]
+
+Part 1 runs ONE real agent process (robot 3 of scenarios/paper.toml, realtime,
+over Zenoh through an embedded router) against a synthetic world in this
+process: its odometry, the leader's state and 14 neighbour poses every
+period, either in one burst or spread over half the period (as 14 separate
+agent processes deliver them). It reports the agent's CPU per tick
+(/proc/<pid>/stat over --seconds).
+
+Part 2 times the agent's own Python work per tick (poll of 16 messages +
+control + commands) over the in-memory bus, in a hot loop and with a sleep
+between ticks as a real 100 Hz loop has: the same work, only the caches
+differ.
+
+Rows are medians over --repeat runs, measured one after the other in this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from launch.proc import child_env  # noqa: E402
+from zenform.agent_node import AgentNode  # noqa: E402
+from zenform.bus import Bus, InMemoryBus  # noqa: E402
+from zenform.node import RunSettings  # noqa: E402
+from zenform.scenario import Scenario, load_scenario  # noqa: E402
+from zenform.wire import Control, Keys, LeaderState, Obstacles, Pose, encode  # noqa: E402
+from zenform.zenoh_bus import loopback_endpoint, make_config, open_bus, start_router  # noqa: E402
+
+PAPER = ROOT / "scenarios" / "paper.toml"
+ROBOT = 3
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def obstacles_reply(sc: Scenario) -> bytes:
+    obs = tuple(
+        (float(p[0]), float(p[1]), float(r), float(R))
+        for p, r, R in zip(sc.obstacles, sc.obstacle_radius, sc.obstacle_range, strict=True)
+    )
+    return encode(Obstacles(step=0, t=0.0, obstacles=obs))
+
+
+def start_message(rate: float, wall0: float) -> bytes:
+    params = {**RunSettings(mode="realtime", control_rate=rate).to_params(), "wall0": wall0}
+    return encode(Control(command="start", params=params))
+
+
+def feed(bus: Bus, keys: Keys, sc: Scenario, k: int, t0: float, period: float, spread: bool):
+    """One period of inputs for robot ROBOT: odometry, leader, the 14 others' poses."""
+    t = k * period
+    now = time.time()
+    x, y = (float(c) for c in sc.poses[ROBOT][:2])
+    bus.publish(
+        keys.odom(ROBOT), encode(Pose(robot=ROBOT, step=k, t=t, x=x, y=y, theta=0.0, t_wall=now))
+    )
+    leader = LeaderState(step=k, t=t, x=0.2 * t, y=0.0, theta=0.0, v=0.2, w=0.0, t_wall=now)
+    bus.publish(keys.leader(), encode(leader))
+    others = [j for j in range(sc.n_robots) if j != ROBOT]
+    for n, j in enumerate(others):
+        if spread:  # as separate processes do: each at its own moment
+            wait = t0 + period * 0.5 * (n + 1) / len(others) - time.time()
+            if wait > 0:
+                time.sleep(wait)
+        xj, yj = (float(c) for c in sc.poses[j][:2])
+        p = Pose(robot=j, step=k, t=t, x=xj, y=yj, theta=0.0, t_wall=time.time())
+        bus.publish(keys.pose(j), encode(p))
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def zenoh_agent_us_per_tick(rate: float, seconds: float, spread: bool) -> tuple[float, float]:
+    """(agent CPU µs per tick, commands received per tick) for one configuration."""
+    sc = load_scenario(PAPER, [f"scenario.dt={1.0 / rate}"])
+    ep = loopback_endpoint()
+    router = start_router([ep])
+    bus = open_bus(make_config("client", connect=[ep]), express=False)
+    keys = Keys(f"zenform/agent-load-{os.getpid()}")
+    reply = obstacles_reply(sc)
+    bus.queryable(keys.obstacles(), lambda key, req: reply)
+    cmds: list[float] = []
+    bus.subscribe(keys.cmd(ROBOT), lambda key, payload: cmds.append(time.time()))
+    env = child_env()
+    argv = [
+        sys.executable,
+        "-m",
+        "agent",
+        str(PAPER),
+        "--namespace",
+        keys.namespace,
+        "--mode",
+        "client",
+        "--connect",
+        ep,
+        "--robot",
+        str(ROBOT),
+        "--batch",
+        "--congestion",
+        "drop",
+        "--set",
+        f"scenario.dt={1.0 / rate}",
+    ]
+    proc = subprocess.Popen(
+        argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not bus.has_subscribers(keys.control()):
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError("the agent did not come up")
+            time.sleep(0.05)
+        time.sleep(0.5)
+        period = 1.0 / rate
+        wall0 = time.time() + 0.3
+        bus.publish(keys.control(), start_message(rate, wall0))
+        k, c0 = 0, None
+        t_meas = wall0 + 1.0  # let it settle first
+        while True:
+            t_k = wall0 + k * period
+            if (d := t_k - time.time()) > 0:
+                time.sleep(d)
+            now = time.time()
+            if c0 is None and now >= t_meas:
+                c0 = (cpu_seconds(proc.pid), now, len(cmds))
+            if c0 is not None and now >= t_meas + seconds:
+                c1 = (cpu_seconds(proc.pid), now, len(cmds))
+                break
+            feed(bus, keys, sc, k, t_k, period, spread)
+            k += 1
+        ticks = (c1[1] - c0[1]) / period
+        return 1e6 * (c1[0] - c0[0]) / ticks, (c1[2] - c0[2]) / ticks
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        bus.close()
+        router.close()
+
+
+def python_us_per_tick(sleep: float, ticks: int = 500) -> float:
+    """The agent's Python work per tick (thread CPU), on the in-memory bus."""
+    sc = load_scenario(PAPER, [])
+    hub = InMemoryBus.create_hub()
+    world, mine = hub.client(), hub.client()
+    keys = Keys("zenform/agent-load")
+    reply = obstacles_reply(sc)
+    world.queryable(keys.obstacles(), lambda key, req: reply)
+    node = AgentNode(mine, keys, sc, ROBOT, RunSettings())
+    assert node.start()
+    world.publish(keys.control(), start_message(1.0 / sc.dt, 1000.0))
+    node.poll(1000.0)
+    spent = 0.0
+    for k in range(ticks):
+        now = 1000.0 + k * sc.dt
+        feed(world, keys, sc, k, now, sc.dt, spread=False)
+        if sleep:
+            time.sleep(sleep)
+        a = time.thread_time()
+        node.poll(now)
+        node.tick(now)
+        spent += time.thread_time() - a
+    return 1e6 * spent / ticks
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--rate", type=float, default=100.0, help="control rate, Hz")
+    ap.add_argument("--seconds", type=float, default=8.0, help="measured window per run, s")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per row (median)")
+    args = ap.parse_args()
+    con = Console()
+    t1 = Table(
+        title=f"one agent process, {args.rate:g} Hz, 16 inputs per tick (median of {args.repeat})"
+    )
+    for col in (
+        "neighbour poses",
+        "agent CPU µs/tick",
+        "CPU %",
+        "commands/tick",
+    ):
+        t1.add_column(col, justify="right")
+    for spread in (False, True):
+        runs = [
+            zenoh_agent_us_per_tick(args.rate, args.seconds, spread) for _ in range(args.repeat)
+        ]
+        us = statistics.median(r[0] for r in runs)
+        cmd = statistics.median(r[1] for r in runs)
+        t1.add_row(
+            "spread over ½ period" if spread else "one burst",
+            f"{us:.0f}",
+            f"{us * args.rate / 1e4:.1f}",
+            f"{cmd:.2f}",
+        )
+    con.print(t1)
+    t2 = Table(title=f"the agent's Python work per tick, in-memory bus (median of {args.repeat})")
+    for col in ("between ticks", "µs/tick", "× hot"):
+        t2.add_column(col, justify="right")
+    hot = statistics.median(python_us_per_tick(0.0) for _ in range(args.repeat))
+    for label, s in (
+        ("nothing (hot loop)", 0.0),
+        ("sleep 1 ms", 0.001),
+        ("sleep 10 ms (100 Hz)", 0.01),
+    ):
+        us = (
+            hot
+            if s == 0.0
+            else statistics.median(python_us_per_tick(s) for _ in range(args.repeat))
+        )
+        t2.add_row(label, f"{us:.0f}", f"{us / hot:.2f}")
+    con.print(t2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
