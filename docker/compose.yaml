@@ -8,7 +8,10 @@
 # the results into the named volume `runs` (/data/${ZENFORM_RUN:-run}).
 #
 # Optional variables: ZENFORM_SCENARIO (a path inside the image),
-# ZENFORM_NAMESPACE, ZENFORM_RUN (result folder name), ZENFORM_SPEED.
+# ZENFORM_NAMESPACE, ZENFORM_RUN (result folder name), ZENFORM_SPEED, and
+# ZENFORM_SET, one scenario override for every process (default: the bases
+# limited to 2 m/s, as `make demo` has them; control.v_max=inf for the paper's
+# unlimited law).
 name: zenform
 
 x-zenform: &zenform
@@ -36,6 +39,7 @@ services:
     <<: *zenform
     command: >-
       worldsim ${ZENFORM_SCENARIO:-/opt/zenform/scenarios/paper.toml}
+      --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
       --mode client --connect tcp/router:7447 --congestion drop
       --out /data/${ZENFORM_RUN:-run}
@@ -53,6 +57,7 @@ services:
     <<: *zenform
     command: >-
       leader ${ZENFORM_SCENARIO:-/opt/zenform/scenarios/paper.toml}
+      --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
       --mode client --connect tcp/router:7447 --congestion drop
     depends_on:
@@ -65,6 +70,7 @@ services:
     entrypoint: ["agent-entrypoint.sh"]
     command: >-
       ${ZENFORM_SCENARIO:-/opt/zenform/scenarios/paper.toml}
+      --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
       --mode client --connect tcp/router:7447 --congestion drop
       --ready-timeout 180
