@@ -91,6 +91,19 @@ def test_write_report_png(tiny, tmp_path):
     assert len(np.unique(rgb[..., 0] << 16 | rgb[..., 1] << 8 | rgb[..., 2])) > 50
 
 
+def test_info_panel_names_speed_limits_only_when_set(tiny):
+    tr, sc = tiny
+
+    def text(s: Scenario) -> str:
+        info = next(ax for ax in build_figure(tr, s).axes if ax.get_label() == INFO_LABEL)
+        return str(info.texts[0].get_text())
+
+    assert "limited" not in text(sc)  # the paper's law: no limit to mention
+    raw = tiny_raw()
+    raw["control"]["v_max"] = 2.0
+    assert "limited: v_max = 2 m/s" in text(parse_scenario(raw))
+
+
 def test_figure_axes_and_titles(tiny):
     tr, sc = tiny
     m = compute_metrics(tr, sc)

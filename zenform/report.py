@@ -312,6 +312,10 @@ def _panel_info(ax: Axes, sc: Scenario, tr: Trajectory, metrics: Mapping[str, An
         f"dt = {sc.dt:g} s, duration = {sc.duration:g} s, samples K = {tr.t.shape[0]}",
         f"c1 = {c.c1:g}, c2 = {c.c2:g}, t_u = {c.t_u:g} s, v_t = {c.v_t:g} m/s",
     ]
+    bounds = (("v_max", c.v_max, "m/s"), ("w_max", c.w_max, "rad/s"))
+    limits = [f"{name} = {v:g} {unit}" for name, v, unit in bounds if math.isfinite(v)]
+    if limits:  # not the paper's law: say so where the figures are read
+        lines.append("limited: " + ", ".join(limits))
     if metrics:
         lines += ["", "metrics:"]
         width = max(len(str(k)) for k in metrics)
