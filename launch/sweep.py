@@ -48,6 +48,8 @@ _BOX = "│┃┆└┌┏┗┡┢━─╭╰╞├┝┠"
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
+    from zenform.cli import add_set_arg
+
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument(
         "--vary",
@@ -96,14 +98,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
         default=600.0,
         help="wall seconds per run before it is killed and recorded as failed (default 600)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario value in every run (repeatable; --vary wins)",
-    )
+    add_set_arg(p, "override a scenario value in every run (repeatable; --vary wins)")
     p.add_argument("--reports", action="store_true", help="keep each run's report.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

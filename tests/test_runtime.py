@@ -82,19 +82,24 @@ def test_the_recording_is_one_rerun_recording_of_the_whole_run(tmp_path: Path, t
     assert any(p.startswith("/robots/3/series/") for p in paths)
 
 
-def test_ctrl_c_leaves_no_process_and_a_readable_recording(tmp_path: Path) -> None:
+def _long_realtime_run(tmp_path: Path, chunks: int) -> tuple[subprocess.Popen[bytes], Path]:
+    """A 3-robot realtime run far longer than any test, launched and recording:
+    returned once its record/ holds `chunks` chunks (within 60 s), with its folder."""
     f = tmp_path / "long.toml"
     f.write_text(tomli_w.dumps(small_raw(n=3, duration=600.0, dt=0.02)))
     out = tmp_path / "run"
     p = _launch([str(f), "--out", str(out), "--mode", "realtime", "--quiet", "--no-report"])
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # wait until steps are being recorded
-        if (out / "record").exists() and any((out / "record").glob("chunk-*.npz")):
-            break
+    while time.monotonic() < deadline:
+        if len(list((out / "record").glob("chunk-*.npz"))) >= chunks:
+            return p, out
         time.sleep(0.2)
-    else:
-        os.killpg(p.pid, signal.SIGKILL)
-        pytest.fail("the run never started recording")
+    os.killpg(p.pid, signal.SIGKILL)
+    pytest.fail(f"the run never recorded {chunks} chunk(s)")
+
+
+def test_ctrl_c_leaves_no_process_and_a_readable_recording(tmp_path: Path) -> None:
+    p, out = _long_realtime_run(tmp_path, chunks=1)
     pids = json.loads((out / "pids.json").read_text())
     p.send_signal(signal.SIGINT)
     code, log = _finish(p, 60)
@@ -219,18 +224,7 @@ def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path
 
 
 def test_killing_worldsim_mid_run_leaves_a_prefix_that_report_rebuilds(tmp_path: Path) -> None:
-    f = tmp_path / "long.toml"
-    f.write_text(tomli_w.dumps(small_raw(n=3, duration=600.0, dt=0.02)))
-    out = tmp_path / "run"
-    p = _launch([str(f), "--out", str(out), "--mode", "realtime", "--quiet", "--no-report"])
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if (out / "record").exists() and len(list((out / "record").glob("chunk-*.npz"))) >= 2:
-            break
-        time.sleep(0.2)
-    else:
-        os.killpg(p.pid, signal.SIGKILL)
-        pytest.fail("the run never recorded two chunks")
+    p, out = _long_realtime_run(tmp_path, chunks=2)
     pids = json.loads((out / "pids.json").read_text())
     os.kill(pids["worldsim"], signal.SIGKILL)  # no chance to write anything more
     code, _ = _finish(p, 60)

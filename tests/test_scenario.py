@@ -92,6 +92,23 @@ def test_bad_values_are_named(path, value, message):
         parse_scenario(raw)
 
 
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda r: r["control"].update(excitation={"amp": 1.0}), r"control\.excitation\.amp"),
+        (lambda r: r["leader"]["segments"][0].update(speed=1.0), r"leader\.segments\[0\]\.speed"),
+        (lambda r: r.update(obstacles=[{"position": [0, 0], "size": 1}]), r"obstacles\[0\]\.size"),
+        (lambda r: r.update(runtime={"rate": 50}), r"runtime\.rate"),
+        (lambda r: r.update(runtime={"agents": {"1": {"dt": 1}}}), r"runtime\.agents\.1\.dt"),
+    ],
+)
+def test_unknown_keys_are_named_with_the_expected_ones(edit, message):
+    raw = small_raw()
+    edit(raw)
+    with pytest.raises(ScenarioError, match=message + r": unknown key; expected \w"):
+        parse_scenario(raw)
+
+
 def test_bad_file_names_the_file(tmp_path):
     f = tmp_path / "broken.toml"
     f.write_text("[scenario\nname = 1")

@@ -60,7 +60,7 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from launch import secure as secure_cli
-from tests.conftest import small_raw
+from tests.conftest import finish_run, launch_run, small_raw
 from zenform import security as S
 from zenform.agent_node import AgentNode
 from zenform.leader_node import LeaderNode
@@ -531,7 +531,6 @@ def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
     import numpy as np
     import tomli_w
 
-    from tests.conftest import small_raw
     from zenform.simulate import Trajectory
 
     f = tmp_path / "s.toml"
@@ -547,25 +546,9 @@ def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
     runs = {}
     for name, extra in (("open", []), ("secure", ["--secure", str(sec)])):
         out = tmp_path / name
-        p = subprocess.run(
-            [
-                *cli,
-                "run",
-                str(f),
-                "--out",
-                str(out),
-                "--mode",
-                "lockstep",
-                "--quiet",
-                "--no-report",
-                "--no-rerun",
-                *extra,
-            ],
-            capture_output=True,
-            timeout=180,
-            start_new_session=True,
-        )
-        assert p.returncode == 0, p.stdout.decode()[-2000:]
+        args = [str(f), "--out", str(out), "--mode", "lockstep", "--quiet", "--no-report"]
+        code, log = finish_run(launch_run([*args, "--no-rerun", *extra]), 180)
+        assert code == 0, log[-2000:]
         runs[name] = Trajectory.load(out / "trajectory.npz")
     for field in Trajectory.FIELDS:
         assert np.array_equal(getattr(runs["open"], field), getattr(runs["secure"], field)), field

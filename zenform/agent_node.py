@@ -112,7 +112,6 @@ class AgentNode:
         self.leader_alive = True
         self.last_cmd: tuple[float, float] = (0.0, 0.0)
         self.faults = faults_of(sc)
-        self._key_ids: dict[str, int | None] = {}
         self._inputs: dict[str, Any] = {}  # the input subscriptions by kind
         self._inputs_deferred = False
 
@@ -208,7 +207,7 @@ class AgentNode:
 
     def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
         if kind == "alive":
-            j = self._robot_of(key)
+            j = self.keys.robot_of(key)
             if j is None or j == self.i:
                 return
             if payload:
@@ -227,7 +226,7 @@ class AgentNode:
             self.arrived_odom = max(self.arrived_odom, msg.step)
             self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
         elif kind == "pose":
-            j = self._robot_of(key)
+            j = self.keys.robot_of(key)
             if j == self.i:
                 return
             msg = safe_decode(payload, Pose, key, self.drops)
@@ -269,16 +268,6 @@ class AgentNode:
                     self._subscribe_inputs(deferred=True)
             elif msg.command == "stop":
                 self._stop(now)
-
-    def _robot_of(self, key: str) -> int | None:
-        """keys.robot_of, remembered: a run has a few keys, heard many times."""
-        try:
-            return self._key_ids[key]
-        except KeyError:
-            j = self.keys.robot_of(key)
-            if len(self._key_ids) < 4 * self.sc.n_robots + 16:  # made-up keys: not kept
-                self._key_ids[key] = j
-            return j
 
     def _deliver(self, items: list[tuple[str, Any]], now: float) -> None:
         """Take in messages the (impaired) network has delivered; never step back."""

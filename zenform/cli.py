@@ -40,13 +40,13 @@ Handler = Callable[[argparse.Namespace], int]
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
+    add_set_arg(p, "override a scenario value, e.g. --set control.c2=0.4 (repeatable)")
+
+
+def add_set_arg(p: argparse.ArgumentParser, help_text: str) -> None:
+    """--set KEY=VALUE scenario overrides, collected in `overrides`."""
     p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario value, e.g. --set control.c2=0.4 (repeatable)",
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text
     )
 
 

@@ -22,7 +22,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from zenform.scenario import ScenarioError
+from zenform.scenario import ScenarioError, check_keys
 
 PROCESS_KINDS = ("kill_agent", "stop_agent", "restart_agent", "kill_leader", "restart_leader")
 NETWORK_KINDS = ("partition", "cut_pose_feed")
@@ -74,12 +74,7 @@ def parse_faults(raw: Any, n_robots: int) -> tuple[Fault, ...]:
         where = f"faults[{k}]"
         if not isinstance(f, Mapping):
             raise _fail(where, f, "a table {at, kind, ...}")
-        extra = set(f) - {"at", "kind", "robot", "duration", "robots"}
-        if extra:
-            raise ScenarioError(
-                f"{where}.{sorted(extra)[0]}: unknown key; "
-                "expected at, kind, robot, duration, robots"
-            )
+        check_keys(f, where, {"at", "kind", "robot", "duration", "robots"})
         kind = f.get("kind")
         if kind not in KINDS:
             raise _fail(f"{where}.kind", kind, f"one of {list(KINDS)}")

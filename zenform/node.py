@@ -281,15 +281,11 @@ def agent_clock(sc: Any, robot: int) -> AgentClock:
 
 def parse_agent_clock(rt: Any, robot: int) -> AgentClock:
     """Robot `robot`'s clock settings from a raw [runtime] table (validated)."""
-    from zenform.scenario import ScenarioError
+    from zenform.scenario import ScenarioError, check_keys
 
     if not isinstance(rt, dict):
         raise ScenarioError(f"runtime = {rt!r}: expected a table")
-    unknown = set(rt) - {"control_rate", "agents"}
-    if unknown:
-        raise ScenarioError(
-            f"runtime.{sorted(unknown)[0]}: unknown key; expected control_rate, agents"
-        )
+    check_keys(rt, "runtime", {"control_rate", "agents"})
     per = rt.get("agents", {})
     if not isinstance(per, dict):
         raise ScenarioError(f"runtime.agents = {per!r}: expected a table of robot ids")
@@ -298,11 +294,7 @@ def parse_agent_clock(rt: Any, robot: int) -> AgentClock:
     for key in ("clock_offset", "clock_drift", "control_rate"):
         if key in mine:
             values[key] = mine[key]
-    for k in set(mine) - {"clock_offset", "clock_drift", "control_rate"}:
-        raise ScenarioError(
-            f"runtime.agents.{robot}.{k}: unknown key; "
-            "expected clock_offset, clock_drift, control_rate"
-        )
+    check_keys(mine, f"runtime.agents.{robot}", {"clock_offset", "clock_drift", "control_rate"})
     for key, v in values.items():
         if v is None:
             continue

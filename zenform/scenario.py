@@ -131,13 +131,20 @@ def _vec(v: Any, key: str, length: int) -> list[float]:
     return out
 
 
+def check_keys(tbl: Mapping[str, Any], where: str, allowed: Iterable[str]) -> None:
+    """ScenarioError naming the first key of the table `where` not in allowed."""
+    allowed = set(allowed)
+    extra = sorted(set(tbl) - allowed)
+    if extra:
+        expected = ", ".join(sorted(allowed))
+        raise ScenarioError(f"{where}.{extra[0]}: unknown key; expected {expected}")
+
+
 def _table(raw: Mapping[str, Any], key: str, allowed: set[str]) -> Mapping[str, Any]:
     tbl = raw.get(key, {})
     if not isinstance(tbl, dict):
         raise _fail(key, tbl, "a table")
-    for k in tbl:
-        if k not in allowed:
-            raise ScenarioError(f"{key}.{k}: unknown key; expected one of {sorted(allowed)}")
+    check_keys(tbl, key, allowed)
     return tbl
 
 
@@ -193,9 +200,7 @@ def _parse_leader(raw: Mapping[str, Any]) -> LeaderPlan:
         where = f"leader.segments[{k}]"
         if not isinstance(s, dict):
             raise _fail(where, s, "a table {duration, v, w}")
-        extra = set(s) - {"duration", "v", "w"}
-        if extra:
-            raise ScenarioError(f"{where}.{sorted(extra)[0]}: unknown key; expected duration, v, w")
+        check_keys(s, where, {"duration", "v", "w"})
         out.append(
             Segment(
                 duration=_num(s, "duration", where, lo=0.0, lo_open=True),
@@ -211,11 +216,7 @@ def _parse_control(raw: Mapping[str, Any]) -> ControlParams:
     exc = tbl.get("excitation", {})
     if not isinstance(exc, dict):
         raise _fail("control.excitation", exc, "a table {amplitude, period, duty}")
-    for k in exc:
-        if k not in {"amplitude", "period", "duty"}:
-            raise ScenarioError(
-                f"control.excitation.{k}: unknown key; expected amplitude, period, duty"
-            )
+    check_keys(exc, "control.excitation", {"amplitude", "period", "duty"})
     duty = _num(exc, "duty", "control.excitation", default=0.8, lo=0.0)
     if duty > 1.0:
         raise _fail("control.excitation.duty", exc["duty"], "a fraction in [0, 1]")
@@ -294,11 +295,7 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
         where = f"obstacles[{k}]"
         if not isinstance(o, dict):
             raise _fail(where, o, "a table {position, radius, range}")
-        extra = set(o) - _SECTIONS["obstacles"]
-        if extra:
-            raise ScenarioError(
-                f"{where}.{sorted(extra)[0]}: unknown key; expected position, radius, range"
-            )
+        check_keys(o, where, _SECTIONS["obstacles"])
         pos.append(_vec(o.get("position"), f"{where}.position", 2))
         r = _num(o, "radius", where, default=0.3, lo=0.0, lo_open=True)
         R = _num(o, "range", where, default=1.2, lo=0.0, lo_open=True)

@@ -46,21 +46,8 @@ FIGURE = "sweep.png"
 RUNS = "runs"
 
 # The metric columns of results.csv, after run_id, the varied parameters, seed,
-# status and error. Names match metrics.json where they come from there.
-METRICS: tuple[str, ...] = (
-    "collisions",
-    "min_robot_distance",
-    "min_obstacle_distance",
-    "settle_time_s",
-    "rms_error_after_settle",
-    "freeze_share",
-    "max_abs_v",
-    "pose_age_p50_ms",
-    "pose_age_p99_ms",
-    "sense_act_p99_ms",
-    "wall_s",
-)
-_INT_COLUMNS = {"seed", "collisions"}
+# status and error: first those named as in metrics.json, then latency.json's
+# and the run's wall time.
 _FROM_METRICS = (
     "collisions",
     "min_robot_distance",
@@ -70,6 +57,14 @@ _FROM_METRICS = (
     "freeze_share",
     "max_abs_v",
 )
+METRICS: tuple[str, ...] = (
+    *_FROM_METRICS,
+    "pose_age_p50_ms",
+    "pose_age_p99_ms",
+    "sense_act_p99_ms",
+    "wall_s",
+)
+_INT_COLUMNS = {"seed", "collisions"}
 
 
 class SweepError(ValueError):

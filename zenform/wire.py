@@ -53,6 +53,7 @@ in a `DropCounter` instead.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import re
@@ -236,13 +237,18 @@ class Keys:
 
     def robot_of(self, key: str) -> int | None:
         """The robot id of a concrete robot key of THIS namespace, else None."""
-        prefix = f"{self.namespace}/robot/"
-        if not isinstance(key, str) or not key.startswith(prefix):
-            return None
-        rest = key[len(prefix) :].split("/")
-        if len(rest) != 2 or rest[1] not in ROBOT_LEAVES:
-            return None
-        return parse_robot_id(rest[0])
+        return _robot_of(self.namespace, key) if isinstance(key, str) else None
+
+
+@functools.lru_cache(maxsize=4096)  # heard on every message: see _key_robot
+def _robot_of(namespace: str, key: str) -> int | None:
+    prefix = f"{namespace}/robot/"
+    if not key.startswith(prefix):
+        return None
+    rest = key[len(prefix) :].split("/")
+    if len(rest) != 2 or rest[1] not in ROBOT_LEAVES:
+        return None
+    return parse_robot_id(rest[0])
 
 
 # ----------------------------------------------------------------------- checkers
@@ -602,24 +608,16 @@ def _header(cls: type[_Message], robot: Any, step: Any, t: Any, t_wall: Any, coe
     )
 
 
-# key → the robot id it names (-1: a robot key without a valid id, None: not a
-# robot key); a run has few keys, the bound only guards against a flood of
-# made-up ones
-_KEY_IDS: dict[str, int | None] = {}
-_KEY_IDS_MAX = 4096
-
-
+# cached: a run has a few keys, each heard many times; the bound only guards
+# against a flood of made-up ones
+@functools.lru_cache(maxsize=4096)
 def _key_robot(key: str) -> int | None:
-    try:
-        return _KEY_IDS[key]
-    except KeyError:
-        pass
-    kid = robot_id_in_key(key) if _is_robot_key(key) else None
-    value = (-1 if kid is None else kid) if _is_robot_key(key) else None
-    if len(_KEY_IDS) >= _KEY_IDS_MAX:
-        _KEY_IDS.clear()
-    _KEY_IDS[key] = value
-    return value
+    """The robot id a key names; -1 for a robot key without a valid id, None
+    for a key that is not a robot key."""
+    if not _is_robot_key(key):
+        return None
+    kid = robot_id_in_key(key)
+    return -1 if kid is None else kid
 
 
 def _check_key(cls: type[_Message], robot: int, key: str | None) -> None:
