@@ -28,7 +28,7 @@ venv: $(STAMP)
 # realtime at 1x (about 4.5 minutes here), then the summary and where the
 # report and the rerun recording are.
 demo: $(STAMP)
-	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --mode realtime --speed 1 \
+	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --run-mode realtime --speed 1 \
 		$(if $(DEMO_SET),--set $(DEMO_SET))
 
 

@@ -1,1 +1,1 @@
-"""`python -m agent`: one robot's agent process (see zenform.agent_node)."""
+"""`python -m agent`: one robot's agent process (see zenform.nodes.agent)."""

@@ -1,5 +1,6 @@
 import sys
 
-from zenform.cli import main
+from agent.main import add_args, identity, main
+from zenform.nodes.program import program_main
 
-sys.exit(main(["agent", *sys.argv[1:]]))
+sys.exit(program_main("agent", add_args, main, identity))

@@ -6,7 +6,12 @@ import argparse
 import sys
 import time
 
-from launch.proc import add_node_args, open_node_bus, stop_on_signals
+from zenform.config.scenario import load_scenario
+from zenform.config.settings import RunSettings
+from zenform.nodes.agent import AgentNode, claim_slot
+from zenform.nodes.program import add_node_args, open_node_bus, open_viz, run_node, stop_on_signals
+from zenform.transport.wire import Keys
+from zenform.transport.zenoh_bus import ZenohConfig
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -17,7 +22,6 @@ def add_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="robot id 0..N-1 (default: claim a free slot from worldsim)",
     )
-
     p.add_argument(
         "--ready-timeout",
         type=float,
@@ -26,24 +30,17 @@ def add_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def main(ns: argparse.Namespace) -> int:
-    from zenform.agent_node import AgentNode, claim_slot
-    from zenform.node import RunSettings
-    from zenform.runloop import serve
-    from zenform.scenario import load_scenario
-    from zenform.wire import Keys
+def identity(ns: argparse.Namespace) -> str:
+    return f"agent-{ns.robot}"
 
+
+def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)
     if ns.secure is not None and ns.robot is None and ns.identity is None:
         print("agent: --secure needs --robot (the certificate is per robot)", file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    bus = open_node_bus(ns, f"agent-{ns.robot}", ns.ready_timeout)
-    viz = None
-    if ns.rerun_id and (ns.rerun_save or ns.rerun_connect):
-        from zenform.rerun_log import open_logger  # only then: rerun is heavy
-
-        viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
+    bus = open_node_bus(ns, conf, ns.ready_timeout)
     robot = ns.robot
     if robot is None:  # an identical replica: ask worldsim which robot to be
         try:
@@ -53,25 +50,27 @@ def main(ns: argparse.Namespace) -> int:
             bus.close()
             return 1
         print(f"agent: claimed robot {robot}", file=sys.stderr, flush=True)
-    node = AgentNode(bus, Keys(ns.namespace), sc, robot, RunSettings(), viz=viz)
+    # the run's settings arrive in worldsim's start message; these are placeholders
+    node = AgentNode(bus, Keys(ns.namespace), sc, robot, RunSettings(), viz=open_viz(ns))
+    deadline = time.monotonic() + ns.ready_timeout
+    while not node.start(obstacle_timeout=1.0):
+        if stop.is_set() or time.monotonic() > deadline:
+            print(f"agent {robot}: worldsim did not answer", file=sys.stderr)
+            node.close()
+            bus.close()
+            return 1
 
-    try:
-        deadline = time.monotonic() + ns.ready_timeout
-        while not node.start(obstacle_timeout=1.0):
-            if stop.is_set() or time.monotonic() > deadline:
-                print(f"agent {ns.robot}: worldsim did not answer", file=sys.stderr)
-                return 1
-        serve(
-            node,
-            stop,
-            period=node.tick_period,
-            anchor=node.anchor,
-            finished=lambda: node.stopped,
-            stats=node.stats,
-        )
+    def flush() -> None:
         if node.stopped:
             time.sleep(0.3)  # let Zenoh flush the end-of-run summary before the session goes
-    finally:
-        node.close()
-        bus.close()
-    return 0
+
+    return run_node(
+        node,
+        bus,
+        stop,
+        period=node.tick_period,
+        anchor=node.anchor,
+        finished=lambda: node.stopped,
+        stats=node.stats,
+        after=flush,
+    )

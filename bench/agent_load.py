@@ -35,12 +35,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from launch.proc import child_env  # noqa: E402
-from zenform.agent_node import AgentNode  # noqa: E402
-from zenform.bus import Bus, InMemoryBus  # noqa: E402
-from zenform.node import RunSettings  # noqa: E402
-from zenform.scenario import Scenario, load_scenario  # noqa: E402
-from zenform.wire import Control, Keys, LeaderState, Obstacles, Pose, encode  # noqa: E402
-from zenform.zenoh_bus import loopback_endpoint, make_config, open_bus, start_router  # noqa: E402
+from zenform.config.scenario import Scenario, load_scenario  # noqa: E402
+from zenform.config.settings import RunSettings  # noqa: E402
+from zenform.nodes.agent import AgentNode  # noqa: E402
+from zenform.transport.base import Bus  # noqa: E402
+from zenform.transport.memory import InMemoryBus  # noqa: E402
+from zenform.transport.wire import Control, Keys, LeaderState, Obstacles, Pose, encode  # noqa: E402
+from zenform.transport.zenoh_bus import loopback_endpoint, make_config, open_bus, start_router  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 ROBOT = 3

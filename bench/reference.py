@@ -24,9 +24,9 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from zenform.scenario import Scenario, load_scenario, parse_scenario
-from zenform.seeding import rng_for
-from zenform.simulate import simulate
+from zenform.config.scenario import Scenario, load_scenario, parse_scenario
+from zenform.config.seeding import rng_for
+from zenform.law.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -57,8 +57,8 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from zenform.node import RunSettings
-from zenform.recording import read_events
+from zenform.config.settings import RunSettings
+from zenform.outputs.recording import read_events
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -353,8 +353,8 @@ def run_case(case: Case, scenario: Path, root: Path, timeout: float, every: floa
     launcher_log = work / "launcher.log"
     namespace = f"zenform/bench-{uuid.uuid4().hex[:12]}"
     argv = [
-        sys.executable, "-m", "zenform.cli", "run", str(scenario),
-        "--out", str(run_dir), "--mode", case.mode, "--speed", "1",
+        sys.executable, "-m", "launch.cli", "run", str(scenario),
+        "--out", str(run_dir), "--run-mode", case.mode, "--speed", "1",
         "--quiet", "--no-rerun", "--no-report", "--namespace", namespace,
         "--transport", case.transport,
         "--set", f"scenario.duration={case.duration:g}", "--set", f"scenario.dt={case.dt:g}",

@@ -1,5 +1,5 @@
 import sys
 
-from zenform.cli import main
+from launch.cli import main
 
 sys.exit(main(["run", *sys.argv[1:]]))

@@ -21,39 +21,54 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from launch.proc import (
-    Child,
+from launch.proc import Child, python_module, stop_children
+from zenform.config.faults import PROCESS_KINDS
+from zenform.config.scenario import load_scenario
+from zenform.config.settings import RunSettings
+from zenform.console import console, metrics_table, progress_bar
+from zenform.nodes.program import (
     add_run_settings_args,
+    add_scenario_args,
+    add_secure_arg,
     parse_robots,
-    python_module,
     settings_from_args,
-    stop_children,
     stop_on_signals,
 )
-from zenform.faults import PROCESS_KINDS, faults_of
+
+
+def _add_zenoh_config(p: argparse.ArgumentParser) -> None:
+    """-c/--config FILE and --cfg KEY:VALUE, with zenoh-python's meanings."""
+    p.add_argument(
+        "-c",
+        "--config",
+        dest="config",
+        default=None,
+        metavar="FILE",
+        help="a Zenoh JSON5 config file, handed to every process",
+    )
+    p.add_argument(
+        "--cfg",
+        dest="cfg",
+        action="append",
+        default=[],
+        metavar="KEY:VALUE",
+        help="a Zenoh config change for every process, e.g. "
+        "--cfg='transport/unicast/max_links:2' (repeatable)",
+    )
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    from zenform.cli import add_scenario_args
-
     add_scenario_args(p)
     p.add_argument(
         "--namespace", default=None, help="key prefix of the run (default zenform/run-<random>)"
     )
-    p.add_argument(
-        "-c",
-        "--cfg",
-        dest="cfg",
-        default=None,
-        metavar="FILE",
-        help="Zenoh JSON5 config file handed to every process",
-    )
+    _add_zenoh_config(p)
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
     _add_common(p)
     p.add_argument("--out", type=Path, default=Path("runs/run"), help="result folder")
-    add_run_settings_args(p, "--mode")
+    add_run_settings_args(p)
     p.add_argument(
         "-l",
         "--listen",
@@ -64,13 +79,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--robots", default=None, help="agents to start here, e.g. 0-7 (default all)")
     p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer live")
-    p.add_argument(
-        "--secure",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="run secured with a dir from `zenform secure init` (TLS, auth, ACL)",
-    )
+    add_secure_arg(p)
     p.add_argument("--no-rerun", action="store_true", help="do not record run.rrd")
     p.add_argument("--no-report", action="store_true", help="skip report.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -110,20 +119,14 @@ def add_agents_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robots", required=True, help="robot ids to run here, e.g. 8-14")
     p.add_argument("--log-dir", type=Path, default=None, help="per-agent logs")
     p.add_argument(
-        "--mode",
+        "--run-mode",
         dest="run_mode",
         choices=["lockstep", "realtime"],
         default="lockstep",
-        help="the run's mode (as given to zenform run): it picks the same Zenoh "
+        help="the run's clock (as given to zenform run): it picks the same Zenoh "
         "congestion control and batching, so a lost host never blocks the router",
     )
-    p.add_argument(
-        "--secure",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="a dir from `zenform secure init` (this host's agents' identities)",
-    )
+    add_secure_arg(p)
 
 
 def add_router_args(p: argparse.ArgumentParser) -> None:
@@ -135,7 +138,8 @@ def add_router_args(p: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="endpoint(s), default tcp/0.0.0.0:7447",
     )
-    p.add_argument("-c", "--cfg", dest="cfg", default=None, metavar="FILE", help="Zenoh config")
+    _add_zenoh_config(p)
+    add_secure_arg(p)
 
 
 def _client_endpoint(listen: str) -> str:
@@ -159,8 +163,10 @@ def _node_args(
         args += ["--connect", e]
     for o in ns.overrides:
         args += ["--set", o]
-    if ns.cfg:
-        args += ["--cfg", str(ns.cfg)]
+    if ns.config:
+        args += ["--config", str(ns.config)]
+    for item in ns.cfg:
+        args += ["--cfg", item]
     if getattr(ns, "secure", None) is not None:
         args += ["--secure", str(ns.secure)]
     return args
@@ -171,6 +177,16 @@ def _rerun_args(enabled: bool, rec_id: str, part: Path, url: str | None) -> list
         return []
     args = ["--rerun-id", rec_id, "--rerun-save", str(part)]
     return [*args, "--rerun-connect", url] if url else args
+
+
+def _settings_args(settings: RunSettings) -> list[str]:
+    """The run's settings as worldsim's flags; worldsim hands them to every process."""
+    args = ["--run-mode", settings.mode, "--speed", repr(settings.speed)]
+    args += ["--watchdog", repr(settings.watchdog), "--step-timeout", repr(settings.step_timeout)]
+    args += ["--start-timeout", repr(settings.start_timeout)]
+    if settings.control_rate is not None:
+        args += ["--control-rate", repr(settings.control_rate)]
+    return args
 
 
 def merge_rrd(parts: list[Path], out: Path) -> bool:
@@ -192,19 +208,18 @@ def merge_rrd(parts: list[Path], out: Path) -> bool:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from zenform.cli import console, metrics_table, progress_bar
-    from zenform.scenario import load_scenario
-    from zenform.wire import Control, Keys, safe_decode
-    from zenform.zenoh_bus import free_tcp_port, make_config, open_bus
+    from zenform.transport.wire import Control, Keys, safe_decode
+    from zenform.transport.zenoh_bus import free_tcp_port, make_config, open_bus, parse_cfg
 
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
+    settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
     if ns.transport == "memory":
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
 
     secure = None
     if ns.secure is not None:
-        from zenform.security import SecureLayout, secure_overrides
+        from zenform.transport.security import SecureLayout, secure_overrides
 
         secure = SecureLayout.load(ns.secure)  # its ACL is written for one namespace
         if ns.namespace and ns.namespace != secure.namespace:
@@ -226,14 +241,17 @@ def run(ns: argparse.Namespace) -> int:
     extra: dict[str, Any] = {"scouting/delay": 0}
     if secure is not None:
         extra.update(secure_overrides(secure, "router", "router"))
-    config = make_config("router", listen=listen, cfg_file=ns.cfg, multicast=False, extra=extra)
+    extra.update(parse_cfg(ns.cfg))
+    config = make_config(
+        "router", listen=listen, config_file=ns.config, multicast=False, extra=extra
+    )
     router = open_bus(config)
     connect = [_client_endpoint(listen[0])]
     stop = stop_on_signals()
 
     viewer_url = None
     if ns.viewer:
-        from zenform.rerun_log import spawn_viewer
+        from zenform.outputs.rerun_log import spawn_viewer
 
         viewer_url = spawn_viewer()
     rec_id = uuid.uuid4().hex
@@ -250,19 +268,8 @@ def run(ns: argparse.Namespace) -> int:
         *common,
         "--out",
         str(out),
-        "--run-mode",
-        ns.run_mode,
-        "--speed",
-        str(ns.speed),
-        "--watchdog",
-        str(ns.watchdog),
-        "--step-timeout",
-        str(ns.step_timeout),
-        "--start-timeout",
-        str(ns.start_timeout),
+        *_settings_args(settings),
     ]
-    if ns.control_rate:
-        world_args += ["--control-rate", str(ns.control_rate)]
     if ns.no_report:
         world_args.append("--no-report")
     world_args += _rerun_args(use_rerun, rec_id, parts_dir / "worldsim.rrd", viewer_url)
@@ -294,7 +301,7 @@ def run(ns: argparse.Namespace) -> int:
         with open(out / "pids.json", "w") as f:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
-        faults = FaultRunner(faults_of(sc), children, argvs, logs, out / "pids.json")
+        faults = FaultRunner(sc.faults, children, argvs, logs, out / "pids.json")
         interrupted = _watch(
             world, stop, status, lock, sc.n_steps, ns.quiet, progress_bar, faults.tick
         )
@@ -326,8 +333,7 @@ def run(ns: argparse.Namespace) -> int:
 
 def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     """worldsim, leader and agents as nodes of this process over the in-memory bus."""
-    from zenform.cli import console, metrics_table
-    from zenform.inproc import run_inproc
+    from zenform.nodes.inproc import run_inproc
 
     settings = settings_from_args(ns)
     world = run_inproc(
@@ -355,7 +361,6 @@ class FaultRunner:
         self.todo = [f for f in faults if f.kind in PROCESS_KINDS]
         self.resume: list[tuple[float, Child]] = []  # (sim time, stopped child) to SIGCONT
         self.children, self.argvs, self.logs, self.pids_file = children, argvs, logs, pids_file
-        self.done: list[str] = []
 
     def _child(self, name: str) -> Child | None:
         alive = [c for c in self.children if c.name == name and c.alive()]
@@ -385,11 +390,6 @@ class FaultRunner:
                 self.resume.append((f.at + f.duration, child))
             elif f.kind in ("restart_agent", "restart_leader"):
                 self._restart(name)
-            self.done.append(f.describe())
-
-    def finish(self) -> None:
-        for _, child in self.resume:  # never leave a process stopped
-            child.signal(signal.SIGCONT)
 
 
 def _watch(
@@ -444,8 +444,6 @@ def _watch(
 
 def agents(ns: argparse.Namespace) -> int:
     """Start agents for some robots here, joining a run whose router is elsewhere."""
-    from zenform.scenario import load_scenario
-
     sc = load_scenario(ns.scenario, ns.overrides)
     robots = parse_robots(ns.robots, sc.n_robots)
     if not ns.namespace:
@@ -475,14 +473,18 @@ def agents(ns: argparse.Namespace) -> int:
 
 def router(ns: argparse.Namespace) -> int:
     """A standalone Zenoh router (for runs spread over several hosts)."""
-    from zenform.zenoh_bus import make_config, open_bus
+    from zenform.transport.zenoh_bus import make_config, open_bus, parse_cfg
 
     stop = stop_on_signals()
     listen = ns.listen or ["tcp/0.0.0.0:7447"]
+    extra: dict[str, Any] = {"scouting/delay": 0}
+    if ns.secure is not None:
+        from zenform.transport.security import secure_overrides
+
+        extra.update(secure_overrides(ns.secure, "router", "router"))
+    extra.update(parse_cfg(ns.cfg))
     bus = open_bus(
-        make_config(
-            "router", listen=listen, cfg_file=ns.cfg, multicast=False, extra={"scouting/delay": 0}
-        )
+        make_config("router", listen=listen, config_file=ns.config, multicast=False, extra=extra)
     )
     print(f"zenoh router listening on {', '.join(listen)}", flush=True)
     try:

@@ -5,10 +5,10 @@
 
 `init` writes the CA, one TLS key/cert and password per identity (router,
 worldsim, leader, agent-0..agent-N-1), the router's usrpwd dictionary and its
-access-control section (see zenform.security). `config` prints (or writes,
+access-control section (see zenform.transport.security). `config` prints (or writes,
 chmod 600) one identity's Zenoh config as JSON: TLS, mTLS, user/password, the
 size limits and, for "router", the dictionary and the access control; use it
-with --cfg together with a tls/ endpoint.
+with -c/--config together with a tls/ endpoint.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from zenform.security import (
+from zenform.transport.security import (
     ROUTER,
     SecureLayout,
     init_secure_dir,

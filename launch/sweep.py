@@ -1,14 +1,14 @@
 """`zenform sweep`: run a scenario over a grid of values × seeds, in child processes.
 
     zenform sweep SCENARIO.toml --vary network.delay=0,0.05,0.1 --vary control.c2=0.3,0.5 \
-        --seeds 5 --out DIR [--runner simulate|run] [--mode lockstep|realtime] [--jobs N]
+        --seeds 5 --out DIR [--runner simulate|run] [--run-mode lockstep|realtime] [--jobs N]
 
-Every run is `python -m zenform.cli <runner> SCENARIO --out DIR/runs/<run_id> --set ...`
+Every run is `python -m launch.cli <runner> SCENARIO --out DIR/runs/<run_id> --set ...`
 in its own process group, with a per-run timeout. A run that fails (non-zero
 exit, timeout, no metrics.json) becomes a "failed" row of DIR/results.csv with
 the last lines of its output as the error; it never stops the sweep. Running
 the same command again resumes: finished runs are skipped, failed and missing
-ones are run (see `zenform.sweep` for the exact rule).
+ones are run (see `zenform.experiments.sweep` for the exact rule).
 
 Exit codes: 0 every run ok; 3 the sweep completed but some runs failed (their
 rows say why; summary.md lists them); 2 the sweep could not start (bad --vary
@@ -35,9 +35,12 @@ from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
-from zenform import sweep as sw
+from launch.proc import Child
+from zenform.console import console, error, progress_bar
+from zenform.experiments import sweep as sw
+from zenform.nodes.program import add_set_arg
 
 EXIT_SOME_FAILED = 3
 LOG = "runner.log"  # the child's stdout+stderr, inside its run folder
@@ -48,8 +51,6 @@ _BOX = "│┃┆└┌┏┗┡┢━─╭╰╞├┝┠"
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    from zenform.cli import add_set_arg
-
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument(
         "--vary",
@@ -74,7 +75,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
         help="simulate (central, fast) or run (distributed, one process per robot)",
     )
     p.add_argument(
-        "--mode",
+        "--run-mode",
         dest="run_mode",
         choices=["lockstep", "realtime"],
         default=None,
@@ -110,27 +111,29 @@ def add_args(p: argparse.ArgumentParser) -> None:
 class _Job:
     spec: sw.RunSpec
     run_dir: Path
-    proc: subprocess.Popen[bytes]
-    log: IO[bytes]
+    child: Child
     namespace: str | None
     started: float = field(default_factory=time.monotonic)
     killed_at: float | None = None  # monotonic time of the SIGTERM, if we stopped it
     reason: str = ""
 
+    @property
+    def proc(self) -> subprocess.Popen[bytes]:
+        return self.child.proc
+
     def signal(self, sig: int) -> None:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.proc.pid, sig)
+        self.child.signal(sig)
 
 
 def _argv(
     ns: argparse.Namespace, spec: sw.RunSpec, run_dir: Path, namespace: str | None
 ) -> list[str]:
-    argv = [sys.executable, "-m", "zenform.cli", ns.runner, str(ns.scenario)]
+    argv = [sys.executable, "-m", "launch.cli", ns.runner, str(ns.scenario)]
     argv += ["--out", str(run_dir)]
     for o in [*ns.overrides, *spec.overrides()]:
         argv += ["--set", o]
     if ns.runner == "run":
-        argv += ["--quiet", "--no-rerun", "--mode", ns.run_mode or "lockstep"]
+        argv += ["--quiet", "--no-rerun", "--run-mode", ns.run_mode or "lockstep"]
         argv += ["--transport", ns.transport]
 
         if namespace:
@@ -152,16 +155,8 @@ def _start(ns: argparse.Namespace, spec: sw.RunSpec, out: Path) -> _Job:
     shutil.rmtree(run_dir, ignore_errors=True)  # a retry starts clean: no stale metrics
     run_dir.mkdir(parents=True)
     namespace = f"zenform/sweep-{uuid.uuid4().hex[:10]}" if ns.runner == "run" else None
-    log = open(run_dir / LOG, "wb")  # noqa: SIM115 - closed in _finish
-    proc = subprocess.Popen(
-        _argv(ns, spec, run_dir, namespace),
-        stdin=subprocess.DEVNULL,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-        env=_env(),
-    )
-    return _Job(spec, run_dir, proc, log, namespace)
+    child = Child(spec.run_id, _argv(ns, spec, run_dir, namespace), run_dir / LOG, _env(), "wb")
+    return _Job(spec, run_dir, child, namespace)
 
 
 def _kill_orphans(job: _Job) -> None:
@@ -208,7 +203,7 @@ def _reap(job: _Job) -> None:
     with contextlib.suppress(subprocess.TimeoutExpired):
         job.proc.wait(timeout=10)
     _kill_orphans(job)
-    job.log.close()
+    job.child.close_log()
 
 
 def _finish(job: _Job) -> dict[str, Any]:
@@ -275,7 +270,7 @@ def _check_config(out: Path, cfg: dict[str, Any]) -> None:
 
 
 def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
-    from zenform.scenario import ScenarioError, apply_overrides
+    from zenform.config.scenario import ScenarioError, apply_overrides
 
     if ns.runner == "simulate" and ns.run_mode is not None:
         raise sw.SweepError("--mode: expected only with --runner run (simulate has no mode)")
@@ -311,12 +306,11 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
 
 
 def main(ns: argparse.Namespace) -> int:
-    from zenform.cli import console, progress_bar
 
     try:
         varies, specs = _setup(ns)
     except sw.SweepError as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        error(str(exc))
         return 2
     out: Path = ns.out
     cols = sw.columns(varies)

@@ -1,1 +1,1 @@
-"""`python -m leader`: the virtual leader process (see zenform.leader_node)."""
+"""`python -m leader`: the virtual leader process (see zenform.nodes.leader)."""

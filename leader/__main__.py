@@ -1,5 +1,6 @@
 import sys
 
-from zenform.cli import main
+from leader.main import add_args, identity, main
+from zenform.nodes.program import program_main
 
-sys.exit(main(["leader", *sys.argv[1:]]))
+sys.exit(program_main("leader", add_args, main, identity))

@@ -4,37 +4,29 @@ from __future__ import annotations
 
 import argparse
 
-from launch.proc import add_node_args, open_node_bus, stop_on_signals
+from zenform.config.scenario import load_scenario
+from zenform.config.settings import RunSettings
+from zenform.nodes.leader import LeaderNode
+from zenform.nodes.program import add_node_args, open_node_bus, open_viz, run_node, stop_on_signals
+from zenform.transport.wire import Keys
+from zenform.transport.zenoh_bus import ZenohConfig
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
     add_node_args(p)
 
 
-def main(ns: argparse.Namespace) -> int:
-    from zenform.leader_node import LeaderNode
-    from zenform.node import RunSettings
-    from zenform.runloop import serve
-    from zenform.scenario import load_scenario
-    from zenform.wire import Keys
+def identity(ns: argparse.Namespace) -> str:
+    return "leader"
 
+
+def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)
     stop = stop_on_signals()
-    bus = open_node_bus(ns, "leader")
-    from zenform.rerun_log import open_logger
-
-    viz = open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
-    node = LeaderNode(bus, Keys(ns.namespace), sc, RunSettings(), viz=viz)
-    try:
-        node.start()
-        serve(
-            node,
-            stop,
-            period=node.tick_period,
-            anchor=node.anchor,
-            finished=lambda: node.stopped,
-        )
-    finally:
-        node.close()
-        bus.close()
-    return 0
+    bus = open_node_bus(ns, conf)
+    # the run's settings arrive in worldsim's start message; these are placeholders
+    node = LeaderNode(bus, Keys(ns.namespace), sc, RunSettings(), viz=open_viz(ns))
+    node.start()
+    return run_node(
+        node, bus, stop, period=node.tick_period, anchor=node.anchor, finished=lambda: node.stopped
+    )

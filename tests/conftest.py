@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from zenform.scenario import Scenario, parse_scenario
+from zenform.config.scenario import Scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -47,7 +47,7 @@ def small() -> Scenario:
 def launch_run(args: list[str]) -> subprocess.Popen[bytes]:
     """`zenform run ARGS` as a child in its own process group."""
     return subprocess.Popen(
-        [sys.executable, "-m", "zenform.cli", "run", *args],
+        [sys.executable, "-m", "launch.cli", "run", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         start_new_session=True,

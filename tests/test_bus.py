@@ -1,4 +1,4 @@
-"""zenform.bus: key-expression matching and InMemoryBus semantics."""
+"""zenform.transport.memory: key-expression matching and InMemoryBus semantics."""
 
 from __future__ import annotations
 
@@ -9,17 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zenform.bus import (
+from zenform.transport.base import (
     Bus,
     BusClosedError,
-    InMemoryBus,
-    InMemoryHub,
     Subscription,
     is_concrete,
     keyexpr_intersects,
     keyexpr_matches,
 )
-from zenform.wire import Keys
+from zenform.transport.memory import InMemoryBus, InMemoryHub
+from zenform.transport.wire import Keys
 
 K = Keys("zenform/t")
 

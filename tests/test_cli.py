@@ -4,9 +4,9 @@ import tomllib
 import numpy as np
 import tomli_w
 
+from launch.cli import build_parser, main
 from tests.conftest import small_raw
-from zenform.cli import build_parser, main
-from zenform.simulate import Trajectory
+from zenform.law.simulate import Trajectory
 
 
 def _write(tmp_path, raw):

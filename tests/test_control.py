@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zenform.control import (
+from zenform.law.control import (
     ControlParams,
     FreezeState,
     PairSet,
@@ -98,7 +98,7 @@ def test_gradient_points_toward_the_body_inside_the_range_only(px, py, bx, by):
         assert inside[0] == (dist < R)
 
 
-# --- frames and the sign of the avoidance (NOTES.md) ---
+# --- frames and the sign of the avoidance (docs/paper-notes.md) ---
 
 
 def test_robot_frame_transform():

@@ -21,8 +21,8 @@ from typing import Any
 
 import pytest
 
-from zenform.cli import build_parser
-from zenform.scenario import load_scenario
+from launch.cli import build_parser
+from zenform.config.scenario import load_scenario
 
 yaml = pytest.importorskip("yaml")
 jsonschema = pytest.importorskip("jsonschema")
@@ -579,7 +579,7 @@ def test_dockerignore_keeps_the_build_inputs_and_drops_the_rest():
 
 def test_entry_points_exist():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    assert project["scripts"]["zenform"] == "zenform.cli:main"
+    assert project["scripts"]["zenform"] == "launch.cli:main"
     for module in ("agent", "worldsim", "leader", "launch"):
         assert (ROOT / module / "__main__.py").is_file(), module
 

@@ -11,11 +11,12 @@ import pytest
 import tomli_w
 
 from tests.conftest import SCENARIOS, finish_run, launch_run, small_raw
-from zenform.faults import faults_of, parse_faults, partitioned, pose_feed_cut
-from zenform.inproc import run_inproc
-from zenform.node import RunSettings
-from zenform.recording import load_record, read_events
-from zenform.scenario import ScenarioError, load_scenario, parse_scenario
+from zenform.config.faults import parse_faults
+from zenform.config.scenario import ScenarioError, load_scenario, parse_scenario
+from zenform.config.settings import RunSettings
+from zenform.experiments.faults import partitioned, pose_feed_cut
+from zenform.nodes.inproc import run_inproc
+from zenform.outputs.recording import load_record, read_events
 
 
 @pytest.mark.parametrize(
@@ -46,7 +47,7 @@ def test_bad_faults_are_named(fault, message):
 
 
 def test_paper_faults_scenario_has_every_fault_once():
-    faults = faults_of(load_scenario(SCENARIOS / "paper-faults.toml"))
+    faults = load_scenario(SCENARIOS / "paper-faults.toml").faults
     kinds = sorted(f.kind for f in faults)
     assert kinds == sorted(
         [
@@ -127,7 +128,7 @@ def test_process_faults_for_real(tmp_path: Path) -> None:
             str(f),
             "--out",
             str(out),
-            "--mode",
+            "--run-mode",
             "realtime",
             "--quiet",
             "--no-rerun",

@@ -17,17 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.conftest import small_raw
-from zenform.impair import (
-    KINDS,
-    PERFECT,
-    DelayQueue,
-    Impairment,
-    LinkParams,
-    NetworkConfig,
-    network_of,
-    parse_network,
-)
-from zenform.scenario import ScenarioError, apply_overrides, parse_scenario
+from zenform.config.network import KINDS, PERFECT, LinkParams, NetworkConfig, parse_network
+from zenform.config.scenario import ScenarioError, apply_overrides, parse_scenario
+from zenform.experiments.impair import DelayQueue, Impairment
 
 Z = 4.0  # tolerance in standard errors
 
@@ -42,7 +34,7 @@ def draw(
     sender: int | None = 1,
 ) -> list[list[float]]:
     imp = Impairment(parse_network(raw), seed, receiver)
-    return [imp.deliveries(kind, sender, 0.01 * k) for k in range(n)]
+    return [imp.deliveries(kind, sender) for k in range(n)]
 
 
 def binom_tol(p: float, n: int) -> float:
@@ -193,7 +185,7 @@ def test_scenario_section_and_set_overrides() -> None:
     raw = small_raw(n=4)
     raw["network"] = {"delay": 0.05, "robots": {"3": {"loss": 0.2}}}
     sc = parse_scenario(apply_overrides(raw, ["network.robots.3.loss=0.5", "network.jitter=0.01"]))
-    cfg = network_of(sc)
+    cfg = sc.network
     assert cfg.params("leader", 3, None) == LinkParams(delay=0.05, jitter=0.01, loss=0.5)
     # a scenario is rejected when it is read, not later in a running process
     with pytest.raises(ScenarioError, match=r"^network\.delay = -1: expected a number >= 0"):
@@ -378,7 +370,7 @@ def test_reorder_produces_out_of_order_deliveries_realtime() -> None:
     order: list[int] = []
     for k in range(n):
         now = k * dt
-        q.push(k, now, imp.deliveries("neighbour_pose", 1, now))
+        q.push(k, now, imp.deliveries("neighbour_pose", 1))
         order += q.pop_due(now)
     order += q.pop_due(math.inf)
     assert sorted(order) == list(range(n))
@@ -419,9 +411,9 @@ FULL = {
 def _interleaved(imp: Impairment, n: int) -> list[list[float]]:
     out = []
     for k in range(n):
-        out.append(imp.deliveries("neighbour_pose", 1 + k % 3, 0.0))
+        out.append(imp.deliveries("neighbour_pose", 1 + k % 3))
         if k % 5 == 0:
-            out.append(imp.deliveries("leader", None, 0.0))
+            out.append(imp.deliveries("leader", None))
     return out
 
 
@@ -437,19 +429,19 @@ def test_same_seed_same_sequence_different_seed_or_receiver_different() -> None:
 def test_streams_are_independent() -> None:
     cfg = parse_network(FULL)
     alone = Impairment(cfg, 5, 0)
-    b_alone = [alone.deliveries("neighbour_pose", 2, 0.0) for _ in range(2000)]
+    b_alone = [alone.deliveries("neighbour_pose", 2) for _ in range(2000)]
     mixed = Impairment(cfg, 5, 0)
     b_mixed = []
     for k in range(2000):
         for _ in range(k % 4):  # an irregular amount of traffic on other streams
-            mixed.deliveries("neighbour_pose", 1, 0.0)
-            mixed.deliveries("neighbour_pose", 3, 0.0)
-            mixed.deliveries("own_pose", None, 0.0)
-        b_mixed.append(mixed.deliveries("neighbour_pose", 2, 0.0))
+            mixed.deliveries("neighbour_pose", 1)
+            mixed.deliveries("neighbour_pose", 3)
+            mixed.deliveries("own_pose", None)
+        b_mixed.append(mixed.deliveries("neighbour_pose", 2))
     assert b_mixed == b_alone
     # a stream first used late starts where a fresh one starts
     fresh = Impairment(cfg, 5, 0)
-    assert alone.deliveries("neighbour_pose", 1, 0.0) == fresh.deliveries("neighbour_pose", 1, 0.0)
+    assert alone.deliveries("neighbour_pose", 1) == fresh.deliveries("neighbour_pose", 1)
 
 
 def test_overriding_another_stream_leaves_this_one_alone() -> None:
@@ -495,7 +487,7 @@ def test_lockstep_is_seeded_like_realtime() -> None:
     cfg = parse_network(FULL)
     a, b = Impairment(cfg, 4, 1), Impairment(cfg, 4, 1)
     for _ in range(3000):
-        d = a.deliveries("neighbour_pose", 0, 0.0)
+        d = a.deliveries("neighbour_pose", 0)
         s = b.deliveries_steps("neighbour_pose", 0, 0.01)
         assert s == [math.ceil(x / 0.01 - 1e-9) for x in d]
     with pytest.raises(ValueError, match="dt"):
@@ -517,7 +509,7 @@ def test_perfect_config_delivers_everything_at_once(raw: dict[str, Any] | None) 
         assert imp.is_perfect
         for kind in KINDS:
             for sender in (None, 0, 2):
-                assert all(imp.deliveries(kind, sender, 0.0) == [0.0] for _ in range(50))
+                assert all(imp.deliveries(kind, sender) == [0.0] for _ in range(50))
                 assert imp.deliveries_steps(kind, sender, 0.01) == [0]
 
 
@@ -624,4 +616,4 @@ def test_impairment_rejects_bad_arguments() -> None:
     with pytest.raises(ValueError, match="receiver"):
         Impairment(cfg, 0, -3)
     with pytest.raises(ValueError, match="unknown message kind"):
-        Impairment(cfg, 0, 0).deliveries("odom", None, 0.0)
+        Impairment(cfg, 0, 0).deliveries("odom", None)

@@ -3,8 +3,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zenform.kinematics import integrate_unicycle, wrap_angle
-from zenform.leader import LeaderPlan, Segment
+from zenform.law.kinematics import integrate_unicycle, wrap_angle
+from zenform.law.leader import LeaderPlan, Segment
 
 
 def rk4(pose: np.ndarray, v: float, w: float, dt: float, n: int) -> np.ndarray:

@@ -35,9 +35,9 @@ import pytest
 import tomli_w
 
 from tests.conftest import ROOT, small_raw
-from zenform.recording import load_record, read_events
-from zenform.scenario import load_scenario, parse_scenario
-from zenform.simulate import Trajectory
+from zenform.config.scenario import load_scenario, parse_scenario
+from zenform.law.simulate import Trajectory
+from zenform.outputs.recording import load_record, read_events
 
 pytestmark = pytest.mark.zenoh
 
@@ -131,7 +131,7 @@ class Procs:
         with open(log, "wb") as f:
             # `ip netns exec` execs the command: the pid is the python process's
             proc = subprocess.Popen(
-                ["ip", "netns", "exec", netns, sys.executable, "-m", "zenform.cli", *args],
+                ["ip", "netns", "exec", netns, sys.executable, "-m", "launch.cli", *args],
                 stdin=subprocess.DEVNULL,
                 stdout=f,
                 stderr=subprocess.STDOUT,
@@ -247,7 +247,7 @@ def _scenario(tmp_path: Path) -> Path:
 
 def _zenoh_cfg(tmp_path: Path) -> Path:
     """Every process's Zenoh config: a short lease, multicast scouting off (with
-    --cfg the file decides scouting, and Zenoh's own default is on)."""
+    -c/--config the file decides scouting, and Zenoh's own default is on)."""
     path = tmp_path / "zenoh.json5"
     path.write_text(
         "{\n"
@@ -276,12 +276,12 @@ def _start(net: Net, procs: Procs, tmp_path: Path, remote: str = "agents") -> Se
     sc, cfg = _scenario(tmp_path), _zenoh_cfg(tmp_path)
     out = tmp_path / "run"
     namespace = f"zenform/mh-{os.getpid()}-{next(_seq)}"
-    common = ["--namespace", namespace, "--cfg", str(cfg)]
+    common = ["--namespace", namespace, "--config", str(cfg)]
     world = procs.start(
         "world",
         net.world,
         [
-            *("run", str(sc), "--out", str(out), "--mode", "realtime"),
+            *("run", str(sc), "--out", str(out), "--run-mode", "realtime"),
             *("--listen", f"tcp/{WORLD_IP}:{PORT}", "--robots", "0-1"),
             *("--watchdog", str(WATCHDOG), "--start-timeout", "60"),
             *("--quiet", "--no-rerun", "--no-report", *common),
@@ -292,7 +292,7 @@ def _start(net: Net, procs: Procs, tmp_path: Path, remote: str = "agents") -> Se
     for side, netns, robots in (("a", net.a, (2, 3)), ("b", net.b, (4, 5))):
         if remote == "agents":
             ids = f"{robots[0]}-{robots[-1]}"
-            args = ["agents", str(sc), *connect, "--robots", ids, "--mode", "realtime", *common]
+            args = ["agents", str(sc), *connect, "--robots", ids, "--run-mode", "realtime", *common]
             hosts[side].append(
                 procs.start(f"host-{side}", netns, [*args, "--log-dir", str(procs.logs)])
             )
@@ -357,7 +357,7 @@ def test_three_hosts_run_to_convergence(net: Net, procs: Procs, tmp_path: Path) 
     assert not lost, lost
 
 
-# `zenform agents --mode realtime` publishes as `zenform run`'s own realtime
+# `zenform agents --run-mode realtime` publishes as `zenform run`'s own realtime
 # agents do (congestion DROP, batched). With BLOCK (lockstep's setting) a dead
 # host's link stalls the router's forwarding at once (zenoh issue #1876), which
 # is why realtime runs must never use it.

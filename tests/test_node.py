@@ -1,4 +1,4 @@
-"""zenform.node: the Histogram of latencies and the Inbox."""
+"""zenform.nodes.node: the Histogram of latencies and the Inbox."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zenform.node import Histogram, Inbox
+from zenform.nodes.inbox import Inbox
+from zenform.outputs.histogram import Histogram
 
 
 def test_histogram_quantiles_within_one_percent_across_flushes() -> None:

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from tests.conftest import small_raw
-from zenform.agent_node import AgentNode
-from zenform.bus import InMemoryBus
-from zenform.inproc import run_inproc
-from zenform.node import RunSettings
-from zenform.recording import load_record, read_events
-from zenform.scenario import parse_scenario
-from zenform.simulate import Trajectory, simulate
-from zenform.wire import Control, Keys, Obstacles, Pose, encode
-from zenform.world_node import WorldNode
+from zenform.config.scenario import parse_scenario
+from zenform.config.settings import RunSettings
+from zenform.law.simulate import Trajectory, simulate
+from zenform.nodes.agent import AgentNode
+from zenform.nodes.inproc import run_inproc
+from zenform.nodes.world import WorldNode
+from zenform.outputs.recording import load_record, read_events
+from zenform.transport.memory import InMemoryBus
+from zenform.transport.wire import Control, Keys, Obstacles, Pose, encode
 
 
 def test_lockstep_equals_the_reference_simulator(tmp_path):
@@ -211,7 +211,7 @@ def test_without_a_leader_agents_hold_their_reference(tmp_path):
 
 
 def test_slot_claims_never_share_a_slot_and_free_slots_return(tmp_path):
-    from zenform.agent_node import claim_slot
+    from zenform.nodes.agent import claim_slot
 
     hub = InMemoryBus.create_hub()
     sc = parse_scenario(small_raw(n=3))

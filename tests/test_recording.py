@@ -6,7 +6,7 @@ import textwrap
 
 import numpy as np
 
-from zenform.recording import Recorder, load_record, read_events
+from zenform.outputs.recording import Recorder, load_record, read_events
 
 
 def _row(n, k):
@@ -46,7 +46,7 @@ def test_a_killed_writer_leaves_a_readable_prefix(tmp_path):
     # a child process records forever; SIGKILL it mid-run and read what it left
     code = textwrap.dedent(f"""
         import numpy as np, sys, time
-        from zenform.recording import Recorder
+        from zenform.outputs.recording import Recorder
         rec = Recorder({str(tmp_path)!r}, n=2, chunk=5)
         k = 0
         while True:

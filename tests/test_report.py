@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from zenform.metrics import compute_metrics
-from zenform.report import (
+from zenform.config.scenario import Scenario, parse_scenario
+from zenform.law.simulate import Trajectory, simulate
+from zenform.outputs.metrics import compute_metrics
+from zenform.outputs.report import (
     DPI,
     FIGSIZE,
     INFO_LABEL,
@@ -21,8 +23,6 @@ from zenform.report import (
     unwrapped_headings,
     write_report,
 )
-from zenform.scenario import Scenario, parse_scenario
-from zenform.simulate import Trajectory, simulate
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 WIDTH, HEIGHT = 1620, 1800  # 18 × 20 in at 90 dpi
@@ -110,7 +110,7 @@ def test_figure_axes_and_titles(tiny):
     fig = build_figure(tr, sc, m)
     axes = data_axes(fig)
     assert len(axes) == 11
-    assert [ax.get_title(loc="left") for ax in axes] == EXPECTED_TITLES
+    assert [ax.get_title(loc="left") for ax in axes] == list(PANEL_TITLES)
     info = [ax for ax in fig.axes if ax.get_label() == INFO_LABEL]
     assert len(info) == 1 and not info[0].axison
     assert "collisions" in info[0].texts[0].get_text()

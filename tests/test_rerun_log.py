@@ -1,4 +1,4 @@
-"""zenform.rerun_log: write .rrd files and read them back with rerun.chunk.RrdReader.
+"""zenform.outputs.rerun_log: write .rrd files and read them back with rerun.chunk.RrdReader.
 
 rerun 0.41 has no `rerun.dataframe` module any more (its load_recording /
 Recording API was deprecated in 0.32 and removed); `rerun.chunk.RrdReader`
@@ -21,7 +21,9 @@ import pyarrow as pa
 import pytest
 
 from tests.conftest import small_raw
-from zenform.rerun_log import (
+from zenform.config.scenario import Scenario, parse_scenario
+from zenform.law.simulate import Trajectory, simulate
+from zenform.outputs.rerun_log import (
     APPLICATION_ID,
     FROZEN_COLOR,
     TIMELINE,
@@ -29,8 +31,6 @@ from zenform.rerun_log import (
     RerunLogger,
     new_recording_id,
 )
-from zenform.scenario import Scenario, parse_scenario
-from zenform.simulate import Trajectory, simulate
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 
@@ -282,7 +282,7 @@ def test_connect_url_tees_to_file(tmp_path: Path) -> None:
 
 
 def test_trail_ring_buffer_keeps_last_points() -> None:
-    from zenform.rerun_log import _Trail
+    from zenform.outputs.rerun_log import _Trail
 
     trail = _Trail(4)
     for k in range(23):  # wraps the 8-slot buffer several times

@@ -19,12 +19,12 @@ import pytest
 import tomli_w
 
 from tests.conftest import SCENARIOS, finish_run, launch_run, small_raw
-from zenform.metrics import compute_metrics
-from zenform.recording import load_record, read_events
-from zenform.scenario import load_scenario
-from zenform.simulate import Trajectory, simulate
-from zenform.wire import Keys, Pose, encode
-from zenform.zenoh_bus import free_tcp_port, make_config, open_bus
+from zenform.config.scenario import load_scenario
+from zenform.law.simulate import Trajectory, simulate
+from zenform.outputs.metrics import compute_metrics
+from zenform.outputs.recording import load_record, read_events
+from zenform.transport.wire import Keys, Pose, encode
+from zenform.transport.zenoh_bus import free_tcp_port, make_config, open_bus
 
 pytestmark = pytest.mark.zenoh
 
@@ -53,7 +53,7 @@ def tiny(tmp_path: Path) -> Path:
 
 def test_lockstep_run_equals_the_reference_simulator(tmp_path: Path, tiny: Path) -> None:
     out = tmp_path / "run"
-    p = _launch([str(tiny), "--out", str(out), "--mode", "lockstep", "--quiet"])
+    p = _launch([str(tiny), "--out", str(out), "--run-mode", "lockstep", "--quiet"])
     code, log = _finish(p, 120)
     assert code == 0, log
     ref = simulate(load_scenario(tiny))
@@ -88,7 +88,7 @@ def _long_realtime_run(tmp_path: Path, chunks: int) -> tuple[subprocess.Popen[by
     f = tmp_path / "long.toml"
     f.write_text(tomli_w.dumps(small_raw(n=3, duration=600.0, dt=0.02)))
     out = tmp_path / "run"
-    p = _launch([str(f), "--out", str(out), "--mode", "realtime", "--quiet", "--no-report"])
+    p = _launch([str(f), "--out", str(out), "--run-mode", "realtime", "--quiet", "--no-report"])
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         if len(list((out / "record").glob("chunk-*.npz"))) >= chunks:
@@ -123,7 +123,7 @@ def test_malformed_messages_on_the_run_keys_are_counted_and_ignored(tmp_path: Pa
             str(f),
             "--out",
             str(out),
-            "--mode",
+            "--run-mode",
             "lockstep",
             "--quiet",
             "--no-report",
@@ -173,12 +173,16 @@ def test_two_namespaces_never_cross(tmp_path: Path) -> None:
         for i in range(5):
             c.publish(kb.pose(i), b"x")
             c.publish(kb.cmd(i), b"x")
-        c.publish(ka.pose(0), b"x")  # the control: run a's own key does arrive
-        deadline = time.monotonic() + 5
+        # the control: run a's own key does arrive (re-sent until it does, bounded:
+        # the first put after matching can race the route; crossing is what is tested)
+        deadline = time.monotonic() + 10
         while not seen and time.monotonic() < deadline:
-            time.sleep(0.02)
+            c.publish(ka.pose(0), b"x")
+            time.sleep(0.1)
+        for i in range(5):  # run b's keys again, now that the route surely stands
+            c.publish(kb.pose(i), b"x")
         time.sleep(0.3)
-        assert seen == [ka.pose(0)]
+        assert seen and set(seen) == {ka.pose(0)}
     finally:
         for bus in (c, b, a):
             bus.close()
@@ -205,7 +209,7 @@ def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path
             f"control.v_max={PAPER_REALTIME_V_MAX}",
             "--out",
             str(out),
-            "--mode",
+            "--run-mode",
             "realtime",
             "--speed",
             "1",
@@ -232,7 +236,7 @@ def test_killing_worldsim_mid_run_leaves_a_prefix_that_report_rebuilds(tmp_path:
 
     assert _no_process_left(pids) == []
     rebuilt = subprocess.run(
-        [sys.executable, "-m", "zenform.cli", "report", str(out)], capture_output=True, timeout=120
+        [sys.executable, "-m", "launch.cli", "report", str(out)], capture_output=True, timeout=120
     )
     assert rebuilt.returncode == 0, rebuilt.stderr.decode()[-2000:]
     m = json.loads((out / "metrics.json").read_text())

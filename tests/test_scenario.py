@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.conftest import SCENARIOS, small_raw
-from zenform.scenario import (
+from zenform.config.scenario import (
     ScenarioError,
     apply_overrides,
     dump_scenario,

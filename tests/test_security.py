@@ -1,4 +1,4 @@
-"""zenform.security and `zenform secure`: generated files, and what the router enforces.
+"""zenform.transport.security and `zenform secure`: generated files, and what the router enforces.
 
 The pure tests check the generated layout: file modes, certificates (CN,
 subjectAltName, signed by the run's CA), the usrpwd dictionary, the ACL and
@@ -61,14 +61,14 @@ from cryptography.x509.oid import NameOID
 
 from launch import secure as secure_cli
 from tests.conftest import finish_run, launch_run, small_raw
-from zenform import security as S
-from zenform.agent_node import AgentNode
-from zenform.leader_node import LeaderNode
-from zenform.node import RunSettings
-from zenform.scenario import parse_scenario
-from zenform.wire import MAX_PAYLOAD, Keys
-from zenform.world_node import WorldNode
-from zenform.zenoh_bus import ZenohBus, free_tcp_port, make_config, open_bus, start_router
+from zenform.config.scenario import parse_scenario
+from zenform.config.settings import RunSettings
+from zenform.nodes.agent import AgentNode
+from zenform.nodes.leader import LeaderNode
+from zenform.nodes.world import WorldNode
+from zenform.transport import security as S
+from zenform.transport.wire import MAX_PAYLOAD, Keys
+from zenform.transport.zenoh_bus import ZenohBus, free_tcp_port, make_config, open_bus, start_router
 
 NS = "zenform/sectest"
 K = Keys(NS)
@@ -531,12 +531,12 @@ def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
     import numpy as np
     import tomli_w
 
-    from zenform.simulate import Trajectory
+    from zenform.law.simulate import Trajectory
 
     f = tmp_path / "s.toml"
     f.write_text(tomli_w.dumps(small_raw(n=3, duration=2.0, obstacles=[[-2.0, 0.0]])))
     sec = tmp_path / "secure"
-    cli = [sys.executable, "-m", "zenform.cli"]
+    cli = [sys.executable, "-m", "launch.cli"]
     subprocess.run(
         [*cli, "secure", "init", str(sec), "--robots", "3", "--namespace", "zenform/secured"],
         check=True,
@@ -546,7 +546,7 @@ def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
     runs = {}
     for name, extra in (("open", []), ("secure", ["--secure", str(sec)])):
         out = tmp_path / name
-        args = [str(f), "--out", str(out), "--mode", "lockstep", "--quiet", "--no-report"]
+        args = [str(f), "--out", str(out), "--run-mode", "lockstep", "--quiet", "--no-report"]
         code, log = finish_run(launch_run([*args, "--no-rerun", *extra]), 180)
         assert code == 0, log[-2000:]
         runs[name] = Trajectory.load(out / "trajectory.npz")

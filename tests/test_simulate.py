@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import SCENARIOS, small_raw
-from zenform.metrics import compute_metrics, position_error
-from zenform.scenario import load_scenario, parse_scenario
-from zenform.simulate import Trajectory, simulate
+from zenform.config.scenario import load_scenario, parse_scenario
+from zenform.law.simulate import Trajectory, simulate
+from zenform.outputs.metrics import compute_metrics, position_error
 
 
 def test_free_formation_converges():

@@ -17,8 +17,8 @@ import tomli_w
 from launch.sweep import EXIT_SOME_FAILED, build_parser
 from launch.sweep import main as sweep_main
 from tests.conftest import ROOT, small_raw
-from zenform import sweep as sw
-from zenform.scenario import apply_overrides
+from zenform.config.scenario import apply_overrides
+from zenform.experiments import sweep as sw
 
 # --- parse_vary -------------------------------------------------------------------
 
@@ -288,7 +288,7 @@ def test_sweep_setup_errors_exit_2(tmp_path, capsys):
     assert _sweep(str(f), "--vary", "control.c2", "--out", str(tmp_path / "a")) == 2
     assert '--vary "control.c2": expected KEY=V1,V2,...' in capsys.readouterr().err
     assert _sweep(str(tmp_path / "nope.toml"), "--out", str(tmp_path / "b")) == 2
-    assert _sweep(str(f), "--mode", "realtime", "--out", str(tmp_path / "c")) == 2
+    assert _sweep(str(f), "--run-mode", "realtime", "--out", str(tmp_path / "c")) == 2
     assert not (tmp_path / "a").exists()
 
 

@@ -1,4 +1,4 @@
-"""zenform.wire: keys, round trips, every validation branch, and fuzzing."""
+"""zenform.transport.wire: keys, round trips, every validation branch, and fuzzing."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from zenform import wire
-from zenform.wire import (
+from zenform.transport import wire
+from zenform.transport.wire import (
     MAX_OBSTACLES,
     MAX_PAYLOAD,
     MAX_TELEMETRY_ITEMS,

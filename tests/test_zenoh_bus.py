@@ -1,4 +1,4 @@
-"""zenform.zenoh_bus over real Zenoh sessions on 127.0.0.1 (embedded router).
+"""zenform.transport.zenoh_bus over real Zenoh sessions on 127.0.0.1 (embedded router).
 
 Every wait is a poll with a deadline; every session is closed in teardown.
 """
@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from zenform.bus import Bus, BusClosedError
-from zenform.wire import Keys, Pose, decode, encode
-from zenform.zenoh_bus import (
+from zenform.transport.base import Bus, BusClosedError
+from zenform.transport.wire import Keys, Pose, decode, encode
+from zenform.transport.zenoh_bus import (
     ZenohBus,
     add_zenoh_args,
     config_from_args,
@@ -301,11 +301,12 @@ def test_namespaces_are_isolated(pair: tuple[ZenohBus, ZenohBus]) -> None:
 def test_args_and_config(tmp_path: Path) -> None:
     p = add_zenoh_args(argparse.ArgumentParser())
     ns = p.parse_args([])
-    assert (ns.mode, ns.connect, ns.listen, ns.cfg, ns.multicast_scouting) == (
+    assert (ns.mode, ns.connect, ns.listen, ns.config, ns.cfg, ns.multicast_scouting) == (
         None,
         [],
         [],
         None,
+        [],
         None,
     )
     conf = config_from_args(ns)
@@ -334,9 +335,22 @@ def test_args_and_config(tmp_path: Path) -> None:
     conf = config_from_args(p.parse_args(["-c", str(f)]))
     assert json.loads(conf.get_json("mode")) == "peer"
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is True  # file kept
-    conf = config_from_args(p.parse_args(["--cfg", str(f), "--no-multicast-scouting"]))
+    conf = config_from_args(p.parse_args(["--config", str(f), "--no-multicast-scouting"]))
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    # --cfg KEY:VALUE, as in zenoh-python's examples: VALUE is JSON5, applied last
+    conf = config_from_args(
+        p.parse_args(
+            ["-c", str(f), "--cfg", "transport/unicast/max_links:3", "--cfg", "mode:'client'"]
+        )
+    )
+    assert json.loads(conf.get_json("transport/unicast/max_links")) == 3
+    assert json.loads(conf.get_json("mode")) == "client"
+    for bad in ("no-colon", "transport/unicast/max_links:", ":3"):
+        with pytest.raises(ValueError, match="KEY:VALUE"):
+            config_from_args(p.parse_args(["--cfg", bad]))
+    with pytest.raises(ValueError, match="max_links"):
+        config_from_args(p.parse_args(["--cfg", "transport/unicast/max_links:'many'"]))
 
     conf = make_config(
         "router", listen=["tcp/127.0.0.1:4"], extra={"transport/unicast/max_links": 2}

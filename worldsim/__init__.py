@@ -1,1 +1,1 @@
-"""`python -m worldsim`: ground truth, clock and recorder (see zenform.world_node)."""
+"""`python -m worldsim`: ground truth, clock and recorder (see zenform.nodes.world)."""

@@ -1,0 +1,107 @@
+"""The `zenform` console script: one entry point, one subcommand per job.
+
+This is the one place that knows every program: each subcommand is a
+`(help, add_args, handler)` row, the node programs' rows taken from their
+packages (agent, worldsim, leader), whose `__main__` runs the same code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+from zenform.config.errors import ScenarioError
+from zenform.console import console, error
+
+Handler = Callable[[argparse.Namespace], int]
+AddArgs = Callable[[argparse.ArgumentParser], None]
+
+
+def _node_program(package: str) -> tuple[AddArgs, Handler]:
+    """A node program's args and handler: main(conf, ns) handed its Zenoh config."""
+    from zenform.nodes.program import run_main
+
+    def add(p: argparse.ArgumentParser) -> None:
+        importlib.import_module(f"{package}.main").add_args(p)
+
+    def run(ns: argparse.Namespace) -> int:
+        mod = importlib.import_module(f"{package}.main")
+        return run_main(mod.main, ns, mod.identity)
+
+    return add, run
+
+
+def _launcher(module: str, add: str, fn: str) -> tuple[AddArgs, Handler]:
+    """A subcommand of the launcher's own modules, imported on use (rich, matplotlib...)."""
+
+    def add_args(p: argparse.ArgumentParser) -> None:
+        getattr(importlib.import_module(module), add)(p)
+
+    def run(ns: argparse.Namespace) -> int:
+        return int(getattr(importlib.import_module(module), fn)(ns))
+
+    return add_args, run
+
+
+# name: (help, (add_args, handler))
+COMMANDS: dict[str, tuple[str, tuple[AddArgs, Handler]]] = {
+    "simulate": (
+        "run the scenario centrally (the reference simulator)",
+        _launcher("launch.offline", "add_simulate_args", "simulate"),
+    ),
+    "report": (
+        "rebuild metrics.json and report.png from a result folder",
+        _launcher("launch.offline", "add_report_args", "report"),
+    ),
+    "run": (
+        "run distributed: router, worldsim, leader, one process per agent",
+        _launcher("launch.main", "add_run_args", "run"),
+    ),
+    "agents": (
+        "start agents here for a run whose router is elsewhere",
+        _launcher("launch.main", "add_agents_args", "agents"),
+    ),
+    "router": ("a standalone Zenoh router", _launcher("launch.main", "add_router_args", "router")),
+    "agent": ("one robot's agent process", _node_program("agent")),
+    "worldsim": (
+        "the world: ground truth, clock, watchdog, recording",
+        _node_program("worldsim"),
+    ),
+    "leader": ("the virtual leader", _node_program("leader")),
+    "sweep": (
+        "parameter sweep: a scenario over a grid of values × seeds",
+        _launcher("launch.sweep", "add_args", "main"),
+    ),
+    "secure": (
+        "create TLS certificates, credentials and ACL for a run",
+        _launcher("launch.secure", "add_args", "main"),
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="zenform", description="Formation control of unicycle robots over Eclipse Zenoh."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_, (add_args, _)) in COMMANDS.items():
+        add_args(sub.add_parser(name, help=help_, description=help_))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[ns.command][1][1](ns)
+    except (ScenarioError, ValueError) as exc:  # a bad flag or value: one line, no traceback
+        error(str(exc))
+        return 2
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted[/yellow]")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

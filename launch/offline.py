@@ -1,0 +1,58 @@
+"""`zenform simulate` and `zenform report`: the jobs that need no network."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from zenform.config.scenario import load_scenario
+from zenform.console import console, metrics_table, progress_bar
+from zenform.nodes.program import add_scenario_args
+
+
+def add_simulate_args(p: argparse.ArgumentParser) -> None:
+    add_scenario_args(p)
+    p.add_argument("--out", type=Path, default=Path("runs/simulate"), help="result folder")
+    p.add_argument("--log-every", type=int, default=1, help="record every k-th step")
+    p.add_argument(
+        "--pairs", choices=["auto", "dense", "verlet"], default="auto", help="APF pair finder"
+    )
+    p.add_argument("--no-report", action="store_true", help="skip report.png")
+    p.add_argument("--rrd", action="store_true", help="also write run.rrd (rerun)")
+
+
+def simulate(ns: argparse.Namespace) -> int:
+    from zenform.law.simulate import simulate as run
+    from zenform.outputs.results import write_results
+
+    sc = load_scenario(ns.scenario, ns.overrides)
+    with progress_bar() as bar:
+        task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
+
+        def tick(k: int, total: int) -> None:
+            bar.update(task, completed=k, info=f"t={k * sc.dt:.1f} s")
+
+        tr = run(sc, log_every=ns.log_every, pair_finder=ns.pairs, progress=tick)
+    metrics = write_results(ns.out, tr, sc, report=not ns.no_report)
+    if ns.rrd:
+        from zenform.outputs.rerun_log import RerunLogger, new_recording_id
+
+        log = RerunLogger(new_recording_id(), save_path=ns.out / "run.rrd")
+        log.log_trajectory(tr, sc)
+        log.close()
+    console.print(metrics_table(metrics, f"{sc.name}: {sc.n_robots} robots, {sc.duration:g} s"))
+    console.print(f"results in [bold]{ns.out}[/bold]")
+    return 0
+
+
+def add_report_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, help="a folder written by simulate or run")
+    p.add_argument("--no-report", action="store_true", help="only metrics.json")
+
+
+def report(ns: argparse.Namespace) -> int:
+    from zenform.outputs.results import rebuild
+
+    metrics = rebuild(ns.run_dir, report=not ns.no_report)
+    console.print(metrics_table(metrics, str(ns.run_dir)))
+    return 0

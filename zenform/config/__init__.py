@@ -1,0 +1,1 @@
+"""Scenario files and run settings: parsed once into typed, frozen values."""

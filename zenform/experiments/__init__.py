@@ -1,0 +1,1 @@
+"""Experiments: network impairment, scripted faults, parameter sweeps."""

@@ -1,0 +1,300 @@
+"""The control law of Kowalczyk & Kozłowski (2019), as pure numpy functions.
+
+Every function here is vectorised over n controlled robots and is used
+unchanged by the centralized reference simulator (n = N, all robots) and by
+one distributed agent (n = 1, its neighbours as bodies). Equation numbers
+refer to the paper; the corrections of docs/paper-notes.md are applied:
+
+* eq 11 sign: ∂V/∂p = −∂V/∂x, so the corrected error (eqs 8, 13, 17) is
+  E_i = Rot(−θ_i)·(p_i − Σ_j ∇_{x_i} V_ij)   — the minus makes robots back off;
+* eq 9 transforms P_i (eq 8), eq 14 second line ends in w_iy;
+* Assumption 2 (freeze/refresh every t_u) and Assumption 3 (|v| ≥ v_t).
+
+Only this module uses the paper's short names (e_x, E_y, c1, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from zenform.law.kinematics import FloatArray, wrap_angle
+
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
+
+# The freeze clock compares differences of float times; a refresh due at
+# exactly t_u must not slip one step because 1.13 − 0.13 = 0.99999...
+_CLOCK_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    """Gains and rules of eq 18 and Assumptions 2–3.
+
+    c1 (1/s) heading gain, c2 (1/s) position gain, t_u (s) refresh period of a
+    frozen reference, v_t (m/s) minimum |v|; the excitation φ(t) is a pulse of
+    `amplitude` (rad/s) with `period` (s) and `duty` (fraction high).
+    v_max (m/s) and w_max (rad/s) optionally saturate the command (inf: the
+    paper's law, unsaturated).
+    """
+
+    c1: float = 0.1
+    c2: float = 0.5
+    t_u: float = 1.0
+    v_t: float = 0.01
+    amplitude: float = 0.5
+    period: float = 4.0
+    duty: float = 0.8
+    v_max: float = float("inf")
+    w_max: float = float("inf")
+
+
+@dataclass(frozen=True)
+class FreezeState:
+    """Assumption 2 state per robot.
+
+    frozen (n,) bool: reference currently held; held (n, 3) the held desired
+    pose [x, y, θ]; t_refresh (n,) time (s) the held pose was last taken.
+    """
+
+    frozen: BoolArray
+    held: FloatArray
+    t_refresh: FloatArray
+
+    @staticmethod
+    def initial(n: int) -> FreezeState:
+        return FreezeState(
+            frozen=np.zeros(n, dtype=bool),
+            held=np.zeros((n, 3)),
+            t_refresh=np.full(n, -np.inf),
+        )
+
+
+@dataclass(frozen=True)
+class PairSet:
+    """Interaction pairs: controlled robot pi[k] feels body pj[k].
+
+    pi, pj (P,) int indices, sorted by (pi, pj) so that sums are reproducible;
+    r, R (P,) the collision radius and APF range (m) of body pj[k].
+    """
+
+    pi: IntArray
+    pj: IntArray
+    r: FloatArray
+    R: FloatArray
+
+    @staticmethod
+    def build(pi: IntArray, pj: IntArray, body_r: FloatArray, body_R: FloatArray) -> PairSet:
+        order = np.lexsort((pj, pi))
+        pi, pj = np.asarray(pi)[order], np.asarray(pj)[order]
+        return PairSet(pi=pi, pj=pj, r=body_r[pj], R=body_R[pj])
+
+
+# --- APF, eqs 6 and 7 -------------------------------------------------------
+
+
+def apf_B(l: FloatArray, r: FloatArray | float, R: FloatArray | float) -> FloatArray:
+    """Eq 6: B(l) = exp((l−r)/(l−R)) on r ≤ l < R, else 0. Distances in m."""
+    l, r, R = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (l, r, R)))
+    out = np.zeros(l.shape)
+    m = (l >= r) & (l < R)
+    out[m] = np.exp((l[m] - r[m]) / (l[m] - R[m]))
+    return out
+
+
+def apf_V(l: FloatArray, r: FloatArray | float, R: FloatArray | float) -> FloatArray:
+    """Eq 7: V = B/(1−B); +inf at l = r, 0 outside (r, R)."""
+    l, r, R = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (l, r, R)))
+    out = np.zeros(l.shape)
+    m = (l > r) & (l < R)
+    z = (l[m] - r[m]) / (l[m] - R[m])
+    out[m] = -np.exp(z) / np.expm1(z)  # 1 − e^z = −expm1(z), exact near l → r
+    out[l == r] = np.inf
+    return out
+
+
+def apf_dVdl(l: FloatArray, r: FloatArray | float, R: FloatArray | float) -> FloatArray:
+    """dV/dl = B (r−R) / ((l−R)² (1−B)²), negative on (r, R), 0 elsewhere (1/m)."""
+    l, r, R = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (l, r, R)))
+    out = np.zeros(l.shape)
+    m = (l > r) & (l < R)
+    out[m] = _dVdl_active(l[m], r[m], R[m])
+    return out
+
+
+def _dVdl_active(l: FloatArray, r: FloatArray, R: FloatArray) -> FloatArray:
+    """dV/dl for l strictly inside (r, R); no masking."""
+    a = l - R
+    z = (l - r) / a
+    em1 = np.expm1(z)
+    return np.exp(z) * (r - R) / (a * a * em1 * em1)
+
+
+def repulsion(
+    pos: FloatArray, bodies: FloatArray, pairs: PairSet
+) -> tuple[FloatArray, BoolArray, FloatArray]:
+    """Summed APF gradient ŵ_i = Σ_j ∇_{x_i} V_ij (eq 8) and avoidance flags.
+
+    Args:
+        pos: (n, 2) positions of the controlled robots (m).
+        bodies: (m, 2) positions of the bodies they may feel (m).
+        pairs: which (robot, body) pairs to evaluate; pairs not listed
+            contribute nothing, so a neighbour list only has to contain every
+            pair closer than its body's R.
+
+    Returns:
+        grad (n, 2) gradient w.r.t. the robot's own position (1/m), pointing
+        toward the bodies; inside (n,) True where some l_ij < R_j (Assumption
+        2's "avoidance region", collision region included); l (P,) pair
+        distances (m).
+    """
+    n = pos.shape[0]
+    d = pos[pairs.pi] - bodies[pairs.pj]
+    l = np.hypot(d[:, 0], d[:, 1])
+    near = l < pairs.R
+    inside = np.bincount(pairs.pi[near], minlength=n) > 0
+    act = np.flatnonzero(near & (l > pairs.r))
+    grad = np.zeros((n, 2))
+    if act.size:
+        # ∇_{x_i} V = dV/dl · (x_i − x_j)/l  (docs/paper-notes.md, "APF")
+        coef = _dVdl_active(l[act], pairs.r[act], pairs.R[act]) / l[act]
+        pi = pairs.pi[act]
+        grad[:, 0] = np.bincount(pi, coef * d[act, 0], minlength=n)
+        grad[:, 1] = np.bincount(pi, coef * d[act, 1], minlength=n)
+    return grad, inside, l
+
+
+# --- persistent excitation and Assumption 2 ---------------------------------
+
+
+def excitation(t: float, p: ControlParams) -> float:
+    """φ(t): `amplitude` while (t mod period) < duty·period, else 0 (rad/s)."""
+    return p.amplitude if (t % p.period) < p.duty * p.period else 0.0
+
+
+def freeze_step(
+    state: FreezeState, inside: BoolArray, live: FloatArray, t: float, t_u: float
+) -> tuple[FreezeState, FloatArray]:
+    """Assumption 2: advance the freeze clock at time t (s).
+
+    A robot that becomes inside holds the desired pose of time t; while inside,
+    the held pose is refreshed at the first t with t − t_refresh ≥ t_u; on the
+    step it is outside again it uses the live desired pose.
+
+    Args:
+        state: previous FreezeState (n robots).
+        inside: (n,) in the avoidance region of some other body at t.
+        live: (n, 3) live desired poses x_l + d_i at t.
+
+    Returns:
+        new state and the reference (n, 3) the control law tracks at t.
+    """
+    take = inside & (~state.frozen | (t - state.t_refresh >= t_u - _CLOCK_TOL))
+    held = np.where(take[:, None], live, state.held)
+    t_refresh = np.where(take, t, state.t_refresh)
+    ref = np.where(inside[:, None], held, live)
+    return FreezeState(frozen=inside.copy(), held=held, t_refresh=t_refresh), ref
+
+
+# --- eq 18 with Assumption 3 ------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """Commands and the intermediate errors of one control step (n robots).
+
+    v (n,) m/s, w (n,) rad/s, E (n, 2) corrected robot-frame error (m, eq 17),
+    e_theta (n,) heading error (rad), ref (n, 3) tracked reference pose.
+    """
+
+    v: FloatArray
+    w: FloatArray
+    E: FloatArray
+    e_theta: FloatArray
+    ref: FloatArray
+
+
+def control_law(
+    pose: FloatArray,
+    ref: FloatArray,
+    grad: FloatArray,
+    v_r: FloatArray,
+    w_r: FloatArray,
+    phi: float,
+    p: ControlParams,
+) -> ControlOutput:
+    """Eq 18 on the corrected errors of eqs 8–17, then Assumption 3.
+
+    Args:
+        pose: (n, 3) robot poses [x, y, θ] (m, m, rad).
+        ref: (n, 3) reference poses [x_d, y_d, θ_d].
+        grad: (n, 2) summed APF gradient ŵ_i (1/m), from `repulsion`.
+        v_r, w_r: (n,) feed-forward velocities (the leader's, or 0 when frozen).
+        phi: φ(t) of the persistent excitation (rad/s).
+    """
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    # eq 8 with the corrected eq 11: P_i = p_i − ŵ_i, ŵ_i taken w.r.t. x_i
+    P_x = ref[:, 0] - pose[:, 0] - grad[:, 0]
+    P_y = ref[:, 1] - pose[:, 1] - grad[:, 1]
+    # eqs 9/14/17: E_i = Rot(−θ_i) P_i
+    E_x = c * P_x + s * P_y
+    E_y = -s * P_x + c * P_y
+    e_th = wrap_angle(ref[:, 2] - pose[:, 2])
+    # eq 18 with h(t, E_y) = φ(t) tanh(E_y)
+    v = v_r + p.c2 * E_x
+    w = w_r + phi * np.tanh(E_y) + p.c1 * e_th
+    # Assumption 3: |v| < v_t is replaced by S(v)·v_t, S(0) = +1
+    slow = np.abs(v) < p.v_t
+    if slow.any():
+        v = np.where(slow, np.where(v < 0.0, -p.v_t, p.v_t), v)
+    if np.isfinite(p.v_max):
+        v = np.clip(v, -p.v_max, p.v_max)
+    if np.isfinite(p.w_max):
+        w = np.clip(w, -p.w_max, p.w_max)
+    E = np.empty((pose.shape[0], 2))
+    E[:, 0], E[:, 1] = E_x, E_y
+    return ControlOutput(v=v, w=w, E=E, e_theta=e_th, ref=ref)
+
+
+def control_step(
+    pose: FloatArray,
+    live: FloatArray,
+    v_l: float,
+    w_l: float,
+    grad: FloatArray,
+    inside: BoolArray,
+    state: FreezeState,
+    t: float,
+    p: ControlParams,
+) -> tuple[ControlOutput, FreezeState]:
+    """One full control step at time t for n robots: Assumption 2, then eq 18.
+
+    Args:
+        pose: (n, 3) current poses; live: (n, 3) live desired poses at t;
+        v_l (m/s), w_l (rad/s): the leader's velocities at t;
+        grad, inside: from `repulsion` on the poses of time t.
+    """
+    state, ref = freeze_step(state, inside, live, t, p.t_u)
+    v_r = np.where(state.frozen, 0.0, v_l)
+    w_r = np.where(state.frozen, 0.0, w_l)
+    out = control_law(pose, ref, grad, v_r, w_r, excitation(t, p), p)
+    return out, state
+
+
+__all__ = [
+    "ControlOutput",
+    "ControlParams",
+    "FreezeState",
+    "PairSet",
+    "apf_B",
+    "apf_V",
+    "apf_dVdl",
+    "control_law",
+    "control_step",
+    "excitation",
+    "freeze_step",
+    "repulsion",
+]

@@ -1,0 +1,1 @@
+"""The nodes (worldsim, leader, agent), their loop, and the programs' shared plumbing."""

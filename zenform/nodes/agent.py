@@ -1,0 +1,502 @@
+"""One robot's agent: the paper's control law for robot i, on its own clock.
+
+It hears its own measured pose (odom), the leader's state and its
+neighbours' published poses, never the world's ground truth of others. It
+republishes its pose for the neighbours, computes the control with
+`zenform.law.control` (the very functions of the reference simulator, n = 1) and
+sends its command to worldsim. Assumption 2's freeze/refresh clock and φ(t)
+run on the agent's own simulation clock.
+
+A neighbour that falls silent is kept where it was last heard of: a robot
+that stopped answering is still a body in the world (liveliness loss is
+noted, never used to forget it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from zenform.config.scenario import Scenario
+from zenform.config.settings import RunSettings, accept_start, agent_control_rate
+from zenform.experiments.faults import partitioned
+from zenform.experiments.netfilter import NetFilter
+from zenform.law.control import FreezeState, PairSet, control_step, repulsion
+from zenform.law.kinematics import FloatArray
+from zenform.law.simulate import live_desired
+from zenform.nodes.inbox import Inbox, Subscriptions
+from zenform.outputs.histogram import Histogram
+from zenform.transport.base import Bus
+from zenform.transport.wire import (
+    Command,
+    Control,
+    DropCounter,
+    Keys,
+    LeaderState,
+    Obstacles,
+    Pose,
+    Telemetry,
+    WireError,
+    decode,
+    encode,
+    safe_decode,
+)
+
+
+@dataclass
+class _Heard:
+    """The latest message of one kind, with the wall time it arrived."""
+
+    msg: Any
+    recv_wall: float
+
+
+@dataclass
+class AgentStats:
+    """What the agent measures about its own inputs."""
+
+    pose_age_wall: Histogram = field(default_factory=Histogram)  # s, neighbour pose age when used
+    pose_age_sim: Histogram = field(default_factory=Histogram)  # s of simulation time
+    computes: int = 0
+    ticks: int = 0
+    missed_deadlines: int = 0  # filled by the serve loop (runloop.LoopStats fields)
+    max_lateness: float = 0.0
+    waits_timed_out: int = 0
+    liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
+
+
+class AgentNode:
+    """Robot `robot`'s agent. Call `start()` once, then `poll(now)` (and
+    `tick(now)` in realtime) from the node's thread."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        keys: Keys,
+        sc: Scenario,
+        robot: int,
+        settings: RunSettings,
+        viz: Any = None,
+    ) -> None:
+        if not 0 <= robot < sc.n_robots:
+            raise ValueError(f"robot {robot}: expected an id in 0..{sc.n_robots - 1}")
+        self.bus, self.keys, self.sc, self.i, self.settings = bus, keys, sc, robot, settings
+        self.inbox = Inbox()
+        self.subs = Subscriptions(bus)
+        self.drops = DropCounter()
+        self.stats = AgentStats()
+        self.odom: _Heard | None = None
+        self.leader: _Heard | None = None
+        self.neighbours: dict[int, _Heard] = {}
+        self.dead: set[int] = set()
+        self.obstacles: FloatArray | None = None  # (M, 4) x, y, r, R
+        self.freeze = FreezeState.initial(1)
+        self.started = False
+        self.stopped = False
+        self.wall0 = 0.0  # wall time of simulation t = 0 (realtime)
+        self.next_step = 0  # lockstep: the step to compute next
+        self.wait_since: float | None = None
+        self._pairs_cache: tuple[tuple[int, ...], PairSet] | None = None
+        self._disp = np.asarray(sc.displacements[robot : robot + 1])
+        self._pose_dirty = False
+        self._pose_sent = -1
+        self.viz = viz  # optional zenform.outputs.rerun_log.RerunLogger of this agent's own view
+        self.telemetry_every = max(1, round(0.05 / sc.dt))  # 20 Hz of sim time
+        self.clock = sc.runtime.clock(robot)
+        self.net = NetFilter(sc, robot, settings.mode)
+        # the newest step that physically arrived, before impairment: lockstep
+        # waits on these, so what impairment lets through is decided the same way
+        # in every run of a seed
+        self.arrived_odom = -1
+        self.arrived_leader = -1
+        self.arrived: dict[int, int] = {}
+        self.leader_alive = True
+        self.last_cmd: tuple[float, float] = (0.0, 0.0)
+        self.faults = sc.faults
+        self._inputs: dict[str, Any] = {}  # the input subscriptions by kind
+        self._inputs_deferred = False
+
+    # --- set-up -------------------------------------------------------------
+
+    def start(self, obstacle_timeout: float = 1.0) -> bool:
+        """Subscribe, fetch the obstacles; True once ready (then announce alive).
+
+        Returns False if worldsim did not answer the obstacle query; call again.
+        """
+        if self.obstacles is None:
+            replies = self.bus.query(self.keys.obstacles(), timeout=obstacle_timeout)
+            for data in replies:
+                try:
+                    obs = decode(data, Obstacles)
+                except WireError:
+                    self.drops.count("obstacles")
+                    continue
+                self.obstacles = np.array(obs.obstacles, dtype=np.float64).reshape(-1, 4)
+                break
+            if self.obstacles is None:
+                return False
+        # joining a run already under way (a restarted agent): take its start now
+        for data in self.bus.query(self.keys.run_state(), timeout=obstacle_timeout):
+            self.inbox.put("control", self.keys.control(), data)
+        k = self.keys
+        cb = self.inbox.callback
+        self._subscribe_inputs(deferred=False)
+        self.subs.add(self.bus.subscribe(k.control(), cb("control")))
+        self.subs.add(self.bus.watch_liveliness(k.all_alive(), cb("alive")))
+        self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
+        self.subs.add(self.bus.liveliness_token(k.alive(self.i)))
+        return True
+
+    def _subscribe_inputs(self, deferred: bool) -> None:
+        """Own pose, neighbour poses, leader: as callbacks (lockstep, which
+        waits on their arrival) or deferred (realtime, which reads them at its
+        ticks: no wake-up per sample). A switch declares the new subscriptions
+        before it closes the old ones, so nothing in between is missed."""
+        k, cb = self.keys, self.inbox.callback
+        # rings of ~8 periods of samples: room for a tick or two running late
+        own = 8 if deferred else 0
+        poses = 8 * (self.sc.n_robots + 2) if deferred else 0
+        new = {
+            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=own),
+            "pose": self.bus.subscribe(k.all_poses(), cb("pose"), deferred=poses),
+            "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=own),
+        }
+        for name, sub in new.items():
+            self.subs.add(sub)
+            old = self._inputs.pop(name, None)
+            if old is not None:
+                old.close()
+        self._inputs = new
+        self._inputs_deferred = deferred
+
+    def close(self) -> None:
+        self.subs.close()
+        if self.viz is not None:
+            self.viz.close()
+
+    # --- input ----------------------------------------------------------------
+
+    def poll(self, now: float) -> None:
+        """Handle everything that arrived; in lockstep, compute when ready."""
+        self.bus.pump()  # the deferred inputs (realtime), stamped as arriving now
+        for kind, key, payload, arrival in self.inbox.drain():
+            self._handle(kind, key, payload, arrival)
+        lockstep = self.settings.mode == "lockstep"
+        if lockstep and self.arrived_odom >= 0:
+            self._deliver(self.net.due(now, self.arrived_odom), now)
+        elif not lockstep:
+            self._deliver(self.net.due(now, 0), now)
+        # our localisation, shared with the neighbours: in lockstep one pose per
+        # step as soon as that step's odometry arrives (the neighbours wait on it),
+        # in realtime the latest one at each tick
+        step = self.arrived_odom if lockstep else (self.odom.msg.step if self.odom else -1)
+        if step >= 0 and (step > self._pose_sent or self._pose_dirty):
+            self._pose_dirty = False
+            self._pose_sent = step
+            # before any odometry got through, the robot knows where it was placed
+            x, y, th = (
+                (self.odom.msg.x, self.odom.msg.y, self.odom.msg.theta)
+                if self.odom is not None
+                else tuple(float(c) for c in self.sc.poses[self.i])
+            )
+            t = step * self.sc.dt
+            out = Pose(robot=self.i, step=step, t=t, x=x, y=y, theta=th, t_wall=now)
+
+            self.bus.publish(self.keys.pose(self.i), encode(out))
+        if self.settings.mode == "lockstep" and self.started and not self.stopped:
+            self._lockstep_ready(now)
+
+    def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
+        if kind == "alive":
+            j = self.keys.robot_of(key)
+            if j is None or j == self.i:
+                return
+            if payload:
+                self.dead.discard(j)
+            else:
+                self.dead.add(j)
+                self.stats.liveliness_lost[j] = self._sim_time(now)
+            return
+        if kind == "leader_alive":
+            self.leader_alive = bool(payload)
+            return
+        if kind == "odom":
+            msg = safe_decode(payload, Pose, key, self.drops)
+            if msg is None:
+                return
+            self.arrived_odom = max(self.arrived_odom, msg.step)
+            self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
+        elif kind == "pose":
+            j = self.keys.robot_of(key)
+            if j == self.i:
+                return
+            msg = safe_decode(payload, Pose, key, self.drops)
+            if msg is None:
+                return
+            if not 0 <= msg.robot < self.sc.n_robots:
+                self.drops.count("unknown_robot")
+                return
+            self.arrived[msg.robot] = max(self.arrived.get(msg.robot, -1), msg.step)
+            if self.faults:
+                lockstep = self.settings.mode == "lockstep"
+                t = msg.step * self.sc.dt if lockstep else self._run_time(now)
+                if partitioned(self.faults, t, self.i, msg.robot):
+                    self.drops.count("partition")  # the scripted partition: not heard
+                    return
+            item = ("pose", msg)
+            self._deliver(self.net.admit("neighbour_pose", msg.robot, item, msg.step, now), now)
+        elif kind == "leader":
+            msg = safe_decode(payload, LeaderState, key, self.drops)
+            if msg is None:
+                return
+            self.arrived_leader = max(self.arrived_leader, msg.step)
+            self._deliver(self.net.admit("leader", None, ("leader", msg), msg.step, now), now)
+        elif kind == "control":
+            msg = safe_decode(payload, Control, key, self.drops)
+            if msg is None:
+                return
+            if msg.command == "start":
+                start = accept_start(msg.params, f"agent {self.i}", self.drops)
+                if start is None:
+                    return
+                (self.settings, self.wall0), self.started = start, True
+                self.net.mode = self.settings.mode
+                # an impaired network delays from the true arrival: keep its stamps
+                realtime = self.settings.mode == "realtime"
+                if realtime and self.net.perfect and not self._inputs_deferred:
+                    self._subscribe_inputs(deferred=True)
+            elif msg.command == "stop":
+                self._stop(now)
+
+    def _deliver(self, items: list[tuple[str, Any]], now: float) -> None:
+        """Take in messages the (impaired) network has delivered; never step back."""
+        for kind, msg in items:
+            if kind == "odom":
+                if self.odom is None or msg.step >= self.odom.msg.step:
+                    self.odom = _Heard(msg, now)
+                    self._pose_dirty = True
+            elif kind == "pose":
+                old = self.neighbours.get(msg.robot)
+                if old is None or msg.step >= old.msg.step:
+                    self.neighbours[msg.robot] = _Heard(msg, now)
+            elif kind == "leader" and (self.leader is None or msg.step >= self.leader.msg.step):
+                self.leader = _Heard(msg, now)
+
+    def _stop(self, now: float) -> None:
+        if self.stopped:
+            return
+        self.stopped = True
+        self.bus.publish(self.keys.telemetry(self.i), encode(self.summary(now)))
+
+    # --- clocks -----------------------------------------------------------------
+
+    def _sim_time(self, now: float, step: int | None = None) -> float:
+        """The agent's own simulation clock: the run's time through its offset and drift.
+
+        Lockstep: the run's time is that of the step being computed; realtime:
+        wall time since the start times the speed.
+        """
+        if self.settings.mode == "lockstep":
+            t = (step if step is not None else max(self.arrived_odom, 0)) * self.sc.dt
+        else:
+            t = max(0.0, (now - self.wall0) * self.settings.speed)
+        return self.clock.time(t)
+
+    def _run_time(self, now: float) -> float:
+        """The run's simulation time (not the agent's own clock), realtime."""
+        return max(0.0, (now - self.wall0) * self.settings.speed)
+
+    def tick_period(self) -> float | None:
+        """For the serve loop: None until started, and in lockstep."""
+        if not self.started or self.stopped or self.settings.mode != "realtime":
+            return None
+        return self.control_period()
+
+    def anchor(self) -> float:
+        """Wall time of tick 0: the run's start, shifted by the agents' phase."""
+        s = self.settings
+        phase = s.agent_phase + s.agent_spread * self.i / max(1, self.sc.n_robots)
+        return self.wall0 + phase * self.control_period()
+
+    def control_period(self) -> float:
+        """Wall seconds between two control ticks in realtime."""
+        return 1.0 / (self.rate() * self.settings.speed)
+
+    def rate(self) -> float:
+        """Control rate, Hz of simulation time: this agent's, the run's, or 1/dt."""
+        return agent_control_rate(self.sc, self.settings, self.i)
+
+    # --- control ----------------------------------------------------------------
+
+    def _lockstep_ready(self, now: float) -> None:
+        if self.arrived_odom < self.next_step:
+            self.wait_since = None
+            return
+        k = self.arrived_odom  # a step worldsim skipped (timed out on us) is not replayed
+        if self.wait_since is None:
+            self.wait_since = now
+        have_leader = not self.leader_alive or self.arrived_leader >= k
+        missing = [
+            j
+            for j in range(self.sc.n_robots)
+            if j != self.i and j not in self.dead and self.arrived.get(j, -1) < k
+        ]
+        if not have_leader or missing:
+            if now - self.wait_since < self.settings.step_timeout:
+                return
+            self.stats.waits_timed_out += 1
+        self._deliver(self.net.due(now, k), now)
+        every = max(1, round(1.0 / (self.rate() * self.sc.dt)))
+        if self.odom is None or self.leader is None or (k % every and self.stats.computes):
+            self._hold(k, now)  # nothing to act on yet, or between two control updates
+        else:
+            self.compute(k, self._sim_time(now, k), now)
+        self.next_step = k + 1
+        self.wait_since = None
+
+    def _hold(self, step: int, now: float) -> None:
+        """Re-send the last command for this step (zero-order hold at the agent)."""
+        o = self.odom.msg if self.odom is not None else None
+        v, w = self.last_cmd
+        ref = self.freeze.held[0] if self.freeze.frozen[0] else np.zeros(3)
+        cmd = Command(
+            robot=self.i,
+            step=step,
+            t=step * self.sc.dt,
+            v=v,
+            w=w,
+            t_sense_wall=o.t_wall if o is not None and o.t_wall is not None else 0.0,
+            ref_x=float(ref[0]),
+            ref_y=float(ref[1]),
+            ref_theta=float(ref[2]),
+            frozen=bool(self.freeze.frozen[0]),
+            t_wall=now,
+        )
+        self.bus.publish(self.keys.cmd(self.i), encode(cmd))
+
+    def tick(self, now: float) -> None:
+        """Realtime: one control tick on the agent's own clock."""
+        if not self.started or self.stopped or self.odom is None or self.leader is None:
+            return
+        t_run = max(0.0, (now - self.wall0) * self.settings.speed)
+        self.compute(int(t_run / self.sc.dt + 1e-9), self.clock.time(t_run), now)
+
+    def _pairs(self, ids: tuple[int, ...]) -> PairSet:
+        if self._pairs_cache is None or self._pairs_cache[0] != ids:
+            assert self.obstacles is not None
+            r = np.concatenate([self.sc.radius[list(ids)], self.obstacles[:, 2]])
+            R = np.concatenate([self.sc.range[list(ids)], self.obstacles[:, 3]])
+            m = r.shape[0]
+            self._pairs_cache = (ids, PairSet.build(np.zeros(m, np.intp), np.arange(m), r, R))
+        return self._pairs_cache[1]
+
+    def compute(self, step: int, t: float, now: float) -> Command:
+        """Run the control law on what is known now and send the command."""
+        assert self.odom is not None and self.leader is not None and self.obstacles is not None
+        o, ld = self.odom.msg, self.leader.msg
+        ids = tuple(sorted(self.neighbours))
+        bodies = np.empty((len(ids) + self.obstacles.shape[0], 2))
+        oldest = 0.0
+        for n, j in enumerate(ids):
+            p = self.neighbours[j].msg
+            bodies[n] = (p.x, p.y)
+            self.stats.pose_age_sim.add(t - p.t)
+            if p.t_wall is not None:
+                self.stats.pose_age_wall.add(now - p.t_wall)
+                oldest = max(oldest, now - p.t_wall)
+        bodies[len(ids) :] = self.obstacles[:, :2]
+        pose = np.array([[o.x, o.y, o.theta]])
+        grad, inside, _ = repulsion(pose[:, :2], bodies, self._pairs(ids))
+        if not self.leader_alive:
+            inside = np.ones(1, dtype=bool)  # no leader: hold the reference, as if frozen
+        live = live_desired(np.array([ld.x, ld.y, ld.theta]), self._disp)
+        out, self.freeze = control_step(
+            pose, live, ld.v, ld.w, grad, inside, self.freeze, t, self.sc.control
+        )
+        v, w = float(out.v[0]), float(out.w[0])
+        self.last_cmd = (v, w)
+        frozen = bool(self.freeze.frozen[0])
+        ref = out.ref[0]
+        self.stats.computes += 1
+        cmd = Command(
+            robot=self.i,
+            step=step,
+            t=t,
+            v=v,
+            w=w,
+            t_sense_wall=o.t_wall if o.t_wall is not None else 0.0,
+            ref_x=float(ref[0]),
+            ref_y=float(ref[1]),
+            ref_theta=float(ref[2]),
+            frozen=frozen,
+            t_wall=now,
+        )
+        self.bus.publish(self.keys.cmd(self.i), encode(cmd))
+        # the rest of the picture is a side stream, every telemetry_every-th step
+        if self.stats.computes % self.telemetry_every == 1 or self.telemetry_every == 1:
+            tel = Telemetry(
+                robot=self.i,
+                step=step,
+                t=t,
+                t_wall=now,
+                values={
+                    "E_x": float(out.E[0, 0]),
+                    "E_y": float(out.E[0, 1]),
+                    "e_theta": float(out.e_theta[0]),
+                    "neighbours": len(ids),
+                    "pose_age_ms": 1e3 * oldest,
+                },
+            )
+            self.bus.publish(self.keys.telemetry(self.i), encode(tel))
+            if self.viz is not None:
+                self.viz.log_scalars(
+                    t, self.i, {f"agent_{k}": float(v) for k, v in tel.values.items()}
+                )
+        return cmd
+
+    def summary(self, now: float) -> Telemetry:
+        """The agent's end-of-run figures, sent once on stop."""
+        age = self.stats.pose_age_wall.summary()
+        age_sim = self.stats.pose_age_sim.summary()
+        values: dict[str, bool | int | float] = {
+            "summary": True,
+            "computes": self.stats.computes,
+            "ticks": self.stats.ticks,
+            "missed_deadlines": self.stats.missed_deadlines,
+            "waits_timed_out": self.stats.waits_timed_out,
+            "dropped": self.drops.total,
+            "liveliness_lost": len(self.stats.liveliness_lost),
+        }
+        for name, h in (("pose_age_ms", age), ("pose_age_sim_ms", age_sim)):
+            for q in ("p50", "p99", "max"):
+                if h[q] is not None:
+                    values[f"{name}_{q}"] = float(h[q])
+        step = self.odom.msg.step if self.odom else 0
+        return Telemetry(robot=self.i, step=step, t=self._sim_time(now), values=values)
+
+
+def claim_slot(bus: Bus, keys: Keys, timeout: float = 60.0, retry: float = 1.0) -> int:
+    """Ask worldsim for a free robot slot (an agent started without --robot).
+
+    Returns the robot id; raises TimeoutError when no worldsim answers, or
+    RuntimeError when every slot is taken.
+    """
+    import time
+    import uuid
+
+    token = uuid.uuid4().hex
+    claim = encode(Control(command="claim", params={"token": token}))
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for data in bus.query(keys.slots(), claim, timeout=retry):
+            msg = safe_decode(data, Control)
+            if msg is None or msg.params.get("token") != token:
+                continue
+            if msg.command == "full":
+                raise RuntimeError("every robot slot of the run is taken")
+            robot = msg.params.get("robot")
+            if msg.command == "slot" and isinstance(robot, int) and not isinstance(robot, bool):
+                return robot
+    raise TimeoutError(f"no worldsim answered a slot claim on {keys.slots()} in {timeout} s")

@@ -1,0 +1,109 @@
+"""The virtual leader: publishes its pose and velocities on the simulation clock.
+
+In lockstep it answers worldsim's clock (state of step k for clock k); in
+realtime it runs its own loop. The state is evaluated in closed form from
+the plan (zenform.law.leader), so it is the reference simulator's to the bit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from zenform.config.scenario import Scenario
+from zenform.config.settings import RunSettings, accept_start, run_control_rate
+from zenform.nodes.inbox import Inbox, Subscriptions
+from zenform.transport.base import Bus
+from zenform.transport.wire import (
+    Clock,
+    Control,
+    DropCounter,
+    Keys,
+    LeaderState,
+    encode,
+    safe_decode,
+)
+
+
+class LeaderNode:
+    def __init__(
+        self, bus: Bus, keys: Keys, sc: Scenario, settings: RunSettings, viz: Any = None
+    ) -> None:
+        self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
+        self.inbox = Inbox()
+        self.subs = Subscriptions(bus)
+        self.drops = DropCounter()
+        self.started = False
+        self.stopped = False
+        self.wall0 = 0.0
+        self.published = 0
+        self.viz = viz  # a zenform.outputs.rerun_log.RerunLogger, or None
+        self._viz_every = max(1, round(0.1 / sc.dt))
+
+    def start(self) -> None:
+        cb = self.inbox.callback
+        self.subs.add(self.bus.subscribe(self.keys.clock(), cb("clock")))
+        self.subs.add(self.bus.subscribe(self.keys.control(), cb("control")))
+        self.subs.add(self.bus.liveliness_token(self.keys.leader_alive()))
+        for data in self.bus.query(self.keys.run_state(), timeout=1.0):  # a restarted leader
+            self.inbox.put("control", self.keys.control(), data)
+
+    def close(self) -> None:
+        self.subs.close()
+        if self.viz is not None:
+            self.viz.close()
+
+    def poll(self, now: float) -> None:
+        for kind, key, payload, _ in self.inbox.drain():
+            self._handle(kind, key, payload)
+
+    def _handle(self, kind: str, key: str, payload: Any) -> None:
+        if kind == "control":
+            msg = safe_decode(payload, Control, key, self.drops)
+            if msg is None:
+                return
+            if msg.command == "start":
+                start = accept_start(msg.params, "leader", self.drops)
+                if start is None:
+                    return
+                (self.settings, self.wall0), self.started = start, True
+            elif msg.command == "stop":
+                self.stopped = True
+        elif kind == "clock" and self.settings.mode == "lockstep":
+            msg = safe_decode(payload, Clock, key, self.drops)
+            if msg is not None and msg.running:
+                self.publish(msg.step, msg.t)
+
+    def publish(self, step: int, t: float) -> None:
+        pose, v, w = self.sc.leader.states(t)
+        msg = LeaderState(
+            step=step,
+            t=t,
+            x=float(pose[0]),
+            y=float(pose[1]),
+            theta=float(pose[2]),
+            v=float(v),
+            w=float(w),
+        )
+        self.bus.publish(self.keys.leader(), encode(msg))
+        self.published += 1
+        if self.viz is not None and step % self._viz_every == 0:
+            self.viz.log_leader(t, pose)
+
+    def tick_period(self) -> float | None:
+        if not self.started or self.stopped or self.settings.mode != "realtime":
+            return None
+        return self.period()
+
+    def anchor(self) -> float:
+        return self.wall0 + self.settings.leader_phase * self.period()
+
+    def period(self) -> float:
+        """Wall seconds between two realtime publications."""
+        return 1.0 / (run_control_rate(self.sc, self.settings) * self.settings.speed)
+
+    def tick(self, now: float) -> None:
+        """Realtime: publish the state of the current simulation time."""
+        if not self.started or self.stopped or now < self.wall0:
+            return
+        t = (now - self.wall0) * self.settings.speed
+        self.publish(int(t / self.sc.dt), t)

@@ -1,0 +1,273 @@
+"""What the node programs (agent, worldsim, leader) share: flags, bus, signals, loop.
+
+Each program is a package with a typed `main(conf, ns)` handed a ready Zenoh
+config (as zenoh-python's examples are) and an `add_args(parser)`; its
+`__main__` is `sys.exit(program_main("agent", add_args, main, identity))`.
+This module parses the flags every program takes, builds the config from the
+Zenoh flags (and `--secure`), and runs a node's start/serve/close skeleton.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+from zenform.config.errors import ScenarioError
+from zenform.config.settings import MODES, RunSettings
+from zenform.nodes.runloop import LoopStats, Served, serve
+from zenform.transport.zenoh_bus import ZenohBus, ZenohConfig, add_zenoh_args, config_from_args
+
+Main = Callable[[ZenohConfig, argparse.Namespace], int]
+
+
+def add_set_arg(p: argparse.ArgumentParser, help_text: str) -> None:
+    """--set KEY=VALUE scenario overrides, collected in `overrides`."""
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text
+    )
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    add_set_arg(p, "override a scenario value, e.g. --set control.c2=0.4 (repeatable)")
+
+
+def add_secure_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--secure",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a dir from `zenform secure init`: TLS, credentials, ACL",
+    )
+
+
+def add_node_args(p: argparse.ArgumentParser) -> None:
+    """Arguments every node program (agent, worldsim, leader) takes."""
+    add_scenario_args(p)  # the same scenario file (and --set) for every process
+    p.add_argument(
+        "--namespace",
+        default="zenform/default",
+        help="key prefix of this run (zenform/<run-id>); runs never cross",
+    )
+    p.add_argument("--rerun-id", default=None, help="rerun recording id shared by the run")
+    p.add_argument("--rerun-save", type=Path, default=None, help="write this process's .rrd part")
+    p.add_argument("--rerun-connect", default=None, help="stream to a rerun viewer at this URL")
+    p.add_argument(
+        "--congestion",
+        choices=["block", "drop"],
+        default="block",
+        help="Zenoh congestion control of puts: block (lossless, for lockstep) or "
+        "drop (latest wins, for realtime)",
+    )
+    p.add_argument(
+        "--batch",
+        action="store_true",
+        help="let Zenoh batch puts (≤1 ms added delay, far fewer wake-ups; "
+        "the launcher uses it in realtime) instead of sending each at once",
+    )
+    add_secure_arg(p)
+    p.add_argument(
+        "--identity",
+        default=None,
+        help="this process's identity in --secure DIR (default: agent-<robot>, worldsim or leader)",
+    )
+    add_zenoh_args(p)
+
+
+def add_run_settings_args(p: argparse.ArgumentParser) -> None:
+    """The run's settings (RunSettings), as `zenform run` and worldsim take them."""
+    d = RunSettings()
+    p.add_argument(
+        "--run-mode",
+        dest="run_mode",
+        choices=MODES,
+        default=d.mode,
+        help="the run's clock: lockstep (exact, waits for every agent) or realtime "
+        "(nothing waits); --mode is Zenoh's session mode",
+    )
+    p.add_argument(
+        "--speed", type=float, default=d.speed, help="sim seconds per wall second (realtime)"
+    )
+    p.add_argument(
+        "--control-rate",
+        type=float,
+        default=None,
+        help="agent control rate in Hz of sim time (default [runtime].control_rate, else 1/dt)",
+    )
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        default=d.watchdog,
+        help="stop a robot whose commands stop for this many wall seconds",
+    )
+    p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=d.step_timeout,
+        help="lockstep: wall seconds to wait for a live agent",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=d.start_timeout,
+        help="wall seconds worldsim waits for every agent to come alive",
+    )
+
+
+def settings_from_args(ns: argparse.Namespace) -> RunSettings:
+    """The run's settings from its flags; a bad value is a ScenarioError naming the flag."""
+    try:
+        return RunSettings(
+            mode=ns.run_mode,
+            speed=ns.speed,
+            control_rate=ns.control_rate,
+            watchdog=ns.watchdog,
+            step_timeout=ns.step_timeout,
+            start_timeout=ns.start_timeout,
+        )
+    except ValueError as exc:
+        raise ScenarioError(f"--{str(exc).replace('_', '-')}") from None
+
+
+def parse_robots(text: str, n: int) -> list[int]:
+    """ "0-7,9" → [0, ..., 7, 9]; every id must be < n (ScenarioError otherwise)."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ScenarioError(f'--robots "{text}": expected ids like 0-7,9') from None
+    bad = [i for i in out if not 0 <= i < n]
+    if bad or not out:
+        raise ScenarioError(f'--robots "{text}": expected ids in 0..{n - 1}')
+    return sorted(set(out))
+
+
+def stop_on_signals() -> threading.Event:
+    """An Event set by SIGINT or SIGTERM (a second SIGINT exits at once)."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def node_config(ns: argparse.Namespace, identity: str) -> ZenohConfig:
+    """The Zenoh config of a node process: its flags, plus --secure's settings."""
+    extra = None
+    if ns.secure is not None:
+        from zenform.transport.security import secure_overrides
+
+        extra = secure_overrides(ns.secure, ns.identity or identity, "client")
+    return config_from_args(ns, extra)
+
+
+def open_node_bus(
+    ns: argparse.Namespace, conf: ZenohConfig, connect_timeout: float = 60.0
+) -> ZenohBus:
+    """The ZenohBus of a node process, as its flags say."""
+    from zenform.transport.zenoh_bus import open_bus
+
+    return open_bus(
+        conf, congestion=ns.congestion, express=not ns.batch, connect_timeout=connect_timeout
+    )
+
+
+def open_viz(ns: argparse.Namespace) -> Any:
+    """The process's rerun logger, or None (rerun is heavy: only when asked)."""
+    if not (ns.rerun_id and (ns.rerun_save or ns.rerun_connect)):
+        return None
+    from zenform.outputs.rerun_log import open_logger
+
+    return open_logger(ns.rerun_id, ns.rerun_save, ns.rerun_connect)
+
+
+class _Node(Served, Protocol):
+    def close(self) -> None: ...
+
+
+def run_node(
+    node: _Node,
+    bus: Any,
+    stop: threading.Event,
+    *,
+    period: Callable[[], float | None],
+    anchor: Callable[[], float],
+    finished: Callable[[], bool],
+    stats: LoopStats | None = None,
+    on_stop: Callable[[float], None] | None = None,
+    after: Callable[[], None] | None = None,
+) -> int:
+    """The skeleton every node program runs once its node has started: serve
+    until finished or stopped, then `after()`, and close node and bus whatever happens."""
+    try:
+        serve(
+            node,
+            stop,
+            period=period,
+            anchor=anchor,
+            finished=finished,
+            stats=stats,
+            on_stop=on_stop,
+        )
+        if after is not None:
+            after()
+    finally:
+        node.close()
+        bus.close()
+    return 0
+
+
+def program_main(
+    prog: str,
+    add_args: Callable[[argparse.ArgumentParser], None],
+    main: Main,
+    identity: Callable[[argparse.Namespace], str],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """`python -m <prog>`: parse the flags, build the Zenoh config, run main(conf, ns)."""
+    parser = argparse.ArgumentParser(prog=prog)
+    add_args(parser)
+    ns = parser.parse_args(argv)
+    return run_main(main, ns, identity)
+
+
+def _log_to_stderr() -> None:
+    """The nodes' log lines (zenform.*) on stderr: the launcher keeps it in logs/."""
+    log = logging.getLogger("zenform")
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
+
+
+def run_main(
+    main: Main, ns: argparse.Namespace, identity: Callable[[argparse.Namespace], str]
+) -> int:
+    """main(conf, ns) with ordinary mistakes printed as one line, not a traceback."""
+    _log_to_stderr()
+    try:
+        return main(node_config(ns, identity(ns)), ns)
+    except (ScenarioError, OSError, ValueError) as exc:
+        print(f"{ns.prog if hasattr(ns, 'prog') else 'zenform'}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,1 @@
+"""Outputs: recording, metrics, the report figure, rerun, result folders."""

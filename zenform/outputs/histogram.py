@@ -1,0 +1,76 @@
+"""A constant-memory latency histogram, read as percentiles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class Histogram:
+    """Log-spaced histogram of durations (s), 1 % resolution, 1 µs–1000 s.
+
+    Constant memory whatever the run length; percentiles are read off the
+    bin edges (within 1 %). Negative values count as 0, non-finite ones are
+    ignored. `add` only appends to a buffer (it runs for every neighbour at
+    every control tick); the buffer is binned with numpy every FLUSH values
+    and before any read.
+    """
+
+    LO, HI, RATIO = 1e-6, 1e3, 1.01
+    FLUSH = 4096
+
+    def __init__(self) -> None:
+        self.n_bins = math.ceil(math.log(self.HI / self.LO) / math.log(self.RATIO)) + 2
+        self.counts = np.zeros(self.n_bins, dtype=np.int64)
+        self._count = 0
+        self._max = 0.0
+        self._buf: list[float] = []
+
+    def add(self, x: float) -> None:
+        self._buf.append(x)
+        if len(self._buf) >= self.FLUSH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._buf:
+            return
+        x = np.asarray(self._buf, dtype=np.float64)
+        self._buf = []
+        x = np.maximum(x[np.isfinite(x)], 0.0)
+        if not x.size:
+            return
+        self._count += int(x.size)
+        self._max = max(self._max, float(x.max()))
+        b = np.zeros(x.size, dtype=np.int64)
+        up = x > self.LO
+        b[up] = 1 + (np.log(x[up] / self.LO) / math.log(self.RATIO)).astype(np.int64)
+        np.add.at(self.counts, np.minimum(b, self.n_bins - 1), 1)
+
+    @property
+    def count(self) -> int:
+        self._flush()
+        return self._count
+
+    @property
+    def max(self) -> float:
+        self._flush()
+        return self._max
+
+    def quantile(self, q: float) -> float | None:
+        if self.count == 0:
+            return None
+        b = int(np.searchsorted(np.cumsum(self.counts), q * self.count, side="left"))
+        if b == 0:
+            return min(self.max, self.LO)
+        return min(self.max, self.LO * self.RATIO**b)
+
+    def summary(self, scale: float = 1e3) -> dict[str, float | int | None]:
+        """p50/p99/max (default in ms) and the sample count."""
+        q = [self.quantile(p) for p in (0.5, 0.99)]
+        return {
+            "p50": None if q[0] is None else q[0] * scale,
+            "p99": None if q[1] is None else q[1] * scale,
+            "max": self.max * scale if self.count else None,
+            "count": self.count,
+        }

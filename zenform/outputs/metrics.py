@@ -1,0 +1,105 @@
+"""Run metrics, computed from a recorded trajectory and its scenario alone.
+
+Because they need nothing but what was recorded, `zenform report DIR` can
+rebuild them for any run, centralized or distributed, complete or cut short.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from zenform.config.scenario import Scenario
+from zenform.law.kinematics import FloatArray
+from zenform.law.simulate import Trajectory
+
+SETTLE_TOL = 0.1  # m, the issue's "within 0.1 m of its reference"
+
+
+def position_error(tr: Trajectory, sc: Scenario) -> FloatArray:
+    """(K, N) distance (m) of each robot to its *live* desired point x_l + d_i."""
+    live = tr.leader[:, None, :2] + sc.displacements[None]
+    d = live - tr.pose[..., :2]
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def robot_distances(pose: FloatArray) -> FloatArray:
+    """(K, N(N−1)/2) centre distances (m) of every robot pair, i < j."""
+    iu, ju = np.triu_indices(pose.shape[1], 1)
+    d = pose[:, iu, :2] - pose[:, ju, :2]
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def obstacle_distances(pose: FloatArray, obstacles: FloatArray) -> FloatArray:
+    """(K, N, M) centre distances (m) of every robot to every obstacle."""
+    d = pose[:, :, None, :2] - obstacles[None, None]
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def _entries(inside: np.ndarray) -> int:
+    """Times a (K, P) boolean signal switches on (a signal on at k=0 counts once)."""
+    if inside.shape[0] == 0:
+        return 0
+    prev = np.vstack([np.zeros((1, *inside.shape[1:]), dtype=bool), inside[:-1]])
+    return int(np.count_nonzero(inside & ~prev))
+
+
+def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
+    """Metrics of a run (README, "The paper's Section 5").
+
+    Distances in m, times in s, velocities in m/s, rad/s.
+
+    collisions counts entries into a collision region l < r_j (the APF's
+    singular radius) for robot–robot and robot–obstacle pairs; body_contacts
+    counts entries into l < r_i + r_j (two discs of radius r touching),
+    the stricter reading of the paper's "2r" line.
+    """
+    n = sc.n_robots
+    out: dict[str, Any] = {"samples": int(tr.t.shape[0]), "robots": n, "obstacles": sc.n_obstacles}
+    out["duration_s"] = float(tr.t[-1] + sc.dt) if tr.t.size else 0.0
+    collisions = contacts = 0
+    min_rr = min_ro = float("inf")
+    if n > 1 and tr.t.size:
+        iu, ju = np.triu_indices(n, 1)
+        dist = robot_distances(tr.pose)
+        # l < r_j for the pair seen from either robot: the larger radius decides
+        collisions += _entries(dist < np.maximum(sc.radius[iu], sc.radius[ju]))
+        contacts += _entries(dist < sc.radius[iu] + sc.radius[ju])
+        min_rr = float(dist.min())
+    if sc.n_obstacles and tr.t.size:
+        lo = obstacle_distances(tr.pose, sc.obstacles)
+        collisions += _entries((lo < sc.obstacle_radius[None, None]).reshape(lo.shape[0], -1))
+        contacts += _entries(
+            (lo < sc.obstacle_radius[None, None] + sc.radius[None, :, None]).reshape(
+                lo.shape[0], -1
+            )
+        )
+        min_ro = float(lo.min())
+    out["collisions"] = collisions
+    out["body_contacts"] = contacts
+    out["min_robot_distance"] = min_rr if np.isfinite(min_rr) else None
+    out["min_obstacle_distance"] = min_ro if np.isfinite(min_ro) else None
+
+    err = position_error(tr, sc)
+    bad = np.flatnonzero((err > SETTLE_TOL).any(axis=1)) if err.size else np.array([])
+    out["settle_time_s"] = float(tr.t[bad[-1]]) if bad.size else 0.0
+    out["settled"] = bool(bad.size == 0 or bad[-1] < tr.t.size - 1)
+    out["final_max_position_error"] = float(err[-1].max()) if err.size else None
+    frozen = np.flatnonzero(tr.frozen.any(axis=1)) if tr.frozen.size else np.array([])
+    out["last_freeze_time_s"] = float(tr.t[frozen[-1]]) if frozen.size else None
+    out["freeze_share"] = float(tr.frozen.mean()) if tr.frozen.size else 0.0
+    if tr.v.size:
+        av = np.abs(tr.v)
+        out["max_abs_v"] = float(av.max())
+        out["max_abs_w"] = float(np.abs(tr.w).max())
+        k, i = np.unravel_index(int(np.argmax(av)), av.shape)
+        out["max_abs_v_time_s"] = float(tr.t[k])
+        if sc.n_obstacles:
+            # where the speed peak happened: how far from the nearest obstacle
+            dk = np.hypot(*(tr.pose[k, i, :2] - sc.obstacles).T)
+            out["max_abs_v_obstacle_distance"] = float(dk.min())
+    after = tr.t >= out["settle_time_s"]
+    if after.any() and err.size:
+        out["rms_error_after_settle"] = float(np.sqrt(np.mean(err[after] ** 2)))
+    return out

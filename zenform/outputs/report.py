@@ -1,0 +1,424 @@
+"""The paper's Fig. 9, panels (a)–(k), rendered from a recorded run into one PNG.
+
+Everything is drawn on a `matplotlib.figure.Figure` with the Agg canvas, never
+through pyplot's global state, so a report can be written from any process or
+thread (a launcher, a test worker) without a display.
+
+Layout (4 rows × 3 columns, row-major as in the paper): a b c / d e f /
+g h i / j k and a text cell with the scenario and the run's metrics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch
+
+from zenform.config.scenario import Scenario
+from zenform.law.kinematics import FloatArray, wrap_angle
+from zenform.law.simulate import Trajectory
+from zenform.outputs.metrics import robot_distances
+from zenform.outputs.palette import robot_rgb
+
+FIGSIZE = (18.0, 20.0)  # inches
+DPI = 90  # → 1620 × 1800 pixels
+MAX_POINTS = 3000  # plotted points per line at most
+
+PANEL_TITLES = (
+    "a) Locations of robots in XY-plane",
+    "b) x coordinates as a function of time",
+    "c) y coordinates as a function of time",
+    "d) Robot orientation as a function of time",
+    "e) Error in x coordinates as a function of time",
+    "f) Error in y coordinates as a function of time",
+    "g) Orientation error as a function of time",
+    "h) Linear velocity control",
+    "i) Angular velocity control",
+    "j) 'Freeze' signal",
+    "k) Distances between robots",
+)
+
+INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
+
+_LW = 0.8  # data line width (points)
+_LW_REF = 0.6  # desired-signal line width
+
+
+# --------------------------------------------------------------------------- decimation
+
+
+def _stride(k: int, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Indices 0, s, 2s, … of k samples, at most ~max_points, always ending at k − 1."""
+    if k == 0:
+        return np.zeros(0, dtype=np.intp)
+    s = max(1, math.ceil(k / max_points))
+    idx = np.arange(0, k, s)
+    if idx[-1] != k - 1:
+        idx = np.append(idx, k - 1)
+    return idx
+
+
+def envelope(
+    t: FloatArray, y: FloatArray, max_points: int = MAX_POINTS
+) -> tuple[FloatArray, FloatArray]:
+    """Min–max decimation of columns: (K,), (K, P) → (L, P) times and values, L ≤ max_points.
+
+    Each bucket of samples is replaced by its minimum and its maximum in time
+    order, so short spikes (velocity peaks near obstacles, brief freezes, the
+    closest approach of two robots) survive, which a plain stride would miss.
+    NaN samples are skipped; an all-NaN bucket plots as a gap.
+    """
+    k = y.shape[0]
+    y = y.reshape(k, -1)
+    p = y.shape[1]
+    if k <= max_points:
+        return np.broadcast_to(t[:, None], (k, p)), y
+    b = math.ceil(k / max(1, max_points // 2))  # samples per bucket
+    nb = math.ceil(k / b)
+    pad = nb * b - k
+    yp = np.concatenate([y, np.full((pad, p), np.nan)]) if pad else y
+    tp = np.concatenate([t, np.full(pad, t[-1])]) if pad else t
+    blocks = yp.reshape(nb, b, p)
+    nan = np.isnan(blocks)
+    imin = np.where(nan, np.inf, blocks).argmin(axis=1)
+    imax = np.where(nan, -np.inf, blocks).argmax(axis=1)
+    first = np.minimum(imin, imax)
+    second = np.maximum(imin, imax)
+    base = (np.arange(nb) * b)[:, None]
+    idx = np.stack([first + base, second + base], axis=1).reshape(2 * nb, p)
+    return tp[idx], np.take_along_axis(yp, idx, axis=0)
+
+
+def _unwrap(a: FloatArray) -> FloatArray:
+    """np.unwrap along axis 0, per column, over the finite samples only (NaN stays NaN)."""
+    out = np.array(a, dtype=np.float64, copy=True)
+    for j in range(out.shape[1]):
+        ok = np.isfinite(out[:, j])
+        if ok.any():
+            out[ok, j] = np.unwrap(out[ok, j])
+    return out
+
+
+def _first_finite(a: FloatArray) -> FloatArray:
+    """(P,) first finite value of each column of a (K, P) array (0 where none)."""
+    ok = np.isfinite(a)
+    k = ok.argmax(axis=0)
+    v = a[k, np.arange(a.shape[1])]
+    return np.where(ok.any(axis=0), v, 0.0)
+
+
+def unwrapped_headings(theta: FloatArray, theta_ref: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(K, N) headings and their references unwrapped in time (rad).
+
+    Each robot's unwrapped heading is shifted by a whole number of turns so it
+    starts within π of its unwrapped reference: the two curves of panel (d)
+    then differ by the orientation error rather than by an arbitrary 2π.
+    """
+    th = _unwrap(theta)
+    ref = _unwrap(theta_ref)
+    turns = np.round((_first_finite(ref) - _first_finite(th)) / (2.0 * np.pi))
+    return th + 2.0 * np.pi * turns, ref
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def robot_colors(n: int) -> list[tuple[float, float, float]]:
+    """One colour per robot (zenform.outputs.palette, as in the rerun recording)."""
+    return [tuple(c / 255 for c in robot_rgb(i, n)) for i in range(n)]  # type: ignore[misc]
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def summary_line(metrics: Mapping[str, Any]) -> str:
+    """The one-line metrics summary of the suptitle."""
+    parts = [f"collisions: {_fmt(metrics.get('collisions'))}"]
+    d = metrics.get("min_robot_distance")
+    parts.append(f"min robot distance: {_fmt(d)}{' m' if d is not None else ''}")
+    s = metrics.get("settle_time_s")
+    settled = metrics.get("settled", True)
+    parts.append(
+        f"settle time: {_fmt(s)} s" + ("" if settled else " (not settled)")
+        if s is not None
+        else "settle time: —"
+    )
+    return "   |   ".join(parts)
+
+
+def _time_axes(ax: Axes, title: str, ylabel: str) -> None:
+    ax.set_title(title, loc="left", fontsize=11)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, lw=0.4, alpha=0.5)
+
+
+def _plot_series(
+    ax: Axes,
+    t: FloatArray,
+    y: FloatArray,
+    colors: Sequence[Any],
+    *,
+    lw: float = _LW,
+    ls: str = "-",
+    alpha: float = 1.0,
+    marker: str | None = None,
+    drawstyle: str = "default",
+) -> list[Line2D]:
+    """One decimated line per column of y (K, N), column i in colors[i]."""
+    tt, yy = envelope(t, y)
+    lines = []
+    for i in range(yy.shape[1]):
+        lines += ax.plot(
+            tt[:, i],
+            yy[:, i],
+            color=colors[i % len(colors)],
+            lw=lw,
+            ls=ls,
+            alpha=alpha,
+            marker=marker,
+            ms=4,
+            drawstyle=drawstyle,
+        )
+    return lines
+
+
+# --------------------------------------------------------------------------- panels
+
+
+def _panel_xy(ax: Axes, tr: Trajectory, sc: Scenario, colors: Sequence[Any]) -> None:
+    n = tr.pose.shape[1]
+    idx = _stride(tr.t.shape[0])
+    p = tr.pose[idx]
+    for i in range(n):
+        ax.plot(p[:, i, 0], p[:, i, 1], color=colors[i], lw=_LW, label=f"robot {i}")
+    lead = tr.leader[idx]
+    ax.plot(lead[:, 0], lead[:, 1], color="k", ls="--", lw=1.0, label="leader")
+    for c, r, big in zip(sc.obstacles, sc.obstacle_radius, sc.obstacle_range, strict=True):
+        ax.add_patch(Circle(tuple(c), float(r), fc="0.35", ec="0.15", lw=0.6, zorder=3))
+        ax.add_patch(Circle(tuple(c), float(big), fill=False, ec="0.35", ls="--", lw=0.7))
+    start, end = tr.pose[0], tr.pose[-1]
+    ax.scatter(start[:, 0], start[:, 1], s=28, facecolors="none", edgecolors=colors, zorder=4)
+    ax.scatter(end[:, 0], end[:, 1], s=22, c=colors, zorder=5)
+    goal = tr.desired[-1]
+    ax.scatter(goal[:, 0], goal[:, 1], s=40, marker="x", c=colors, lw=1.0, zorder=5)
+    # heading arrows at the final poses, sized to the plotted extent
+    xy = np.concatenate([p[:, :, :2].reshape(-1, 2), lead[:, :2], sc.obstacles])
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    extent = float(np.ptp(xy, axis=0).max()) if xy.size else 1.0
+    arrow = 0.04 * max(extent, 1.0)
+    ax.quiver(
+        end[:, 0],
+        end[:, 1],
+        arrow * np.cos(end[:, 2]),
+        arrow * np.sin(end[:, 2]),
+        color=colors,
+        angles="xy",
+        scale_units="xy",
+        scale=1.0,
+        width=0.004,
+        zorder=6,
+    )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(PANEL_TITLES[0], loc="left", fontsize=11)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, lw=0.4, alpha=0.5)
+    handles = [
+        Line2D([], [], color="k", ls="--", lw=1.0, label="virtual leader"),
+        Line2D([], [], color="0.3", marker="o", mfc="none", ls="", label="start"),
+        Line2D([], [], color="0.3", marker="o", ls="", label="end (arrow: heading)"),
+        Line2D([], [], color="0.3", marker="x", ls="", label="final desired point"),
+    ]
+    if sc.n_obstacles:
+        handles += [
+            Patch(fc="0.35", ec="0.15", label="obstacle, radius r"),
+            Patch(fill=False, ec="0.35", ls="--", label="APF range R"),
+        ]
+    ax.legend(handles=handles, loc="best", fontsize=7, framealpha=0.8)
+
+
+def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
+    _time_axes(ax, PANEL_TITLES[10], "distance [m]")
+    n = tr.pose.shape[1]
+    r = float(sc.radius.max())
+    big = float(sc.range.max())
+    if n < 2:
+        ax.text(0.5, 0.5, "no robot pairs (N = 1)", ha="center", va="center",
+                transform=ax.transAxes, fontsize=12, color="0.4")  # fmt: skip
+        ax.set_xlim(float(np.nanmin(tr.t)), float(np.nanmax(tr.t)) + 1e-9)
+    else:
+        d = robot_distances(tr.pose)
+        tt, dd = envelope(tr.t, d)
+        ax.plot(tt, dd, lw=0.4, alpha=0.6, color="tab:blue")
+        finite = dd[np.isfinite(dd)]
+        top = max(3.0 * big, 2.5 * 2.0 * r)  # the part near 2r stays readable
+        clipped = bool(finite.size) and float(finite.max()) > top
+        note = f", y clipped at {top:.3g} m" if clipped else ""
+        ax.plot([], [], lw=0.4, color="tab:blue", label=f"{d.shape[1]} pairs{note}")
+        if finite.size:
+            top = max(min(top, float(finite.max()) * 1.05), 2.0 * r * 1.5)
+            ax.set_ylim(0.0, top)
+            k, p = np.unravel_index(np.nanargmin(d), d.shape)
+            ax.plot([tr.t[k]], [d[k, p]], "v", color="crimson", ms=6, zorder=5,
+                    label=f"closest: {d[k, p]:.3f} m at t = {tr.t[k]:.2f} s")  # fmt: skip
+    ax.axhline(2.0 * r, color="crimson", ls="--", lw=1.0, label=f"2r = {2.0 * r:g} m")
+    ax.axhline(r, color="crimson", ls=":", lw=1.0, label=f"r = {r:g} m")
+    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+
+
+def _panel_freeze(ax: Axes, tr: Trajectory, colors: Sequence[Any]) -> None:
+    _time_axes(ax, PANEL_TITLES[9], "robot (lane raised = frozen)")
+    n = tr.frozen.shape[1]
+    lanes = np.arange(n)[None, :] + 0.7 * tr.frozen.astype(np.float64)
+    marker = "o" if tr.t.shape[0] == 1 else None
+    _plot_series(ax, tr.t, lanes, colors, lw=1.0, marker=marker, drawstyle="steps-post")
+    ax.set_ylim(-0.4, n - 0.1)
+    if n <= 20:
+        ax.set_yticks(np.arange(n), [str(i) for i in range(n)], fontsize=7)
+    frozen_any = np.flatnonzero(tr.frozen.any(axis=1))
+    if frozen_any.size:
+        ax.axvline(tr.t[frozen_any[-1]], color="0.4", ls=":", lw=0.8)
+
+
+def _panel_info(ax: Axes, sc: Scenario, tr: Trajectory, metrics: Mapping[str, Any] | None) -> None:
+    ax.set_label(INFO_LABEL)
+    ax.axis("off")
+    c = sc.control
+    lines = [
+        f"scenario: {sc.name}",
+        f"robots N = {sc.n_robots}, obstacles M = {sc.n_obstacles}",
+        f"robot r = {float(sc.radius.max()):g} m, R = {float(sc.range.max()):g} m (max)",
+        f"dt = {sc.dt:g} s, duration = {sc.duration:g} s, samples K = {tr.t.shape[0]}",
+        f"c1 = {c.c1:g}, c2 = {c.c2:g}, t_u = {c.t_u:g} s, v_t = {c.v_t:g} m/s",
+    ]
+    bounds = (("v_max", c.v_max, "m/s"), ("w_max", c.w_max, "rad/s"))
+    limits = [f"{name} = {v:g} {unit}" for name, v, unit in bounds if math.isfinite(v)]
+    if limits:  # not the paper's law: say so where the figures are read
+        lines.append("limited: " + ", ".join(limits))
+    if metrics:
+        lines += ["", "metrics:"]
+        width = max(len(str(k)) for k in metrics)
+        lines += [f"  {k:<{width}}  {_fmt(v)}" for k, v in metrics.items()]
+    ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=9,
+            transform=ax.transAxes,
+            bbox={"boxstyle": "round", "fc": "0.96", "ec": "0.7"})  # fmt: skip
+
+
+def _suptitle(fig: Figure, sc: Scenario, n: int, metrics: Mapping[str, Any] | None) -> None:
+    m = sc.n_obstacles
+    text = (
+        f"zenform — scenario '{sc.name}': {n} robot{'s' * (n != 1)}, {m} obstacle{'s' * (m != 1)}"
+    )
+    if metrics:
+        text += "\n" + summary_line(metrics)
+    fig.suptitle(text, fontsize=14)
+
+
+def build_figure(tr: Trajectory, sc: Scenario, metrics: Mapping[str, Any] | None = None) -> Figure:
+    """Fig. 9 (a)–(k) of the paper for one run, on an Agg canvas.
+
+    tr: K samples of N robots — t (K,) s; pose, desired (K, N, 3) [x m, y m,
+    θ rad]; v (K, N) m/s; w (K, N) rad/s; frozen (K, N) bool; leader (K, 3).
+    sc: the scenario (radius/range (N,) m, obstacles (M, 2) m, their radius
+    and range (M,) m). metrics: optional `compute_metrics` output, summarised
+    in the suptitle and listed in the 12th cell.
+
+    Errors (e)–(g) are desired − actual w.r.t. the recorded `desired`, the
+    reference actually tracked (held while frozen); (g) is wrapped to (−π, π].
+    Time series are min–max decimated to ≤ MAX_POINTS points per line. With
+    K = 0 the figure only says "no samples".
+    """
+    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    k, n = tr.pose.shape[0], tr.pose.shape[1]
+    _suptitle(fig, sc, n, metrics)
+    if k == 0:
+        ax = fig.add_subplot(1, 1, 1)
+        ax.axis("off")
+        ax.text(0.5, 0.5, "no samples", ha="center", va="center", fontsize=40, color="0.4",
+                transform=ax.transAxes)  # fmt: skip
+        return fig
+
+    axes = fig.subplots(4, 3).ravel()
+    colors = robot_colors(n)
+    t = tr.t
+    mk = "o" if k == 1 else None  # a single sample is a point, not a line
+
+    _panel_xy(axes[0], tr, sc, colors)
+
+    th, th_ref = unwrapped_headings(tr.pose[..., 2], tr.desired[..., 2])
+    coords = [
+        (tr.pose[..., 0], tr.desired[..., 0], "x [m]"),
+        (tr.pose[..., 1], tr.desired[..., 1], "y [m]"),
+        (th, th_ref, "θ [rad] (unwrapped)"),
+    ]
+    for j, (actual, ref, ylabel) in enumerate(coords):
+        ax = axes[1 + j]
+        _time_axes(ax, PANEL_TITLES[1 + j], ylabel)
+        _plot_series(ax, t, actual, colors, marker=mk)
+        _plot_series(ax, t, ref, colors, lw=_LW_REF, ls="--", alpha=0.7)
+        ax.legend(
+            handles=[
+                Line2D([], [], color="0.3", lw=_LW, label="robot"),
+                Line2D([], [], color="0.3", lw=_LW_REF, ls="--", label="desired (tracked)"),
+            ],
+            loc="best",
+            fontsize=7,
+        )
+
+    err = tr.desired - tr.pose
+    errors = [
+        (err[..., 0], "$x_d - x$ [m]"),
+        (err[..., 1], "$y_d - y$ [m]"),
+        (wrap_angle(err[..., 2]), r"$\theta_d - \theta$ [rad], wrapped to (−π, π]"),
+    ]
+    for j, (e, ylabel) in enumerate(errors):
+        ax = axes[4 + j]
+        _time_axes(ax, PANEL_TITLES[4 + j], ylabel)
+        ax.axhline(0.0, color="0.5", lw=0.6)
+        _plot_series(ax, t, e, colors, marker=mk)
+    axes[6].set_ylim(-1.1 * np.pi, 1.1 * np.pi)
+    axes[6].set_yticks([-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi], ["−π", "−π/2", "0", "π/2", "π"])
+
+    _time_axes(axes[7], PANEL_TITLES[7], "v [m/s]")
+    _plot_series(axes[7], t, tr.v, colors, marker=mk)
+    _time_axes(axes[8], PANEL_TITLES[8], "ω [rad/s]")
+    _plot_series(axes[8], t, tr.w, colors, marker=mk)
+
+    _panel_freeze(axes[9], tr, colors)
+    _panel_distances(axes[10], tr, sc)
+    _panel_info(axes[11], sc, tr, metrics)
+    return fig
+
+
+def write_report(
+    tr: Trajectory,
+    sc: Scenario,
+    path: str | Path,
+    metrics: Mapping[str, Any] | None = None,
+) -> Path:
+    """Render `build_figure(tr, sc, metrics)` to a PNG at `path` (parents created); returns it.
+
+    The image is FIGSIZE × DPI = 1620 × 1800 pixels.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig = build_figure(tr, sc, metrics)
+    fig.savefig(path, dpi=DPI, format="png")
+    return path

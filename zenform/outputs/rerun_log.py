@@ -1,0 +1,607 @@
+"""Rerun logging: one recording shared by the launcher, the agents and worldsim.
+
+Every process builds its own `RerunLogger` around an explicit
+`rr.RecordingStream` (never the global one) with `application_id="zenform"`
+and the `recording_id` the launcher handed out; the viewer (or
+`rerun a.rrd b.rrd`) merges streams with equal ids into one recording.
+All data lives on the `sim_time` timeline (seconds since the scenario start).
+
+Entity layout (SI units throughout: m, s, rad, m/s, rad/s):
+
+    world/obstacles/body       Points2D, filled discs of radius r (static)
+    world/obstacles/range      Ellipses2D, outlines of radius R (static)
+    world/robots/{i}/body      Points2D, filled disc r at [x, y]
+    world/robots/{i}/range     Ellipses2D, outline R around [x, y]
+    world/robots/{i}/heading   Arrows2D from [x, y] along θ
+    world/robots/{i}/desired   Points2D, the reference point being tracked
+    world/robots/{i}/trail     LineStrips2D, the last `trail_len` trail points
+    world/leader/...           body, heading, trail of the virtual leader
+    robots/{i}/series/{name}   Scalars (errors, v, ω, frozen, min distance, ...)
+    events, robots/{i}/events  TextLog (faults, collisions)
+
+Frozen robots (the paper's reference freeze) are drawn in FROZEN_COLOR.
+Written against rerun-sdk 0.41 (`set_time(..., duration=)`, `rr.Scalars`,
+`rr.TimeColumn`, `Archetype.columns`, `rr.Ellipses2D`); reading back is
+`rerun.chunk.RrdReader` (the former `rerun.dataframe` module is gone).
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from zenform.config.scenario import Scenario
+from zenform.law.kinematics import FloatArray, wrap_angle
+from zenform.law.simulate import Trajectory
+from zenform.outputs.metrics import position_error
+from zenform.outputs.palette import robot_rgb
+
+APPLICATION_ID = "zenform"
+TIMELINE = "sim_time"
+DEFAULT_PORT = 9876
+
+# Series written by log_trajectory (robots/{i}/series/{name}); live agents add
+# e.g. "pose_age" through log_scalars.
+TRAJECTORY_SERIES = (
+    "e_x",  # m, desired x − x (global frame)
+    "e_y",  # m, desired y − y
+    "e_theta",  # rad, desired θ − θ wrapped to (−π, π]
+    "position_error",  # m, distance to the live desired point x_l + d_i
+    "v",  # m/s
+    "w",  # rad/s
+    "frozen",  # 0 / 1
+    "min_distance",  # m, centre distance to the nearest other robot or obstacle
+)
+
+# colours are packed 0xRRGGBBAA ints (rerun's Rgba32)
+FROZEN_COLOR = 0xE61E1EFF
+OBSTACLE_COLOR = 0x5A5A5AFF
+OBSTACLE_RANGE_COLOR = 0x5A5A5A8C
+LEADER_COLOR = 0x000000FF
+LINE_WIDTH = 0.02  # m, outline / trail half-width
+ARROW_WIDTH = 0.03  # m
+DESIRED_RADIUS = 0.06  # m, drawn size of a desired point
+LEADER_RADIUS = 0.15  # m, drawn size of the leader
+LEADER_ARROW = 0.6  # m
+HEADING_SCALE = 2.0  # robot arrow length in robot radii
+
+
+def new_recording_id() -> str:
+    """A fresh recording id (uuid4 string) for the launcher to hand to every process."""
+    return str(uuid.uuid4())
+
+
+def robot_color(robot_id: int, alpha: int = 255, n: int = 10) -> int:
+    """Packed 0xRRGGBBAA colour of robot `robot_id` of n (the report's palette)."""
+    r, g, b = robot_rgb(int(robot_id), n)
+    return (r << 24) | (g << 16) | (b << 8) | alpha
+
+
+def default_blueprint(
+    robot_ids: Iterable[int], series: Sequence[str] = TRAJECTORY_SERIES
+) -> rrb.Blueprint:
+    """2D view of `world` beside one time-series tab per series name and the event log."""
+    ids = [int(i) for i in robot_ids]
+    plots = [
+        rrb.TimeSeriesView(
+            origin="/robots",
+            contents=[f"/robots/{i}/series/{name}" for i in ids],
+            name=name,
+        )
+        for name in series
+    ]
+    right: list[Any] = [rrb.TextLogView(origin="/", contents="/**", name="events")]
+    if plots:
+        right.insert(0, rrb.Tabs(*plots))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="/world", name="world"),
+            rrb.Vertical(*right, row_shares=[3, 1] if plots else None),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=False,
+    )
+
+
+def _time(t: FloatArray) -> list[rr.TimeColumn]:
+    return [rr.TimeColumn(TIMELINE, duration=np.asarray(t, dtype=np.float64))]
+
+
+def min_distances(pose: FloatArray, obstacles: FloatArray, block: int = 2048) -> FloatArray:
+    """(K, N) centre distance (m) of each robot to its nearest other robot or obstacle.
+
+    pose (K, N, ≥2), obstacles (M, 2); inf when there is nothing else. Computed
+    in blocks of `block` samples to bound memory for large N.
+    """
+    k_all, n = pose.shape[:2]
+    out = np.full((k_all, n), np.inf)
+    for a in range(0, k_all, block):
+        p = pose[a : a + block, :, :2]
+        if n > 1:
+            d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
+            d[:, np.arange(n), np.arange(n)] = np.inf
+            out[a : a + block] = d.min(axis=2)
+        if obstacles.shape[0]:
+            do = np.linalg.norm(p[:, :, None] - obstacles[None, None], axis=-1)
+            out[a : a + block] = np.minimum(out[a : a + block], do.min(axis=2))
+    return out
+
+
+class _Trail:
+    """The last `size` points (m) of a path, as a zero-copy (P, 2) view."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.buf = np.empty((2 * size, 2))
+        self.end = 0
+
+    def push(self, xy: FloatArray) -> FloatArray:
+        if self.end == self.buf.shape[0]:
+            self.buf[: self.size - 1] = self.buf[self.end - self.size + 1 : self.end]
+            self.end = self.size - 1
+        self.buf[self.end] = xy
+        self.end += 1
+        return self.buf[max(0, self.end - self.size) : self.end]
+
+
+class RerunLogger:
+    """Logs one process's share of the zenform recording to rerun.
+
+    Args:
+        recording_id: shared by every process of a run (see `new_recording_id`).
+        save_path: write an .rrd file there (overwritten).
+        spawn: start a local viewer on `port` and stream to it.
+        connect_url: stream to a running viewer or gRPC server, e.g.
+            "rerun+http://127.0.0.1:9876/proxy" (exclusive with `spawn`).
+            rerun blocks here ~5 s if nothing listens at that url.
+        trail_len: trail points kept per robot (and the leader).
+        trail_every: add a trail point (and re-log the trail) on every
+            `trail_every`-th `log_robots` / `log_leader` call per robot.
+        wall_clock: also stamp rows on rerun's `log_time` timeline.
+
+    With no sink at all the logger is disabled and every call is a no-op (a
+    rerun stream without a sink would buffer in memory forever). Construction
+    only creates the stream and attaches the sinks. Per-robot styling (r, R,
+    labels, widths) is logged once as static data; each sample then carries
+    only what moves (positions, headings, frozen colour, trail).
+    """
+
+    def __init__(
+        self,
+        recording_id: str,
+        *,
+        save_path: str | Path | None = None,
+        spawn: bool = False,
+        connect_url: str | None = None,
+        port: int = DEFAULT_PORT,
+        trail_len: int = 2000,
+        trail_every: int = 1,
+        wall_clock: bool = False,
+        application_id: str = APPLICATION_ID,
+    ) -> None:
+        if spawn and connect_url is not None:
+            raise ValueError("RerunLogger: expected spawn=True or connect_url, not both")
+        if trail_len < 2 or trail_every < 1:
+            raise ValueError(
+                f"RerunLogger: trail_len = {trail_len}, trail_every = {trail_every}: "
+                "expected trail_len >= 2 and trail_every >= 1"
+            )
+        self.recording_id = str(recording_id)
+        self._n = 10  # robots of the run, for their colours (set by the scenario's logs)
+        self.application_id = application_id
+        self.save_path = Path(save_path) if save_path is not None else None
+        self.trail_len = trail_len
+        self.trail_every = trail_every
+        self._lock = threading.Lock()
+        self._trails: dict[str, _Trail] = {}
+        self._calls: dict[str, int] = {}
+        self._styled: dict[str, tuple[float, ...]] = {}
+        self.enabled = bool(save_path is not None or spawn or connect_url)
+        self.rec: rr.RecordingStream | None = None
+        if not self.enabled:
+            return
+        rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
+        rec.set_log_time_enabled(wall_clock)
+        sinks: list[Any] = []
+        if self.save_path is not None:
+            self.save_path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(self.save_path))
+        if spawn:
+            from rerun.sinks import spawn as spawn_viewer
+
+            spawn_viewer(port=port, connect=False, recording=rec)
+            connect_url = f"rerun+http://127.0.0.1:{port}/proxy"
+        if connect_url is not None:
+            sinks.append(rr.GrpcSink(connect_url))
+        rec.set_sinks(*sinks)
+        self.rec = rec
+
+    # --- plumbing -------------------------------------------------------
+
+    def __enter__(self) -> RerunLogger:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def _set_time(self, t: float) -> rr.RecordingStream | None:
+        rec = self.rec
+        if rec is not None:
+            rec.set_time(TIMELINE, duration=float(t))
+        return rec
+
+    def send_blueprint(self, blueprint: rrb.Blueprint) -> None:
+        """Send `blueprint` (e.g. `default_blueprint(...)`) as the active and default layout."""
+        if self.rec is not None:
+            self.rec.send_blueprint(blueprint)
+
+    def flush(self, timeout_sec: float = 10.0) -> None:
+        """Block until everything logged so far reached the sinks (at most `timeout_sec` s)."""
+        if self.rec is not None:
+            self.rec.flush(timeout_sec=timeout_sec)
+
+    def close(self) -> None:
+        """Flush, close the sinks (finishing the .rrd footer); later calls are no-ops.
+
+        The sinks are closed even when the flush fails (an unreachable viewer
+        raises RuntimeError here after rerun's ~5 s connect timeout).
+        """
+        rec, self.rec = self.rec, None
+        self.enabled = False
+        if rec is not None:
+            try:
+                rec.flush(timeout_sec=30.0)
+            finally:
+                rec.disconnect()
+
+    def _trail(self, key: str, xy: FloatArray) -> FloatArray | None:
+        """Feed one point into trail `key`; the strip (P, 2) to log, or None this call."""
+        with self._lock:
+            k = self._calls.get(key, 0)
+            self._calls[key] = k + 1
+            if k % self.trail_every:
+                return None
+            tr = self._trails.setdefault(key, _Trail(self.trail_len))
+            strip = tr.push(xy)
+            return strip.copy() if strip.shape[0] >= 2 else None
+
+    def _style_robot(self, i: int, r: float, big_r: float) -> None:
+        """Static per-robot components (once, again only if r or R change)."""
+        rec = self.rec
+        base = f"world/robots/{i}"
+        with self._lock:
+            if rec is None or self._styled.get(base) == (r, big_r):
+                return
+            self._styled[base] = (r, big_r)
+        rec.log(
+            f"{base}/body", rr.Points2D.from_fields(radii=[r], labels=[f"robot {i}"]), static=True
+        )
+        rec.log(
+            f"{base}/range",
+            rr.Ellipses2D.from_fields(half_sizes=[[big_r, big_r]], line_radii=[LINE_WIDTH]),
+            static=True,
+        )
+        rec.log(
+            f"{base}/heading",
+            rr.Arrows2D.from_fields(colors=[LEADER_COLOR], radii=[ARROW_WIDTH]),
+            static=True,
+        )
+        rec.log(
+            f"{base}/desired",
+            rr.Points2D.from_fields(radii=[DESIRED_RADIUS], colors=[robot_color(i, 200, self._n)]),
+            static=True,
+        )
+        rec.log(
+            f"{base}/trail",
+            rr.LineStrips2D.from_fields(colors=[robot_color(i, 180, self._n)], radii=[LINE_WIDTH]),
+            static=True,
+        )
+
+    def _style_leader(self) -> None:
+        rec = self.rec
+        with self._lock:
+            if rec is None or "world/leader" in self._styled:
+                return
+            self._styled["world/leader"] = ()
+        rec.log(
+            "world/leader/body",
+            rr.Points2D.from_fields(
+                radii=[LEADER_RADIUS], colors=[LEADER_COLOR], labels=["leader"]
+            ),
+            static=True,
+        )
+        for part in ("heading", "trail"):
+            arch = rr.Arrows2D if part == "heading" else rr.LineStrips2D
+            width = ARROW_WIDTH if part == "heading" else LINE_WIDTH
+            rec.log(
+                f"world/leader/{part}",
+                arch.from_fields(colors=[LEADER_COLOR], radii=[width]),
+                static=True,
+            )
+
+    # --- world ----------------------------------------------------------
+
+    def log_static_world(self, sc: Scenario) -> None:
+        """Static obstacles and the recording name.
+
+        sc.obstacles (M, 2) centres (m) as filled discs of sc.obstacle_radius (M,)
+        under world/obstacles/body and outlines of sc.obstacle_range (M,) under
+        world/obstacles/range, labelled "obstacle j".
+        """
+        self._n = sc.n_robots
+        rec = self.rec
+        if rec is None:
+            return
+        rec.send_recording_name(f"zenform {sc.name}")
+        m = sc.n_obstacles
+        if m == 0:
+            return
+        labels = [f"obstacle {j}" for j in range(m)]
+        rec.log(
+            "world/obstacles/body",
+            rr.Points2D(
+                sc.obstacles,
+                radii=sc.obstacle_radius,
+                colors=[OBSTACLE_COLOR] * m,
+                labels=labels,
+                show_labels=False,
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/obstacles/range",
+            rr.Ellipses2D(
+                centers=sc.obstacles,
+                half_sizes=np.repeat(sc.obstacle_range[:, None], 2, axis=1),
+                colors=[OBSTACLE_RANGE_COLOR] * m,
+                line_radii=[LINE_WIDTH] * m,
+                labels=labels,
+                show_labels=False,
+            ),
+            static=True,
+        )
+
+    def log_robots(
+        self,
+        t: float,
+        pose: FloatArray,
+        ids: Sequence[int] | np.ndarray,
+        radius: FloatArray | float,
+        range: FloatArray | float,
+        desired: FloatArray | None = None,
+        frozen: Sequence[bool] | np.ndarray | None = None,
+    ) -> None:
+        """Robot geometry at sim time `t` (s), one entity tree per robot id.
+
+        pose (n, 3) [x, y, θ] (m, m, rad); ids (n,) robot ids; radius, range
+        (n,) (or scalars) collision radius r and APF range R (m); desired
+        (n, 3) reference poses or None; frozen (n,) bool or None (not frozen).
+        """
+        rec = self._set_time(t)
+        if rec is None:
+            return
+        pose = np.asarray(pose, dtype=np.float64).reshape(-1, 3)
+        n = pose.shape[0]
+        radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
+        range_ = np.broadcast_to(np.asarray(range, dtype=np.float64), (n,))
+        for k, i in enumerate(np.asarray(ids, dtype=np.int64).reshape(n)):
+            i = int(i)
+            base = f"world/robots/{i}"
+            self._style_robot(i, float(radius[k]), float(range_[k]))
+            xy = pose[k : k + 1, :2]
+            is_frozen = frozen is not None and bool(frozen[k])
+            rec.log(
+                f"{base}/body",
+                rr.Points2D(xy, colors=FROZEN_COLOR if is_frozen else robot_color(i, 255, self._n)),
+            )
+            rec.log(
+                f"{base}/range",
+                rr.Ellipses2D(
+                    centers=xy, colors=FROZEN_COLOR if is_frozen else robot_color(i, 160, self._n)
+                ),
+            )
+            length = HEADING_SCALE * radius[k]
+            th = pose[k, 2]
+            rec.log(
+                f"{base}/heading",
+                rr.Arrows2D(origins=xy, vectors=[[length * np.cos(th), length * np.sin(th)]]),
+            )
+            if desired is not None:
+                rec.log(f"{base}/desired", rr.Points2D(np.asarray(desired)[k : k + 1, :2]))
+            strip = self._trail(base, xy[0])
+            if strip is not None:
+                rec.log(f"{base}/trail", rr.LineStrips2D([strip]))
+
+    def log_leader(self, t: float, pose: FloatArray) -> None:
+        """The virtual leader at sim time `t` (s): pose (3,) [x, y, θ] (m, m, rad)."""
+        rec = self._set_time(t)
+        if rec is None:
+            return
+        self._style_leader()
+        pose = np.asarray(pose, dtype=np.float64).reshape(3)
+        xy = pose[None, :2]
+        rec.log("world/leader/body", rr.Points2D(xy))
+        vec = [[LEADER_ARROW * np.cos(pose[2]), LEADER_ARROW * np.sin(pose[2])]]
+        rec.log("world/leader/heading", rr.Arrows2D(origins=xy, vectors=vec))
+        strip = self._trail("world/leader", pose[:2])
+        if strip is not None:
+            rec.log("world/leader/trail", rr.LineStrips2D([strip]))
+
+    def log_scalars(self, t: float, robot_id: int, values: Mapping[str, float]) -> None:
+        """One sample at sim time `t` (s) of each series robots/{robot_id}/series/{name}.
+
+        values maps a series name to a float in SI units (m, rad, m/s, rad/s,
+        s for ages, 0/1 for flags); NaN leaves a gap.
+        """
+        rec = self._set_time(t)
+        if rec is None:
+            return
+        for name, value in values.items():
+            rec.log(f"robots/{int(robot_id)}/series/{name}", rr.Scalars(float(value)))
+
+    def log_event(
+        self, t: float, text: str, level: str = "INFO", robot_id: int | None = None
+    ) -> None:
+        """A TextLog line at sim time `t` (s) under `events` (or robots/{robot_id}/events).
+
+        level is a rerun log level: "TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL".
+        """
+        rec = self._set_time(t)
+        if rec is None:
+            return
+        path = "events" if robot_id is None else f"robots/{int(robot_id)}/events"
+        rec.log(path, rr.TextLog(text, level=level))
+
+    # --- whole runs -----------------------------------------------------
+
+    def log_trajectory(
+        self,
+        tr: Trajectory,
+        sc: Scenario,
+        every: int = 10,
+        *,
+        trail_every: int | None = None,
+        series_every: int | None = None,
+        blueprint: bool = True,
+    ) -> None:
+        """Log a recorded run (K samples, N robots) with columnar sends.
+
+        World geometry (robots, leader) at every `every`-th sample; a trail
+        point every `trail_every`-th of those samples (default: one per second
+        of sim time), the trail holding the last `trail_len` trail points;
+        the TRAJECTORY_SERIES scalars at every `series_every`-th sample
+        (default `every`; 1 logs every sample, ~6x the file size for the paper
+        run; units in TRAJECTORY_SERIES). Also logs the static world and, if
+        `blueprint`, sends `default_blueprint`. Entities and components are
+        those of `log_robots` / `log_leader` / `log_scalars`.
+        """
+        self._n = sc.n_robots
+        rec = self.rec
+        if rec is None:
+            return
+        if series_every is None:
+            series_every = every
+        if every < 1 or series_every < 1:
+            raise ValueError(f"every = {every}, series_every = {series_every}: expected >= 1")
+        k_all, n = tr.pose.shape[:2]
+        if trail_every is None:
+            dt_geo = float(np.median(np.diff(tr.t[::every]))) if k_all > every else 1.0
+            trail_every = max(1, round(1.0 / dt_geo)) if dt_geo > 0 else 1
+        if trail_every < 1:
+            raise ValueError(f"trail_every = {trail_every}: expected >= 1")
+        self.log_static_world(sc)
+        if blueprint:
+            rec.send_blueprint(default_blueprint(range(n)))
+
+        g = np.arange(0, k_all, every)
+        tg = _time(tr.t[g])
+        pose = tr.pose[g]
+        frozen = tr.frozen[g]
+        for i in range(n):
+            base = f"world/robots/{i}"
+            self._style_robot(i, float(sc.radius[i]), float(sc.range[i]))
+            xy = np.ascontiguousarray(pose[:, i, :2])
+            fz = frozen[:, i]
+            body_c = np.where(fz, FROZEN_COLOR, robot_color(i, 255, self._n)).astype(np.uint32)
+            range_c = np.where(fz, FROZEN_COLOR, robot_color(i, 160, self._n)).astype(np.uint32)
+            rec.send_columns(
+                f"{base}/body", indexes=tg, columns=rr.Points2D.columns(positions=xy, colors=body_c)
+            )
+            rec.send_columns(
+                f"{base}/range",
+                indexes=tg,
+                columns=rr.Ellipses2D.columns(centers=xy, colors=range_c),
+            )
+            length = HEADING_SCALE * sc.radius[i]
+            th = pose[:, i, 2]
+            rec.send_columns(
+                f"{base}/heading",
+                indexes=tg,
+                columns=rr.Arrows2D.columns(
+                    origins=xy, vectors=np.column_stack([length * np.cos(th), length * np.sin(th)])
+                ),
+            )
+            rec.send_columns(
+                f"{base}/desired",
+                indexes=tg,
+                columns=rr.Points2D.columns(positions=np.ascontiguousarray(tr.desired[g, i, :2])),
+            )
+            self._send_trail(f"{base}/trail", tr.t[g], xy, trail_every)
+
+        self._style_leader()
+        lead = tr.leader[g]
+        lxy = np.ascontiguousarray(lead[:, :2])
+        rec.send_columns(
+            "world/leader/body", indexes=tg, columns=rr.Points2D.columns(positions=lxy)
+        )
+        vec = LEADER_ARROW * np.column_stack([np.cos(lead[:, 2]), np.sin(lead[:, 2])])
+        rec.send_columns(
+            "world/leader/heading",
+            indexes=tg,
+            columns=rr.Arrows2D.columns(origins=lxy, vectors=vec),
+        )
+        self._send_trail("world/leader/trail", tr.t[g], lxy, trail_every)
+
+        s = np.arange(0, k_all, series_every)
+        series = trajectory_series(tr, sc, s)
+        ts = _time(tr.t[s])
+        for i in range(n):
+            for name, values in series.items():
+                rec.send_columns(
+                    f"robots/{i}/series/{name}",
+                    indexes=ts,
+                    columns=rr.Scalars.columns(scalars=values[:, i]),
+                )
+
+    def _send_trail(self, path: str, tg: FloatArray, xy: FloatArray, trail_every: int) -> None:
+        """Trail rows at every `trail_every`-th geometry sample: the last trail_len such points."""
+        assert self.rec is not None
+        rows = np.arange(0, tg.size, trail_every)
+        pts = xy[rows]
+        strips = [pts[max(0, j + 1 - self.trail_len) : j + 1] for j in range(1, rows.size)]
+        if strips:
+            self.rec.send_columns(
+                path, indexes=_time(tg[rows[1:]]), columns=rr.LineStrips2D.columns(strips=strips)
+            )
+
+
+def trajectory_series(tr: Trajectory, sc: Scenario, samples: np.ndarray) -> dict[str, FloatArray]:
+    """TRAJECTORY_SERIES of the given sample indices: name → (S, N) float64."""
+    pose = tr.pose[samples]
+    e = tr.desired[samples] - pose
+    return {
+        "e_x": e[..., 0],
+        "e_y": e[..., 1],
+        "e_theta": wrap_angle(e[..., 2]),
+        "position_error": position_error(tr, sc)[samples],
+        "v": tr.v[samples].astype(np.float64),
+        "w": tr.w[samples].astype(np.float64),
+        "frozen": tr.frozen[samples].astype(np.float64),
+        "min_distance": min_distances(pose, sc.obstacles),
+    }
+
+
+def spawn_viewer(port: int = DEFAULT_PORT) -> str:
+    """Start a rerun viewer (rerun's own detached process); returns the URL to stream to."""
+    rr.spawn(port=port, connect=False)
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def open_logger(recording_id: str | None, save: Path | None, url: str | None) -> RerunLogger | None:
+    """The logger a node process was asked for on its command line, or None."""
+    if recording_id is None or (save is None and url is None):
+        return None
+    return RerunLogger(recording_id, save_path=save, connect_url=url)

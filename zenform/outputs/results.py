@@ -1,0 +1,90 @@
+"""A run's result folder: trajectory.npz, metrics.json, scenario.toml, report.png.
+
+`zenform simulate`, `zenform run` and `zenform report` all write the same
+layout through these functions, so a centralized and a distributed run of one
+scenario can be compared file by file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from zenform.config.scenario import Scenario, dump_scenario, load_scenario
+from zenform.law.simulate import Trajectory
+from zenform.outputs.metrics import compute_metrics
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None  # JSON has no inf/NaN; null means "not defined"
+    if isinstance(v, Mapping):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def write_json(path: Path, data: Mapping[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)  # atomic: a reader never sees half a file
+
+
+def write_results(
+    out: str | Path,
+    tr: Trajectory,
+    sc: Scenario,
+    *,
+    extra_metrics: Mapping[str, Any] | None = None,
+    report: bool = True,
+    save_trajectory: bool = True,
+) -> dict[str, Any]:
+    """Write the result folder; returns the metrics written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(dump_scenario(sc))
+    if save_trajectory:
+        tr.save(out / "trajectory.npz")
+    metrics = compute_metrics(tr, sc)
+    if extra_metrics:
+        metrics.update(extra_metrics)
+    write_json(out / "metrics.json", metrics)
+    if report:
+        from zenform.outputs.report import write_report  # matplotlib only when drawing
+
+        write_report(tr, sc, out / "report.png", metrics)
+    return metrics
+
+
+def rebuild(out: str | Path, *, report: bool = True) -> dict[str, Any]:
+    """Recompute metrics.json (and report.png) from a folder's recorded data."""
+    out = Path(out)
+    sc = load_scenario(out / "scenario.toml")
+    if (out / "trajectory.npz").exists():
+        tr = Trajectory.load(out / "trajectory.npz")
+    else:  # worldsim died before writing it: stitch what it recorded
+        from zenform.outputs.recording import load_record
+
+        tr, _ = load_record(out)
+        tr.save(out / "trajectory.npz")
+
+    old: dict[str, Any] = {}
+    if (out / "metrics.json").exists():
+        try:
+            old = json.loads((out / "metrics.json").read_text())
+        except json.JSONDecodeError:
+            old = {}
+    metrics = compute_metrics(tr, sc)
+    # keep figures only the runtime could measure (latency, drops, ...)
+    for k, v in old.items():
+        metrics.setdefault(k, v)
+    write_json(out / "metrics.json", metrics)
+    if report:
+        from zenform.outputs.report import write_report
+
+        write_report(tr, sc, out / "report.png", metrics)
+    return metrics

@@ -1,0 +1,1 @@
+"""Messages and transport: the wire schema, the Bus seam and its implementations."""
