@@ -1,19 +1,15 @@
 """worldsim: the ground truth, the clock and the recorder of a distributed run.
 
-It integrates every robot with its latest command (zero-order hold, the same
-exact integrator as the reference simulator), sends each robot its own
-measured pose, serves the obstacle list, stops a robot whose commands stop
-arriving (the base's watchdog), detects collisions and records everything.
-
-Sense→act latency is measured on worldsim's own clock: from the wall time it
-published the odometry a command was computed from to the wall time the
-command arrived and was latched (a robot base applies a command on receipt).
+It integrates every robot with its latest command (physics.py), sends each
+robot its own measured pose, serves the obstacle list and the robot slots
+(slots.py), stops a robot whose commands stop arriving (watchdog.py), detects
+collisions (collisions.py) and records everything. This module wires those
+parts to the bus and runs the phases: waiting → running → draining → done.
 """
 
 from __future__ import annotations
 
 import math
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -24,8 +20,15 @@ from zenform.config.scenario import Scenario, dump_scenario
 from zenform.config.settings import RunSettings
 from zenform.experiments.faults import pose_feed_cut
 from zenform.experiments.netfilter import NetFilter
-from zenform.law.kinematics import integrate_unicycle
 from zenform.nodes.inbox import Inbox, Subscriptions
+from zenform.nodes.world.collisions import Collisions
+from zenform.nodes.world.events import fault_edges
+from zenform.nodes.world.latency import Latency
+from zenform.nodes.world.physics import Physics
+from zenform.nodes.world.slots import Slots
+from zenform.nodes.world.status import Status, figures
+from zenform.nodes.world.view import LiveView
+from zenform.nodes.world.watchdog import Watchdog
 from zenform.outputs.histogram import Histogram
 from zenform.outputs.recording import Recorder, load_record
 from zenform.outputs.results import write_json, write_results
@@ -73,33 +76,24 @@ class WorldNode:
         self.subs = Subscriptions(bus)
         self.drops = DropCounter()
         self.recorder = Recorder(self.out, self.n)
-        self.pose = np.array(sc.poses, dtype=np.float64)
-        self.cmd = np.zeros((self.n, 2))
-        self.cmd_step = np.full(self.n, -1, dtype=np.int64)
-        self.cmd_wall = np.full(self.n, -math.inf)
-        self.arrived_cmd = np.full(self.n, -1, dtype=np.int64)  # before impairment
         self.net = NetFilter(sc, "world", settings.mode)
-        # lockstep's watchdog counts steps: the base stops a robot whose newest
-        # usable command is older than `watchdog` seconds of simulation time
-        self.watchdog_steps = max(1, math.ceil(settings.watchdog / sc.dt - 1e-9))
         self.faults = sc.faults
+        self.physics = Physics(sc.poses, sc.dt)
+        # lockstep's watchdog counts steps of simulation time, realtime's wall seconds
+        self.watchdog = Watchdog(self.n, settings.watchdog, sc.dt, settings.mode == "lockstep")
+        self.slots = Slots(self.expected)
+        self.contacts = Collisions(sc.radius, sc.obstacles, sc.obstacle_radius)
+        self.latencies = Latency(self.n)
+        self.status = Status()
+        self.view = LiveView(viz, sc, viz_period)
+        self.arrived_cmd = np.full(self.n, -1, dtype=np.int64)  # before impairment
         self._start_msg: bytes | None = None
-        # slot claiming: robot -> (claim token, wall time the reservation lapses);
-        # claims are answered on Zenoh's thread, hence the lock
-        self._slots_lock = threading.Lock()
-        self._reserved: dict[int, tuple[str, float]] = {}
-        self.slot_hold = 15.0  # s a claimed slot waits for its agent to come alive
-        self._frozen_odom: dict[int, np.ndarray] = {}  # lockstep pose-feed cuts
-        self.desired = np.full((self.n, 3), np.nan)
-        self.frozen = np.zeros(self.n, dtype=bool)
         self.tel_step = np.full(self.n, -1, dtype=np.int64)
+        self.tel_values: list[dict[str, Any]] = [{} for _ in range(self.n)]
         self.leader = np.full(3, np.nan)
         self.leader_step = -1
-        self.alive: set[int] = set()
         self.leader_alive = False
         self.summaries: dict[int, dict[str, Any]] = {}
-        self.sense_act = Histogram()
-        self.sense_act_robot = [Histogram() for _ in range(self.n)]
         self.step = 0
         self.n_steps = sc.n_steps
         self.phase = WAITING
@@ -109,21 +103,41 @@ class WorldNode:
         self.drain_timeout = drain_timeout
         self.report = report
         self.step_timeouts = 0
-        self.watchdog_stops = 0
-        self._stopped_by_watchdog = np.zeros(self.n, dtype=bool)
-        self.collisions = 0
-        self._in_collision = np.zeros((self.n, self.n + sc.n_obstacles), dtype=bool)
-        self.min_distance = math.inf
-        # collision region l < r_j; for two robots the larger radius decides (metrics.py)
-        thr = np.broadcast_to(sc.body_radius()[None, :], (self.n, self.n + sc.n_obstacles)).copy()
-        thr[:, : self.n] = np.maximum(sc.radius[:, None], sc.radius[None, :])
-        self._collision_radius = thr
         self.metrics: dict[str, Any] = {}
-        self._last_status = -math.inf
-        # live view (a zenform.outputs.rerun_log.RerunLogger), every viz_period s of sim time
-        self.viz = viz
-        self._viz_every = max(1, round(viz_period / sc.dt))
-        self.tel_values: list[dict[str, Any]] = [{} for _ in range(self.n)]
+
+    # --- the parts' figures, under the names the node always had -----------------
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.physics.pose
+
+    @property
+    def cmd(self) -> np.ndarray:
+        return self.physics.cmd
+
+    @property
+    def alive(self) -> set[int]:
+        return self.slots.alive
+
+    @property
+    def _reserved(self) -> dict[int, tuple[str, float]]:
+        return self.slots.reserved
+
+    @property
+    def collisions(self) -> int:
+        return self.contacts.count
+
+    @property
+    def min_distance(self) -> float:
+        return self.contacts.min_distance
+
+    @property
+    def watchdog_stops(self) -> int:
+        return self.watchdog.stops
+
+    @property
+    def sense_act(self) -> Histogram:
+        return self.latencies.sense_act
 
     # --- set-up -----------------------------------------------------------------
 
@@ -153,8 +167,7 @@ class WorldNode:
         self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
         self.subs.add(self.bus.liveliness_token(k.world_alive()))
         self.phase_since = now
-        if self.viz is not None:
-            self.viz.log_static_world(self.sc)
+        self.view.start()
         self._event(0.0, "world_started", robots=self.n, mode=self.settings.mode)
 
     def close(self) -> None:
@@ -195,53 +208,29 @@ class WorldNode:
                 self._finish(now)
 
     def _claim(self, key: str, payload: bytes) -> bytes | None:
-        """Answer a slot claim: the lowest expected robot with no live agent and
-        no fresh reservation; every claim gets its own slot."""
+        """Answer a slot claim (on the bus's thread): every claim gets its own slot."""
         msg = safe_decode(payload, Control, None, self.drops)
         if msg is None or msg.command != "claim":
             return None
         token = str(msg.params.get("token", ""))
-        now = time.time()
-        with self._slots_lock:
-            for i, (tok, _) in self._reserved.items():
-                if tok == token:  # a repeated claim (a retried query) gets the same slot
-                    return encode(Control(command="slot", params={"robot": i, "token": token}))
-            taken = self.alive | {i for i, (_, until) in self._reserved.items() if until > now}
-            free = sorted(self.expected - taken)
-            if not free:
-                return encode(Control(command="full", params={"token": token}))
-            self._reserved[free[0]] = (token, now + self.slot_hold)
-        return encode(Control(command="slot", params={"robot": free[0], "token": token}))
+        robot = self.slots.claim(token, time.time())
+        if robot is None:
+            return encode(Control(command="full", params={"token": token}))
+        return encode(Control(command="slot", params={"robot": robot, "token": token}))
 
     def _latch(self, msg: Command, now: float) -> None:
-        """A command reaches the base: it holds it until the next (or the watchdog)."""
-        i = msg.robot
-        if msg.step < self.cmd_step[i]:
+        if not self.physics.latch(msg, now):
             self.drops.count("stale")
             return
-        self.cmd[i] = (msg.v, msg.w)
-        self.cmd_step[i] = msg.step
-        self.desired[i] = (msg.ref_x, msg.ref_y, msg.ref_theta)
-        self.frozen[i] = msg.frozen
-        self.cmd_wall[i] = now
         if msg.t_sense_wall > 0.0:  # 0: the agent had no odometry to sense from
-            lat = now - msg.t_sense_wall
-
-            self.sense_act.add(lat)
-            self.sense_act_robot[i].add(lat)
+            self.latencies.add(msg.robot, now - msg.t_sense_wall)
 
     def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
         if kind == "alive":
             j = self.keys.robot_of(key)
             if j is None or not 0 <= j < self.n:
                 return
-            with self._slots_lock:
-                was_alive = j in self.alive
-                if payload:
-                    self.alive.add(j)
-                    self._reserved.pop(j, None)  # the claimant arrived
-                else:
-                    self.alive.discard(j)
+            was_alive = self.slots.set_alive(j, bool(payload))
             if not payload and was_alive:
                 self._event(self.step * self.sc.dt, "agent_lost", robot=j)
 
@@ -292,7 +281,7 @@ class WorldNode:
         """Send every robot its pose at the current step, then the clock."""
         k, t = self.step, self.step * self.sc.dt
         for i in range(self.n):
-            x, y, th = self._odometry(i, t, lockstep=True)
+            x, y, th = self.physics.odometry(i, frozen_feed=pose_feed_cut(self.faults, t, i))
             self.bus.publish(
                 self.keys.odom(i),
                 encode(Pose(robot=i, step=k, t=t, x=x, y=y, theta=th, t_wall=now)),
@@ -312,14 +301,7 @@ class WorldNode:
             self._event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
         for m in self.net.due(now, k):
             self._latch(m, now)
-        # the watchdog, in steps: a robot whose newest command is too old stops
-        stale = k - self.cmd_step >= self.watchdog_steps
-        newly = stale & ~self._stopped_by_watchdog & (self.cmd_step >= 0)
-        for i in np.flatnonzero(newly):
-            self.watchdog_stops += 1
-            self._event(k * self.sc.dt, "watchdog_stop", robot=int(i))
-        self._stopped_by_watchdog = stale
-        self.cmd[stale] = 0.0
+        self._watchdog(now)
         self._advance(now)
         if self.phase == RUNNING:
             self._publish_step(now)
@@ -348,7 +330,7 @@ class WorldNode:
         for i in range(self.n):
             if pose_feed_cut(self.faults, t, i):
                 continue  # the feed to this robot is cut: it hears nothing
-            x, y, th = self.pose[i]
+            x, y, th = self.physics.pose[i]
             self.bus.publish(
                 self.keys.odom(i),
                 encode(Pose(robot=i, step=self.step, t=t, x=x, y=y, theta=th, t_wall=now)),
@@ -356,50 +338,29 @@ class WorldNode:
         self.bus.publish(self.keys.clock(), encode(Clock(step=self.step, t=t, running=True)))
         self._advance(now)
 
-    def _odometry(self, i: int, t: float, lockstep: bool) -> tuple[float, float, float]:
-        """Robot i's measured pose; while its feed is cut in lockstep, the pose of
-        the cut's start (the estimate freezes: lockstep cannot skip a message)."""
-        if lockstep and pose_feed_cut(self.faults, t, i):
-            frozen = self._frozen_odom.setdefault(i, self.pose[i].copy())
-            return float(frozen[0]), float(frozen[1]), float(frozen[2])
-        self._frozen_odom.pop(i, None)
-        return float(self.pose[i, 0]), float(self.pose[i, 1]), float(self.pose[i, 2])
-
-    def _fault_events(self) -> None:
-        """Record the scripted faults that begin or end at the current step."""
-        # compare step numbers, not float times: t + dt can round onto the next step
-        k, dt = self.step, self.sc.dt
-        for f in self.faults:
-            if max(0, math.ceil(f.at / dt - 1e-9)) == k:
-                self._event(f.at, "fault", what=f.describe())
-            if f.duration and math.ceil((f.at + f.duration) / dt - 1e-9) == k:
-                self._event(f.at + f.duration, "fault_end", what=f.describe())
-
     def _watchdog(self, now: float) -> None:
-        """The base's watchdog: no fresh command within `watchdog` wall s → stop."""
-        stale = now - self.cmd_wall > self.settings.watchdog
-        newly = stale & ~self._stopped_by_watchdog & (self.cmd_step >= 0)
-        for i in np.flatnonzero(newly):
-            self.watchdog_stops += 1
-            self._event(self.step * self.sc.dt, "watchdog_stop", robot=int(i))
-        self._stopped_by_watchdog = stale
-        self.cmd[stale] = 0.0
+        """The base's watchdog: a robot whose held command is stale stops."""
+        ph = self.physics
+        stale, stopped = self.watchdog.check(self.step, now, ph.cmd_step, ph.cmd_wall)
+        for i in stopped:
+            self._event(self.step * self.sc.dt, "watchdog_stop", robot=i)
+        ph.stop(stale)
 
     def _advance(self, now: float) -> None:
         """Record step k, detect collisions, integrate to k+1."""
-        k, t = self.step, self.step * self.sc.dt
-        self._collisions(t)
-        if self.faults:
-            self._fault_events()
-        if self.viz is not None and k % self._viz_every == 0:
-            self._log_viz(t)
+        k, t, ph = self.step, self.step * self.sc.dt, self.physics
+        for c in self.contacts.check(ph.pose):
+            self._event(t, "collision", robot=c.robot, other=c.other, distance=c.distance)
+        for at, kind, what in fault_edges(self.faults, k, self.sc.dt):
+            self._event(at, kind, what=what)
+        self.view.frame(k, ph.pose, ph.desired, ph.frozen, ph.cmd, self.leader, self.tel_values)
         self.recorder.append(
-            t, self.pose, self.desired, self.cmd[:, 0], self.cmd[:, 1], self.frozen, self.leader
+            t, ph.pose, ph.desired, ph.cmd[:, 0], ph.cmd[:, 1], ph.frozen, self.leader
         )
-        self.pose = integrate_unicycle(self.pose, self.cmd[:, 0], self.cmd[:, 1], self.sc.dt)
+        ph.integrate()
         self.step = k + 1
-        if now - self._last_status > 0.2:
-            self._status(now)
+        if self.status.due(now):
+            self._publish_status()
         if self.step >= self.n_steps:
             self.bus.publish(
                 self.keys.clock(),
@@ -408,113 +369,42 @@ class WorldNode:
             self.bus.publish(self.keys.control(), encode(Control(command="stop")))
             self.phase, self.phase_since = DRAINING, now
 
-    def _collisions(self, t: float) -> None:
-        p = self.pose[:, :2]
-        bodies = np.concatenate([p, self.sc.obstacles])
-        d = np.hypot(*(p[:, None, :] - bodies[None, :, :]).transpose(2, 0, 1))
-        np.fill_diagonal(d[:, : self.n], np.inf)
-        inside = d < self._collision_radius
-        new = inside & ~self._in_collision
-        if new.any():
-            for i, j in zip(*np.nonzero(new), strict=True):
-                if j < self.n and j < i:
-                    continue  # a robot pair is one collision, seen from the lower id
-                self.collisions += 1
-                other = f"robot {j}" if j < self.n else f"obstacle {j - self.n}"
-                self._event(t, "collision", robot=int(i), other=other, distance=float(d[i, j]))
-        self._in_collision = inside
-        if self.n > 1 or self.sc.n_obstacles:
-            self.min_distance = min(self.min_distance, float(d.min()))
-
-    def _log_viz(self, t: float) -> None:
-        sc = self.sc
-        self.viz.log_robots(
-            t,
-            self.pose,
-            np.arange(self.n),
-            sc.radius,
-            sc.range,
-            desired=self.desired,
-            frozen=self.frozen,
-        )
-        if np.isfinite(self.leader).all():
-            self.viz.log_leader(t, self.leader)
-        for i in range(self.n):
-            vals = self.tel_values[i]
-            series = {k: float(vals[k]) for k in ("E_x", "E_y", "e_theta") if k in vals}
-            series.update(
-                v=float(self.cmd[i, 0]), w=float(self.cmd[i, 1]), frozen=float(self.frozen[i])
-            )
-            if "pose_age_ms" in vals:
-                series["pose_age_ms"] = float(vals["pose_age_ms"])
-            self.viz.log_scalars(t, i, series)
-
     def _event(self, t: float, kind: str, **data: Any) -> None:
         """Record an event, and show it in the live view."""
         self.recorder.event(t, kind, **data)
-        if self.viz is not None:
-            detail = ", ".join(f"{k}={v}" for k, v in data.items())
-            self.viz.log_event(
-                t,
-                f"{kind} {detail}".strip(),
-                level="WARN"
-                if kind
-                in ("collision", "watchdog_stop", "agent_lost", "leader_lost", "step_timeout")
-                else "INFO",
-            )
+        self.view.event(t, kind, data)
 
-    def _status(self, now: float) -> None:
-        self._last_status = now
-        live = self.leader[:2] + self.sc.displacements
-        err = np.hypot(*(live - self.pose[:, :2]).T)
-        params = {
-            "step": self.step,
-            "steps": self.n_steps,
-            "t": self.step * self.sc.dt,
-            "collisions": self.collisions,
-            "min_distance": self.min_distance if math.isfinite(self.min_distance) else -1.0,
-            "max_error": float(np.nanmax(err)) if np.isfinite(err).any() else -1.0,
-            "alive": len(self.alive),
-        }
+    def _publish_status(self) -> None:
+        params = figures(
+            step=self.step,
+            n_steps=self.n_steps,
+            dt=self.sc.dt,
+            collisions=self.collisions,
+            min_distance=self.min_distance,
+            leader=self.leader,
+            displacements=self.sc.displacements,
+            pose=self.physics.pose,
+            alive=len(self.alive),
+        )
         self.bus.publish(self.keys.status(), encode(Control(command="status", params=params)))
 
     # --- results ------------------------------------------------------------------
 
     def latency(self) -> dict[str, Any]:
-        agents: dict[str, Any] = {}
-        for i in range(self.n):
-            s = self.summaries.get(i, {})
-            agents[str(i)] = {
-                "sense_act_ms": self.sense_act_robot[i].summary(),
-                "pose_age_ms": {q: s.get(f"pose_age_ms_{q}") for q in ("p50", "p99", "max")},
-                "pose_age_sim_ms": {
-                    q: s.get(f"pose_age_sim_ms_{q}") for q in ("p50", "p99", "max")
-                },
-                "missed_deadlines": s.get("missed_deadlines"),
-                "ticks": s.get("ticks"),
-                "computes": s.get("computes"),
-                "dropped_messages": s.get("dropped"),
-                "summary_received": bool(s),
-            }
-        age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]
-        return {
-            "mode": self.settings.mode,
-            "speed": self.settings.speed,
-            "settings": self.settings.to_params(),
-            "sense_act_ms": self.sense_act.summary(),
-            "pose_age_ms_p99_max_over_agents": max(age_p99) if age_p99 else None,
-            "missed_deadlines_total": sum(a["missed_deadlines"] or 0 for a in agents.values()),
-            "worldsim_dropped": self.drops.snapshot(),
-            "step_timeouts": self.step_timeouts,
-            "watchdog_stops": self.watchdog_stops,
-            "agents": agents,
-        }
+        return self.latencies.report(
+            self.summaries,
+            mode=self.settings.mode,
+            speed=self.settings.speed,
+            settings=self.settings.to_params(),
+            dropped=self.drops.snapshot(),
+            step_timeouts=self.step_timeouts,
+            watchdog_stops=self.watchdog_stops,
+        )
 
     def _finish(self, now: float) -> None:
         self._event(self.step * self.sc.dt, "run_finished", collisions=self.collisions)
         self.recorder.close()
-        if self.viz is not None:
-            self.viz.close()
+        self.view.close()
         lat = self.latency()
         write_json(self.out / "latency.json", lat)
         if self.recorder.samples == 0:

@@ -1,0 +1,67 @@
+"""Sense→act latency, and the latency.json of a run.
+
+Measured on worldsim's own clock: from the wall time it published the
+odometry a command was computed from to the wall time the command arrived
+and was latched (a robot base applies a command on receipt). The agents'
+own figures (pose ages, missed deadlines) come in their summaries.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from zenform.outputs.histogram import Histogram
+
+
+class Latency:
+    """Sense→act histograms, over all robots and per robot."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.sense_act = Histogram()
+        self.sense_act_robot = [Histogram() for _ in range(n)]
+
+    def add(self, robot: int, seconds: float) -> None:
+        self.sense_act.add(seconds)
+        self.sense_act_robot[robot].add(seconds)
+
+    def report(
+        self,
+        summaries: dict[int, dict[str, Any]],
+        *,
+        mode: str,
+        speed: float,
+        settings: dict[str, Any],
+        dropped: dict[str, int],
+        step_timeouts: int,
+        watchdog_stops: int,
+    ) -> dict[str, Any]:
+        """latency.json: worldsim's figures and each agent's summary (None where missing)."""
+        agents: dict[str, Any] = {}
+        for i in range(self.n):
+            s = summaries.get(i, {})
+            agents[str(i)] = {
+                "sense_act_ms": self.sense_act_robot[i].summary(),
+                "pose_age_ms": {q: s.get(f"pose_age_ms_{q}") for q in ("p50", "p99", "max")},
+                "pose_age_sim_ms": {
+                    q: s.get(f"pose_age_sim_ms_{q}") for q in ("p50", "p99", "max")
+                },
+                "missed_deadlines": s.get("missed_deadlines"),
+                "ticks": s.get("ticks"),
+                "computes": s.get("computes"),
+                "dropped_messages": s.get("dropped"),
+                "summary_received": bool(s),
+            }
+        age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]
+        return {
+            "mode": mode,
+            "speed": speed,
+            "settings": settings,
+            "sense_act_ms": self.sense_act.summary(),
+            "pose_age_ms_p99_max_over_agents": max(age_p99) if age_p99 else None,
+            "missed_deadlines_total": sum(a["missed_deadlines"] or 0 for a in agents.values()),
+            "worldsim_dropped": dropped,
+            "step_timeouts": step_timeouts,
+            "watchdog_stops": watchdog_stops,
+            "agents": agents,
+        }
