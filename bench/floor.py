@@ -1,0 +1,600 @@
+"""The floor: zenform's realtime message pattern with a minimal agent, no zenform at all.
+
+What a bare zenoh-python program costs on this machine for the same traffic as
+`zenform run` in realtime, so zenform's own runtime can be measured side by side
+against it: whatever zenform spends above the floor is zenform's, not Zenoh's
+(or Python's). It imports only the stdlib, zenoh and msgpack in the measured
+processes (numpy and rich only in the parent, for the summary), never `zenform`.
+
+Processes, each its own OS process in its own session (process group):
+
+* router: a zenoh router on tcp/127.0.0.1:<free port>, multicast scouting off;
+  everyone else is a client of it;
+* world: at `hz` (phase 0 of the period) publishes every robot's odometry
+  ``[1, 8, i, k, t, t_wall, x, y, theta]`` on ``<ns>/robot/<i>/odom`` and takes
+  the commands on ``<ns>/robot/*/cmd``: sense→act latency = arrival wall time of
+  a command − the t_wall of the odometry it answered;
+* agent i (n of them): ticks at ``wall0 + k·P + (0.15 + 0.5·i/n)·P`` (zenform's
+  phase schedule, P = 1/hz), drains the inputs its subscriber callbacks queued,
+  decodes them, and publishes its pose ``[1, 1, i, k, t, t_wall, x, y, theta]``
+  and a command ``[1, 2, i, k, t, t_wall, v, w, t_sense_wall]``. Agents sit still
+  on the paper's settled ring (neighbours ≈ 2.1 m apart).
+
+Pose routing, as in zenform:
+
+* all-to-all (default): ``<ns>/robot/<i>/pose``, every agent subscribes to
+  ``<ns>/robot/*/pose`` and ignores its own;
+* ``--interest``: ``<ns>/robot/<i>/pose/<cx>/<cy>`` with (cx, cy) = floor(p/cell),
+  and an agent subscribes to ``<ns>/robot/*/pose/<cx>/<cy>`` for every cell that
+  intersects the disk of radius `reach` around itself.
+
+Publications use congestion control DROP without express (Zenoh may batch), as
+zenform does in realtime. Every process is started, waits until all are
+connected (a ready file each), then gets the shared start wall time wall0 =
+now + warm-up on its stdin and exits by itself at wall0 + duration (+ a short
+tail so the parent samples /proc while everyone is still alive).
+
+Run (from the repository root; keep it short on a shared 2-core machine):
+
+    .venv/bin/python bench/floor.py --n 15 --hz 100 --duration 10
+    .venv/bin/python bench/floor.py --n 15 --hz 100 --duration 10 --interest
+    .venv/bin/python bench/floor.py --n 15 --hz 100 --duration 10 --both
+    .venv/bin/python bench/floor.py ... --no-rust-backtrace   # RUST_BACKTRACE unset
+
+or from Python (bench/ is not a package; put it on sys.path):
+
+    sys.path.insert(0, "bench"); import floor
+    row = floor.run_floor(15, 100.0, 10.0, interest=False)
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+AGENT_PHASE = 0.15  # zenform's RunSettings.agent_phase: agents tick after the world...
+AGENT_SPREAD = 0.5  # ...spread over half a period, so they do not all wake at once
+LATENCY_SKIP = 0.5  # s of latencies dropped at the window's start (loops settling)
+TAIL = 0.3  # s every process runs past the window, so the parent samples it alive
+WARMUP = 2.0  # s between "everyone connected" and wall0 (declarations propagate)
+KIND_POSE, KIND_CMD, KIND_ODOM = 1, 2, 8  # the message type field, as in zenform's wire
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+FIELDS = (
+    "p50_ms",
+    "p99_ms",
+    "max_ms",
+    "missed_pct",
+    "cpu_total_pct",
+    "rss_agent_mb_median",
+    "rss_agent_mb_max",
+    "poses_per_agent_tick",
+    "msgs_per_s",
+)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def ring_radius(n: int) -> float:
+    """The paper's settled formation: a ring, neighbours ≥ ~2.1 m apart, at least 5 m."""
+    return max(5.0, n * 2.1 / (2.0 * math.pi))
+
+
+def position(i: int, n: int) -> tuple[float, float, float]:
+    """(x, y, theta) of robot i on the ring, heading along the tangent."""
+    a = 2.0 * math.pi * i / n
+    r = ring_radius(n)
+    return r * math.cos(a), r * math.sin(a), a + math.pi / 2.0
+
+
+def cell_of(x: float, y: float, cell: float) -> tuple[int, int]:
+    return math.floor(x / cell), math.floor(y / cell)
+
+
+def cells_in_reach(x: float, y: float, cell: float, reach: float) -> list[tuple[int, int]]:
+    """Cells whose square has a point within `reach` of (x, y): the closest point of
+    the square to the centre is the centre clamped into the square."""
+    out = []
+    for cx in range(math.floor((x - reach) / cell), math.floor((x + reach) / cell) + 1):
+        for cy in range(math.floor((y - reach) / cell), math.floor((y + reach) / cell) + 1):
+            px = min(max(x, cx * cell), (cx + 1) * cell)
+            py = min(max(y, cy * cell), (cy + 1) * cell)
+            if math.hypot(px - x, py - y) <= reach:
+                out.append((cx, cy))
+    return out
+
+
+# ----------------------------------------------------------------------------- children
+
+
+def _client_config(endpoint: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    # zenform's realtime settings: drop rather than block on congestion, and let
+    # Zenoh batch (express=False), see launch/main.py's `batch` for realtime
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, express=False
+    )
+
+
+def _ready(dir_: Path, name: str) -> None:
+    """Tell the parent this process is connected and declared (an atomic file)."""
+    tmp = dir_ / f".{name}.tmp"
+    tmp.write_text("ok")
+    tmp.rename(dir_ / f"ready-{name}")
+
+
+def _wait_go(timeout: float) -> float:
+    """Block until the parent writes wall0 on stdin; exit if it never does or died
+    (EOF), so no child outlives a crashed parent for long."""
+    r, _, _ = select.select([sys.stdin], [], [], timeout)
+    line = sys.stdin.readline() if r else ""
+    if not line.strip():
+        sys.exit(3)
+    return float(line)
+
+
+def _write_json(path: Path, obj: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj))
+    tmp.rename(path)
+
+
+def _sleep_until(t: float) -> None:
+    dt = t - time.time()
+    if dt > 0:
+        time.sleep(dt)
+
+
+class Schedule:
+    """zenform's runloop.serve on a wall-clock, drift-free schedule: deadline_k =
+    t0 + k·P; a tick whose work ends after the next deadline, or that is skipped
+    because the loop fell whole periods behind, is a missed deadline."""
+
+    def __init__(self, t0: float, period: float) -> None:
+        self.t0, self.p, self.k = t0, period, 0
+        self.missed = 0
+
+    def next(self) -> float:
+        """Sleep until the next deadline (skipping whole late periods); return it."""
+        deadline = self.t0 + self.k * self.p
+        _sleep_until(deadline)
+        late = time.time() - deadline
+        if late > self.p:
+            skipped = int(late / self.p)
+            self.missed += skipped
+            self.k += skipped
+            deadline = self.t0 + self.k * self.p
+        return deadline
+
+    def done(self, deadline: float, counted: bool) -> None:
+        if counted and time.time() > deadline + self.p:
+            self.missed += 1
+        self.k += 1
+
+
+def role_router(a: argparse.Namespace) -> None:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("listen/endpoints", json.dumps([a.endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf):
+        _ready(a.dir, "router")
+        wall0 = _wait_go(a.go_timeout)
+        # outlive the others a little so their last messages and closes go through
+        _sleep_until(wall0 + a.duration + TAIL + 1.0)
+
+
+def role_world(a: argparse.Namespace) -> None:
+    n, period = a.n, 1.0 / a.hz
+    inbox: deque[tuple[bytes, float]] = deque()
+
+    def on_cmd(sample: zenoh.Sample) -> None:
+        # stamp on arrival, like zenform's Inbox: a robot base latches on receipt
+        inbox.append((sample.payload.to_bytes(), time.time()))
+
+    with zenoh.open(_client_config(a.endpoint)) as session:
+        pubs = [_publisher(session, f"{a.ns}/robot/{i}/odom") for i in range(n)]
+        poses = [position(i, n) for i in range(n)]
+        sub = session.declare_subscriber(f"{a.ns}/robot/*/cmd", on_cmd)
+        _ready(a.dir, "world")
+        wall0 = _wait_go(a.go_timeout)
+        stop = wall0 + a.duration
+        lat_from = wall0 + LATENCY_SKIP
+        sched = Schedule(wall0, period)
+        lat_ms: list[float] = []
+        ticks = cmds = 0
+        while True:
+            deadline = sched.next()
+            if deadline >= stop + TAIL:
+                break
+            counted = deadline < stop
+            while inbox:
+                raw, arrived = inbox.popleft()
+                msg = msgpack.unpackb(raw)
+                ts = msg[8]
+                if counted:
+                    cmds += 1
+                # 0: the agent had no odometry yet (zenform's convention)
+                if ts > 0.0 and lat_from <= ts < stop:
+                    lat_ms.append((arrived - ts) * 1e3)
+            k = sched.k
+            for i, pub in enumerate(pubs):
+                x, y, th = poses[i]
+                pub.put(msgpack.packb([1, KIND_ODOM, i, k, k * period, time.time(), x, y, th]))
+            ticks += counted
+            sched.done(deadline, counted)
+        sub.undeclare()
+        _write_json(
+            a.dir / "world.json",
+            {"ticks": ticks, "missed": sched.missed, "cmds": cmds, "lat_ms": lat_ms},
+        )
+
+
+def role_agent(a: argparse.Namespace) -> None:
+    i, n, period = a.i, a.n, 1.0 / a.hz
+    x, y, th = position(i, n)
+    inbox: deque[bytes] = deque()
+
+    def on_input(sample: zenoh.Sample) -> None:
+        # deque.append is atomic: the agent's own thread drains it at its tick
+        inbox.append(sample.payload.to_bytes())
+
+    with zenoh.open(_client_config(a.endpoint)) as session:
+        subs = [session.declare_subscriber(f"{a.ns}/robot/{i}/odom", on_input)]
+        if a.interest:
+            cx, cy = cell_of(x, y, a.cell)
+            pose_key = f"{a.ns}/robot/{i}/pose/{cx}/{cy}"
+            for ccx, ccy in cells_in_reach(x, y, a.cell, a.reach):
+                subs.append(
+                    session.declare_subscriber(f"{a.ns}/robot/*/pose/{ccx}/{ccy}", on_input)
+                )
+        else:
+            pose_key = f"{a.ns}/robot/{i}/pose"
+            subs.append(session.declare_subscriber(f"{a.ns}/robot/*/pose", on_input))
+        pose_pub = _publisher(session, pose_key)
+        cmd_pub = _publisher(session, f"{a.ns}/robot/{i}/cmd")
+        _ready(a.dir, f"agent-{i}")
+        wall0 = _wait_go(a.go_timeout)
+        stop = wall0 + a.duration
+        sched = Schedule(wall0 + (AGENT_PHASE + AGENT_SPREAD * i / n) * period, period)
+        ticks = neighbour_poses = all_poses = odoms = 0
+        odom_k, t_sense_wall = -1, 0.0
+        while True:
+            deadline = sched.next()
+            # the window is in world time: tick k belongs to period [wall0 + kP, ...)
+            tick_start = wall0 + sched.k * period
+            if tick_start >= stop + TAIL:
+                break
+            counted = tick_start < stop
+            n_nb = n_all = n_odom = 0
+            while inbox:
+                msg = msgpack.unpackb(inbox.popleft())
+                if msg[1] == KIND_POSE:
+                    n_all += 1
+                    n_nb += msg[2] != i
+                elif msg[1] == KIND_ODOM:
+                    n_odom += 1
+                    if msg[3] > odom_k:  # the latest odometry held
+                        odom_k, t_sense_wall = msg[3], msg[5]
+            k = sched.k
+            t = k * period
+            pose_pub.put(msgpack.packb([1, KIND_POSE, i, k, t, time.time(), x, y, th]))
+            cmd_pub.put(msgpack.packb([1, KIND_CMD, i, k, t, time.time(), 0.0, 0.0, t_sense_wall]))
+            if counted:
+                ticks += 1
+                neighbour_poses += n_nb
+                all_poses += n_all
+                odoms += n_odom
+            sched.done(deadline, counted)
+        for s in subs:
+            s.undeclare()
+        _write_json(
+            a.dir / f"agent-{i}.json",
+            {
+                "ticks": ticks,
+                "missed": sched.missed,
+                "neighbour_poses": neighbour_poses,
+                "all_poses": all_poses,
+                "odoms": odoms,
+                "subscriptions": len(subs) - 1,
+            },
+        )
+
+
+# ----------------------------------------------------------------------------- parent
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cpu_ticks(pid: int) -> int | None:
+    """utime + stime (all threads) of pid in clock ticks; None if it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    rest = stat[stat.rindex(")") + 2 :].split()  # the name may hold spaces
+    return int(rest[11]) + int(rest[12])  # fields 14 and 15 of proc(5)
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    for ln in status.splitlines():
+        if ln.startswith("VmRSS:"):
+            return int(ln.split()[1]) / 1024.0
+    return None
+
+
+def _tail(path: Path, n: int = 1500) -> str:
+    with contextlib.suppress(OSError):
+        return path.read_text(errors="replace")[-n:]
+    return ""
+
+
+def child_env(env: dict[str, str] | None, rust_backtrace: bool | None = None) -> dict[str, str]:
+    """The children's environment: `env` (default: ours) with single-threaded BLAS;
+    rust_backtrace False unsets RUST_BACKTRACE, True sets it to 1, None keeps it."""
+    out = dict(os.environ if env is None else env)
+    out["OPENBLAS_NUM_THREADS"] = "1"
+    if rust_backtrace is False:
+        out.pop("RUST_BACKTRACE", None)
+    elif rust_backtrace is True:
+        out["RUST_BACKTRACE"] = "1"
+    return out
+
+
+def run_floor(
+    n: int,
+    hz: float,
+    duration: float,
+    interest: bool,
+    *,
+    cell: float = 1.5,
+    reach: float = 2.0,
+    env: dict[str, str] | None = None,
+) -> dict[str, float]:
+    """One floor run: router, world and n agents for `duration` s at `hz`.
+
+    Returns p50_ms / p99_ms / max_ms (sense→act), missed_pct (% of agent ticks),
+    cpu_total_pct (all processes incl. the router, % of one core), rss_agent_mb_median
+    / _max, poses_per_agent_tick (neighbour poses), msgs_per_s (pose deliveries incl.
+    an agent's own echo, per s), and details (see the end of this function).
+    """
+    import numpy as np  # the parent only: the measured processes stay minimal
+
+    if n < 1 or hz <= 0 or duration <= LATENCY_SKIP:
+        raise ValueError(f"n = {n}, hz = {hz}, duration = {duration}: out of range")
+    cenv = child_env(env)
+    ns = f"floor/{uuid.uuid4().hex[:12]}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    ready_timeout = 15.0 + 0.5 * n  # 2 cores: n Python processes start one after another
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs: list[Any] = []
+    with tempfile.TemporaryDirectory(prefix="floor-") as tmp:
+        dir_ = Path(tmp)
+        common = [
+            "--dir", str(dir_), "--endpoint", endpoint, "--ns", ns, "--n", str(n),
+            "--hz", str(hz), "--duration", str(duration), "--cell", str(cell),
+            "--reach", str(reach), "--go-timeout", str(ready_timeout + 10.0),
+        ]  # fmt: skip
+
+        def start(name: str, extra: list[str]) -> None:
+            log = open(dir_ / f"{name}.log", "wb")  # noqa: SIM115 (closed in finally)
+            logs.append(log)
+            procs[name] = subprocess.Popen(
+                [sys.executable, str(Path(__file__).resolve()), *common, *extra],
+                stdin=subprocess.PIPE,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=cenv,
+                start_new_session=True,  # own process group: killed as one below
+            )
+
+        def wait_ready(names: list[str], until: float) -> None:
+            while not all((dir_ / f"ready-{m}").exists() for m in names):
+                for m in names:
+                    rc = procs[m].poll()
+                    if rc is not None:
+                        raise RuntimeError(f"{m} exited ({rc}):\n{_tail(dir_ / f'{m}.log')}")
+                if time.time() > until:
+                    raise TimeoutError(f"not ready after {ready_timeout:.0f} s")
+                time.sleep(0.02)
+
+        try:
+            until = time.time() + ready_timeout
+            start("router", ["--role", "router"])
+            wait_ready(["router"], until)  # clients fail at once without their router
+            start("world", ["--role", "world"])
+            agents = [f"agent-{i}" for i in range(n)]
+            for i in range(n):
+                start(agents[i], ["--role", "agent", "--i", str(i)] + ["--interest"] * interest)
+            wait_ready(list(procs), until)
+
+            wall0 = time.time() + WARMUP
+            for p in procs.values():
+                assert p.stdin is not None
+                p.stdin.write(f"{wall0!r}\n".encode())
+                p.stdin.close()
+            stop = wall0 + duration
+            _sleep_until(wall0)
+            w0 = time.time()
+            cpu0 = {m: _cpu_ticks(p.pid) for m, p in procs.items()}
+            _sleep_until(stop)
+            w1 = time.time()
+            cpu1 = {m: _cpu_ticks(p.pid) for m, p in procs.items()}
+            rss = [r for m in agents if (r := _rss_mb(procs[m].pid)) is not None]
+
+            for p in procs.values():
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=max(0.1, stop + TAIL + 5.0 - time.time()))
+            results: dict[str, dict[str, Any]] = {}
+            for m in ["world", *agents]:
+                f = dir_ / f"{m}.json"
+                if not f.exists():
+                    raise RuntimeError(f"{m} wrote no result:\n{_tail(dir_ / f'{m}.log')}")
+                results[m] = json.loads(f.read_text())
+        finally:
+            for p in procs.values():
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)  # our own group, started above
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=2.0)
+            for log in logs:
+                log.close()
+
+    cpu_pct: dict[str, float] = {}
+    for m in procs:
+        c0, c1 = cpu0.get(m), cpu1.get(m)
+        if c0 is not None and c1 is not None:
+            cpu_pct[m] = 100.0 * (c1 - c0) / CLK_TCK / (w1 - w0)
+    lat = np.asarray(results["world"]["lat_ms"], dtype=float)
+    ag = [results[m] for m in agents]
+    ticks = sum(r["ticks"] for r in ag)
+    nan = float("nan")
+
+    def q(p: float) -> float:
+        return float(np.percentile(lat, p)) if lat.size else nan
+
+    def med(xs: list[float]) -> float:
+        return float(np.median(xs)) if xs else nan
+
+    return {
+        "p50_ms": q(50),
+        "p99_ms": q(99),
+        "max_ms": float(lat.max()) if lat.size else nan,
+        "missed_pct": 100.0 * sum(r["missed"] for r in ag) / max(1, ticks),
+        "cpu_total_pct": sum(cpu_pct.values()),
+        "rss_agent_mb_median": med(rss),
+        "rss_agent_mb_max": max(rss) if rss else nan,
+        "poses_per_agent_tick": sum(r["neighbour_poses"] for r in ag) / max(1, ticks),
+        "msgs_per_s": sum(r["all_poses"] for r in ag) / duration,
+        # details
+        "n": float(n),
+        "hz": float(hz),
+        "duration_s": float(duration),
+        "interest": float(interest),
+        "latency_samples": float(lat.size),
+        "agent_ticks": float(ticks),
+        "world_missed_pct": 100.0 * results["world"]["missed"] / max(1, results["world"]["ticks"]),
+        "odom_per_agent_tick": sum(r["odoms"] for r in ag) / max(1, ticks),
+        "cmds_per_s": results["world"]["cmds"] / duration,
+        "pose_subscriptions_mean": sum(r["subscriptions"] for r in ag) / n,
+        "cpu_router_pct": cpu_pct.get("router", nan),
+        "cpu_world_pct": cpu_pct.get("world", nan),
+        "cpu_agent_pct_median": med([v for m, v in cpu_pct.items() if m.startswith("agent-")]),
+        "rust_backtrace": float(bool(cenv.get("RUST_BACKTRACE", "0") not in ("", "0"))),
+    }
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def print_table(rows: list[tuple[str, dict[str, float]]], rust_backtrace: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"floor: bare zenoh-python, RUST_BACKTRACE {rust_backtrace}")
+    for col in ("case", "N", "Hz", "p50 ms", "p99 ms", "max ms", "missed %", "CPU % total"):
+        t.add_column(col, justify="right")
+    for col in ("RSS MB agent med (max)", "poses/agent/tick", "msgs/s"):
+        t.add_column(col, justify="right")
+    for case, r in rows:
+        t.add_row(
+            case,
+            f"{r['n']:.0f}",
+            f"{r['hz']:g}",
+            f"{r['p50_ms']:.2f}",
+            f"{r['p99_ms']:.2f}",
+            f"{r['max_ms']:.2f}",
+            f"{r['missed_pct']:.2f}",
+            f"{r['cpu_total_pct']:.0f}",
+            f"{r['rss_agent_mb_median']:.1f} ({r['rss_agent_mb_max']:.1f})",
+            f"{r['poses_per_agent_tick']:.2f}",
+            f"{r['msgs_per_s']:.0f}",
+        )
+    # a pipe or a log file gets the whole table rather than 80 columns
+    Console(width=None if sys.stdout.isatty() else 150).print(t)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    p.add_argument("--n", type=int, default=15, help="agents (default 15)")
+    p.add_argument("--hz", type=float, default=100.0, help="world and agent rate (default 100)")
+    p.add_argument("--duration", type=float, default=10.0, help="measured s (default 10)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--interest", action="store_true", help="spatial-interest pose keys")
+    mode.add_argument("--both", action="store_true", help="all-to-all and interest, one table")
+    p.add_argument("--cell", type=float, default=1.5, help="interest cell size, m (1.5)")
+    p.add_argument("--reach", type=float, default=2.0, help="interest radius, m (2.0)")
+    p.add_argument(
+        "--no-rust-backtrace",
+        action="store_true",
+        help="run the children with RUST_BACKTRACE unset",
+    )
+    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    # the children's own arguments (internal)
+    hidden = argparse.SUPPRESS
+    p.add_argument("--role", choices=["router", "world", "agent"], default=None, help=hidden)
+    p.add_argument("--i", type=int, default=0, help=hidden)
+    p.add_argument("--dir", type=Path, default=None, help=hidden)
+    p.add_argument("--endpoint", default="", help=hidden)
+    p.add_argument("--ns", default="", help=hidden)
+    p.add_argument("--go-timeout", type=float, default=60.0, help=hidden)
+    a = p.parse_args(argv)
+
+    if a.role is not None:
+        zenoh.init_log_from_env_or("error")
+        roles: dict[str, Callable[[argparse.Namespace], None]] = {
+            "router": role_router,
+            "world": role_world,
+            "agent": role_agent,
+        }
+        roles[a.role](a)
+        return 0
+
+    env = child_env(None, rust_backtrace=False if a.no_rust_backtrace else None)
+    rb = env.get("RUST_BACKTRACE")
+    cases = [False, True] if a.both else [bool(a.interest)]
+    rows: list[tuple[str, dict[str, float]]] = []
+    for interest in cases:
+        r = run_floor(a.n, a.hz, a.duration, interest, cell=a.cell, reach=a.reach, env=env)
+        rows.append(("interest" if interest else "all-to-all", r))
+    print_table(rows, f"= {rb}" if rb is not None else "unset")
+    if a.json is not None:
+        a.json.write_text(json.dumps([{"case": c, **r} for c, r in rows], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
