@@ -81,6 +81,7 @@ def test_windows():
 
 def test_network_faults_in_lockstep_are_deterministic_and_recorded(tmp_path):
     raw = small_raw(n=4, duration=6.0, obstacles=[[-2.0, 0.0]])
+    raw["runtime"] = {"interest": False}  # every pair hears each other: partitions count
     raw["faults"] = [
         {"at": 1.0, "kind": "partition", "duration": 2.0, "robots": [0, 1]},
         {"at": 3.5, "kind": "cut_pose_feed", "robot": 2, "duration": 1.0},

@@ -31,7 +31,9 @@ def test_lockstep_equals_the_reference_simulator(tmp_path):
 
 
 def test_realtime_converges_without_collisions(tmp_path):
-    sc = parse_scenario(small_raw(n=4, duration=60.0, dt=0.02, obstacles=[[-2.0, 0.0]]))
+    raw = small_raw(n=4, duration=60.0, dt=0.02, obstacles=[[-2.0, 0.0]])
+    raw["runtime"] = {"interest": False}  # every agent hears every robot: ages by schedule
+    sc = parse_scenario(raw)
     world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0), tmp_path)
     m = world.metrics
     assert m["collisions"] == 0 and m["final_max_position_error"] < 0.05
@@ -50,6 +52,7 @@ def test_realtime_converges_without_collisions(tmp_path):
 )
 def test_agent_reads_its_inputs_at_its_ticks_only_in_unimpaired_realtime(mode, network, deferred):
     raw = small_raw(n=3, duration=5.0)
+    raw["runtime"] = {"interest": False}  # the plain pose key (interest: test_interest.py)
     if network:
         raw["network"] = network
     sc = parse_scenario(raw)
@@ -115,7 +118,9 @@ def test_silent_neighbour_stays_an_obstacle():
 
 
 def test_malformed_messages_are_dropped_and_counted(tmp_path):
-    sc = parse_scenario(small_raw(n=3, duration=3.0))
+    raw = small_raw(n=3, duration=3.0)
+    raw["runtime"] = {"interest": False}  # agent 0 keeps robot 2 as a body, however far
+    sc = parse_scenario(raw)
     keys = Keys("zenform/inproc")
     seen = {}
 

@@ -211,7 +211,7 @@ def test_acl_section(layout: S.SecureLayout) -> None:
     assert all(r["permission"] == "allow" for r in rules.values())
     put3 = rules["agent-3/ingress/put"]
     assert put3["messages"] == ["put"] and put3["flows"] == ["ingress"]
-    assert set(put3["key_exprs"]) == {K.pose(3), K.cmd(3), K.telemetry(3)}
+    assert set(put3["key_exprs"]) == {K.pose(3), K.cell_poses_of(3), K.cmd(3), K.telemetry(3)}
     assert rules["agent-3/ingress/token"]["key_exprs"] == [K.alive(3)]
     assert set(rules["worldsim/ingress/put"]["key_exprs"]) == {
         K.all_odom(),
@@ -399,8 +399,16 @@ def test_agent_may_publish_only_as_itself(clients: Callable[..., ZenohBus]) -> N
     a0.subscribe(K.leader(), rec.cb("agent-0"))
     ld.subscribe(K.clock(), rec.cb("leader"))
     ld.subscribe(K.control(), rec.cb("leader"))
-    spoofs = [K.cmd(4), K.pose(4), K.odom(0), K.clock(), K.control(), K.leader()]
-    legit = [K.pose(3), K.cmd(3), K.telemetry(3)]
+    spoofs = [
+        K.cmd(4),
+        K.pose(4),
+        K.cell_pose(4, (0, -1)),
+        K.odom(0),
+        K.clock(),
+        K.control(),
+        K.leader(),
+    ]
+    legit = [K.pose(3), K.cell_pose(3, (0, -1)), K.cmd(3), K.telemetry(3)]
     # agent 3 sees the subscribers (discovery is open), so its puts do leave it
     for key in spoofs + legit:
         assert a3.wait_subscribers(key, WAIT), key
@@ -413,6 +421,7 @@ def test_agent_may_publish_only_as_itself(clients: Callable[..., ZenohBus]) -> N
     ws.publish(K.control(), b"worldsim")
     expected = {
         ("agent-0", K.pose(3), b"agent-3"),
+        ("agent-0", K.cell_pose(3, (0, -1)), b"agent-3"),
         ("worldsim", K.cmd(3), b"agent-3"),
         ("worldsim", K.telemetry(3), b"agent-3"),
         ("leader", K.clock(), b"worldsim"),

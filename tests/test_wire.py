@@ -94,7 +94,19 @@ def test_keys_layout() -> None:
     assert K.obstacles() == "zenform/run42/world/obstacles"
     assert K.slots() == "zenform/run42/world/slots"
     assert K.control() == "zenform/run42/world/control"
-    assert K.all_poses() == "zenform/run42/robot/*/pose"
+    assert K.all_poses() == "zenform/run42/**/robot/*/pose"
+    assert K.plain_poses() == "zenform/run42/robot/*/pose"
+    assert K.cell_pose(3, (2, -1)) == "zenform/run42/cell/2/-1/robot/3/pose"
+    assert K.cell_poses((-4, 0)) == "zenform/run42/cell/-4/0/robot/*/pose"
+    assert K.robot_of(K.cell_pose(3, (2, -1))) == 3
+    for bad in (
+        "cell/02/1/robot/3/pose",
+        "cell/-0/1/robot/3/pose",
+        "cell/x/1/robot/3/pose",
+        "cell/1/robot/3/pose",
+        "cell/1/2/robot/3/odom",
+    ):
+        assert K.robot_of(f"zenform/run42/{bad}") is None, bad
     assert K.all_cmds() == "zenform/run42/robot/*/cmd"
     assert K.all_telemetry() == "zenform/run42/robot/*/telemetry"
     assert K.all_alive() == "zenform/run42/robot/*/alive"

@@ -18,6 +18,7 @@ from typing import Any
 from zenform.config.errors import ScenarioError, check_keys, fail
 
 _AGENT_KEYS = {"clock_offset", "clock_drift", "control_rate"}
+_INTEREST_KEYS = {"interest", "interest_margin", "interest_cell"}
 
 
 @dataclass(frozen=True)
@@ -44,13 +45,24 @@ class RuntimeConfig:
 
     control_rate: float | None = None
     agents: Mapping[int, AgentClock] = field(default_factory=dict)
+    interest: bool = True
+    interest_margin: float = 2.0
+    interest_cell: float | None = None
 
     def clock(self, robot: int) -> AgentClock:
         """Robot `robot`'s own clock (its control rate: config.settings.agent_control_rate)."""
         return self.agents.get(robot, AgentClock())
 
     def __hash__(self) -> int:
-        return hash((self.control_rate, tuple(sorted(self.agents.items()))))
+        return hash(
+            (
+                self.control_rate,
+                tuple(sorted(self.agents.items())),
+                self.interest,
+                self.interest_margin,
+                self.interest_cell,
+            )
+        )
 
 
 def _number(v: Any, key: str, *, rate: bool = False) -> float:
@@ -67,7 +79,7 @@ def parse_runtime(raw: Any, n_robots: int) -> RuntimeConfig:
         return RuntimeConfig()
     if not isinstance(raw, Mapping):
         raise fail("runtime", raw, "a table")
-    check_keys(raw, "runtime", {"control_rate", "agents"})
+    check_keys(raw, "runtime", {"control_rate", "agents", *_INTEREST_KEYS})
     rate = raw.get("control_rate")
     rate = None if rate is None else _number(rate, "runtime.control_rate", rate=True)
     per = raw.get("agents", {})
@@ -90,4 +102,15 @@ def parse_runtime(raw: Any, n_robots: int) -> RuntimeConfig:
             drift=drift,
             control_rate=None if own is None else _number(own, f"{where}.control_rate", rate=True),
         )
-    return RuntimeConfig(rate, agents)
+    interest = raw.get("interest", True)
+    if not isinstance(interest, bool):
+        raise fail("runtime.interest", interest, "true or false")
+    margin = _number(raw.get("interest_margin", 2.0), "runtime.interest_margin")
+    if margin <= 0:
+        raise fail("runtime.interest_margin", margin, "a margin > 0 (m)")
+    cell = raw.get("interest_cell")
+    if cell is not None:
+        cell = _number(cell, "runtime.interest_cell")
+        if cell <= 0:
+            raise fail("runtime.interest_cell", cell, "a cell side > 0 (m)")
+    return RuntimeConfig(rate, agents, interest, margin, cell)

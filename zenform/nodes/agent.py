@@ -27,6 +27,7 @@ from zenform.law.control import FreezeState, PairSet, control_step, repulsion
 from zenform.law.kinematics import FloatArray
 from zenform.law.simulate import live_desired
 from zenform.nodes.inbox import Inbox, Subscriptions
+from zenform.nodes.interest import Cell, interest_of
 from zenform.outputs.histogram import Histogram
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
@@ -43,6 +44,9 @@ from zenform.transport.wire import (
     encode,
     safe_decode,
 )
+
+FOLLOW_QUANTUM = 0.05  # m: re-choose the subscribed cells after moving this far
+_Q2 = FOLLOW_QUANTUM**2
 
 
 @dataclass
@@ -64,6 +68,10 @@ class AgentStats:
     missed_deadlines: int = 0  # filled by the serve loop (runloop.LoopStats fields)
     max_lateness: float = 0.0
     waits_timed_out: int = 0
+    # a neighbour first heard (or heard again after a gap) already within R of
+    # this robot: the spatial interest heard it too late (docs/interest.md)
+    in_range_unheard: int = 0
+    redeclares: int = 0  # cell subscriptions changed as the robot moved
     liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
 
 
@@ -117,6 +125,11 @@ class AgentNode:
         self.faults = sc.faults
         self._inputs: dict[str, Any] = {}  # the input subscriptions by kind
         self._inputs_deferred = False
+        self.grid = interest_of(sc)  # None: hear every robot
+        self._cells: dict[Cell, Any] = {}  # the grid cells subscribed to, by cell
+        self._followed: tuple[float, float] | None = None  # where the cells were chosen
+        self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
+        self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
 
     # --- set-up -------------------------------------------------------------
 
@@ -160,9 +173,12 @@ class AgentNode:
         poses = 8 * (self.sc.n_robots + 2) if deferred else 0
         new = {
             "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=own),
-            "pose": self.bus.subscribe(k.all_poses(), cb("pose"), deferred=poses),
             "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=own),
         }
+        # all-to-all: every pose; with spatial interest the cells come from _follow,
+        # and the plain keys stay for senders that publish there (outside programs)
+        every = k.all_poses() if self.grid is None else k.plain_poses()
+        new["pose"] = self.bus.subscribe(every, cb("pose"), deferred=poses)
         for name, sub in new.items():
             self.subs.add(sub)
             old = self._inputs.pop(name, None)
@@ -170,8 +186,42 @@ class AgentNode:
                 old.close()
         self._inputs = new
         self._inputs_deferred = deferred
+        if self.grid is not None:
+            old_cells, self._cells = self._cells, {}
+            self._follow(*self._position(), force=True)
+            for sub in old_cells.values():
+                sub.close()
+
+    def _position(self) -> tuple[float, float]:
+        """Where this robot is, as far as it knows: its odometry, else its start pose."""
+        if self.odom is not None:
+            return self.odom.msg.x, self.odom.msg.y
+        return float(self.sc.poses[self.i, 0]), float(self.sc.poses[self.i, 1])
+
+    def _follow(self, x: float, y: float, force: bool = False) -> None:
+        """Subscribe to the cells within reach of (x, y), new ones before old ones go."""
+        assert self.grid is not None
+        # cells cover reach + FOLLOW_QUANTUM, so moving less than the quantum since
+        # the last look changes nothing that matters (a cheaper realtime tick)
+        last = self._followed
+        if not force and last is not None and (x - last[0]) ** 2 + (y - last[1]) ** 2 < _Q2:
+            return
+        self._followed = (x, y)
+        want = self.grid.cells_around(x, y, FOLLOW_QUANTUM)
+        if not force and want == self._cells.keys():
+            return
+        deferred = 8 * (self.sc.n_robots + 2) if self._inputs_deferred else 0
+        cb = self.inbox.callback("pose")
+        for c in want - self._cells.keys():
+            self._cells[c] = self.bus.subscribe(self.keys.cell_poses(c), cb, deferred=deferred)
+        for c in self._cells.keys() - want:
+            self._cells.pop(c).close()
+        self.stats.redeclares += 1
 
     def close(self) -> None:
+        for sub in self._cells.values():
+            sub.close()
+        self._cells = {}
         self.subs.close()
         if self.viz is not None:
             self.viz.close()
@@ -204,7 +254,12 @@ class AgentNode:
             t = step * self.sc.dt
             out = Pose(robot=self.i, step=step, t=t, x=x, y=y, theta=th, t_wall=now)
 
-            self.bus.publish(self.keys.pose(self.i), encode(out))
+            key = (
+                self.keys.pose(self.i)
+                if self.grid is None
+                else self.keys.cell_pose(self.i, self.grid.cell_of(x, y))
+            )
+            self.bus.publish(key, encode(out))
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
 
@@ -280,7 +335,13 @@ class AgentNode:
             elif kind == "pose":
                 old = self.neighbours.get(msg.robot)
                 if old is None or msg.step >= old.msg.step:
+                    self._first_heard(msg, old)
                     self.neighbours[msg.robot] = _Heard(msg, now)
+                if self.grid is not None and self.settings.mode == "lockstep":
+                    h = self._hist.setdefault(msg.robot, {})
+                    h[msg.step] = (msg.x, msg.y)
+                    for s in [s for s in h if s < msg.step - 2]:
+                        del h[s]
             elif kind == "leader" and (self.leader is None or msg.step >= self.leader.msg.step):
                 self.leader = _Heard(msg, now)
 
@@ -338,16 +399,19 @@ class AgentNode:
         if self.wait_since is None:
             self.wait_since = now
         have_leader = not self.leader_alive or self.arrived_leader >= k
-        missing = [
-            j
-            for j in range(self.sc.n_robots)
-            if j != self.i and j not in self.dead and self.arrived.get(j, -1) < k
-        ]
+        waited = self._wait_set(k)
+        missing = [j for j in waited if self.arrived.get(j, -1) < k]
         if not have_leader or missing:
             if now - self.wait_since < self.settings.step_timeout:
                 return
             self.stats.waits_timed_out += 1
         self._deliver(self.net.due(now, k), now)
+        if self.grid is not None:
+            # the bodies of step k are exactly the robots waited for (and the dead,
+            # kept where they stopped): the same in every run of a seed
+            keep = set(waited) | self.dead
+            for j in [j for j in self.neighbours if j not in keep]:
+                del self.neighbours[j]
         every = max(1, round(1.0 / (self.rate() * self.sc.dt)))
         if self.odom is None or self.leader is None or (k % every and self.stats.computes):
             self._hold(k, now)  # nothing to act on yet, or between two control updates
@@ -355,6 +419,64 @@ class AgentNode:
             self.compute(k, self._sim_time(now, k), now)
         self.next_step = k + 1
         self.wait_since = None
+
+    def _wait_set(self, k: int) -> list[int]:
+        """The robots whose step-k pose lockstep waits for.
+
+        All-to-all: every live robot. With spatial interest: the live robots
+        heard at step k − 1 within `wait` of this robot's step k − 1 pose (at
+        step 0: the scenario's start poses). Decided only from what was heard,
+        so the same in every run of a seed (docs/interest.md)."""
+        others = [j for j in range(self.sc.n_robots) if j != self.i and j not in self.dead]
+        if self.grid is None:
+            return others
+        if k == 0:
+            pts = {j: (float(self.sc.poses[j, 0]), float(self.sc.poses[j, 1])) for j in others}
+            me = float(self.sc.poses[self.i, 0]), float(self.sc.poses[self.i, 1])
+        else:
+            mine = self._own_prev
+            if mine is None or mine[0] != k - 1:
+                return others  # we did not compute step k − 1 (joined late): wait for all
+            me = mine[1]
+            pts = {j: self._hist[j][k - 1] for j in others if k - 1 in self._hist.get(j, {})}
+        w2 = self.grid.wait**2
+        return [j for j, (x, y) in pts.items() if (x - me[0]) ** 2 + (y - me[1]) ** 2 < w2]
+
+    def _first_heard(self, msg: Pose, old: _Heard | None) -> None:
+        """Count a neighbour heard for the first time (or again after a gap of
+        more than two control periods) that is already within R of us."""
+        if self.grid is None or self.odom is None:
+            return
+        gap = 2.0 / self.rate()
+        if old is not None and msg.t - old.msg.t <= gap:
+            return
+        o = self.odom.msg
+        r = float(self.sc.range[self.i])
+        if (msg.x - o.x) ** 2 + (msg.y - o.y) ** 2 < r * r and abs(msg.t - o.t) <= gap:
+            self.stats.in_range_unheard += 1
+
+    def _forget_far(self, t: float) -> None:
+        """Realtime, spatial interest: a live neighbour not heard for two control
+        periods whose last pose is beyond `wait` has left our cells; forget it
+        (a dead one stays where it stopped, a body to avoid)."""
+        assert self.grid is not None and self.odom is not None
+        o, w2, gap = self.odom.msg, self.grid.wait**2, 2.0 / self.rate()
+        for j in list(self.neighbours):
+            p = self.neighbours[j].msg
+            far = (p.x - o.x) ** 2 + (p.y - o.y) ** 2 >= w2
+            if j not in self.dead and far and t - p.t > gap:
+                del self.neighbours[j]
+
+    def _before_command(self, step: int) -> None:
+        """With spatial interest, follow our own position BEFORE the command goes:
+        in lockstep, worldsim publishes step k + 1 only after every command of
+        step k, so the cells declared here are in place (one router, in-order
+        links) before any neighbour sends its step k + 1 pose."""
+        if self.grid is None or self.odom is None:
+            return
+        o = self.odom.msg
+        self._own_prev = (step, (o.x, o.y))
+        self._follow(o.x, o.y)
 
     def _hold(self, step: int, now: float) -> None:
         """Re-send the last command for this step (zero-order hold at the agent)."""
@@ -374,6 +496,7 @@ class AgentNode:
             frozen=bool(self.freeze.frozen[0]),
             t_wall=now,
         )
+        self._before_command(step)
         self.bus.publish(self.keys.cmd(self.i), encode(cmd))
 
     def tick(self, now: float) -> None:
@@ -381,6 +504,8 @@ class AgentNode:
         if not self.started or self.stopped or self.odom is None or self.leader is None:
             return
         t_run = max(0.0, (now - self.wall0) * self.settings.speed)
+        if self.grid is not None:
+            self._forget_far(t_run)
         self.compute(int(t_run / self.sc.dt + 1e-9), self.clock.time(t_run), now)
 
     def _pairs(self, ids: tuple[int, ...]) -> PairSet:
@@ -433,6 +558,7 @@ class AgentNode:
             frozen=frozen,
             t_wall=now,
         )
+        self._before_command(step)
         self.bus.publish(self.keys.cmd(self.i), encode(cmd))
         # the rest of the picture is a side stream, every telemetry_every-th step
         if self.stats.computes % self.telemetry_every == 1 or self.telemetry_every == 1:
@@ -468,6 +594,9 @@ class AgentNode:
             "waits_timed_out": self.stats.waits_timed_out,
             "dropped": self.drops.total,
             "liveliness_lost": len(self.stats.liveliness_lost),
+            "in_range_unheard": self.stats.in_range_unheard,
+            "redeclares": self.stats.redeclares,
+            "interest": self.grid is not None,
         }
         for name, h in (("pose_age_ms", age), ("pose_age_sim_ms", age_sim)):
             for q in ("p50", "p99", "max"):

@@ -123,7 +123,7 @@ def grants(namespace: str, n_robots: int) -> dict[str, Grants]:
     }
     for i in range(n_robots):
         out[agent_identity(i)] = Grants(
-            put=(k.pose(i), k.cmd(i), k.telemetry(i)),
+            put=(k.pose(i), k.cell_poses_of(i), k.cmd(i), k.telemetry(i)),
             subscribe=(k.odom(i), k.all_poses(), k.leader(), k.control()),
             query=(k.obstacles(), k.slots()),
             token=(k.alive(i),),

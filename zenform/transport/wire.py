@@ -6,6 +6,8 @@ Every key of one run lives under a namespace ``zenform/<run-id>`` (see `Keys`),
 so two runs on one Zenoh network never see each other::
 
     <ns>/robot/<i>/pose        agent i's published pose (for its neighbours)
+    <ns>/cell/<cx>/<cy>/robot/<i>/pose   the same under its grid cell (spatial
+                               interest, zenform.nodes.interest)
     <ns>/robot/<i>/odom        worldsim -> robot i, its measured pose
     <ns>/robot/<i>/cmd         agent i -> worldsim, its command (v, w)
     <ns>/robot/<i>/telemetry   agent i's telemetry
@@ -176,6 +178,19 @@ class Keys:
     def pose(self, i: int) -> str:
         return self._robot(i, "pose")
 
+    def cell_pose(self, i: int, cell: tuple[int, int]) -> str:
+        """Agent i's pose published under its grid cell (spatial interest)."""
+        i = _check_robot_index(i)
+        return f"{self.namespace}/cell/{int(cell[0])}/{int(cell[1])}/robot/{i}/pose"
+
+    def cell_poses(self, cell: tuple[int, int]) -> str:
+        """Every robot's pose in one grid cell."""
+        return f"{self.namespace}/cell/{int(cell[0])}/{int(cell[1])}/robot/*/pose"
+
+    def cell_poses_of(self, i: int) -> str:
+        """Agent i's pose in any cell (its ACL)."""
+        return f"{self.namespace}/cell/*/*/robot/{_check_robot_index(i)}/pose"
+
     def odom(self, i: int) -> str:
         return self._robot(i, "odom")
 
@@ -217,8 +232,13 @@ class Keys:
     def leader_alive(self) -> str:
         return f"{self.namespace}/leader/alive"
 
-    def all_poses(self) -> str:
+    def plain_poses(self) -> str:
+        """Every pose published on robot/<i>/pose (not under a grid cell)."""
         return f"{self.namespace}/robot/*/pose"
+
+    def all_poses(self) -> str:
+        """Every robot's pose, published plain or under a grid cell."""
+        return f"{self.namespace}/**/robot/*/pose"
 
     def all_odom(self) -> str:
         return f"{self.namespace}/robot/*/odom"
@@ -244,11 +264,21 @@ class Keys:
 def _robot_of(namespace: str, key: str) -> int | None:
     prefix = f"{namespace}/robot/"
     if not key.startswith(prefix):
-        return None
+        cell = f"{namespace}/cell/"
+        if not key.startswith(cell):
+            return None
+        parts = key[len(cell) :].split("/")  # cx, cy, "robot", i, "pose"
+        ok = len(parts) == 5 and parts[2] == "robot" and parts[4] == "pose"
+        return parse_robot_id(parts[3]) if ok and _cell_ok(parts[0], parts[1]) else None
     rest = key[len(prefix) :].split("/")
     if len(rest) != 2 or rest[1] not in ROBOT_LEAVES:
         return None
     return parse_robot_id(rest[0])
+
+
+def _cell_ok(cx: str, cy: str) -> bool:
+    """Grid cell indices: canonical decimal integers, optionally negative."""
+    return all(re.fullmatch(r"-?(0|[1-9][0-9]{0,8})", c) and c != "-0" for c in (cx, cy))
 
 
 # ----------------------------------------------------------------------- checkers

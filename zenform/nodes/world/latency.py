@@ -50,6 +50,9 @@ class Latency:
                 "ticks": s.get("ticks"),
                 "computes": s.get("computes"),
                 "dropped_messages": s.get("dropped"),
+                "interest": s.get("interest"),
+                "in_range_unheard": s.get("in_range_unheard"),
+                "redeclares": s.get("redeclares"),
                 "summary_received": bool(s),
             }
         age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]
@@ -60,6 +63,8 @@ class Latency:
             "sense_act_ms": self.sense_act.summary(),
             "pose_age_ms_p99_max_over_agents": max(age_p99) if age_p99 else None,
             "missed_deadlines_total": sum(a["missed_deadlines"] or 0 for a in agents.values()),
+            # robots within R that an agent had not heard (spatial interest; 0 is exact)
+            "in_range_unheard_total": sum(a["in_range_unheard"] or 0 for a in agents.values()),
             "worldsim_dropped": dropped,
             "step_timeouts": step_timeouts,
             "watchdog_stops": watchdog_stops,

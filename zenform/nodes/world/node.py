@@ -420,6 +420,7 @@ class WorldNode:
             "watchdog_stops": self.watchdog_stops,
             "dropped_messages": self.drops.total
             + sum(a["dropped_messages"] or 0 for a in lat["agents"].values()),
+            "in_range_unheard": lat["in_range_unheard_total"],
         }
         self.metrics = write_results(self.out, tr, self.sc, extra_metrics=extra, report=self.report)
         self.phase = DONE

@@ -1,0 +1,68 @@
+"""Spatial interest: an agent hears only the robots that can come within its APF range.
+
+V and its gradient are exactly zero beyond R (docs/paper-notes.md, "APF"), so a
+robot farther than R from robot i changes nothing in robot i's control. Each
+agent publishes its pose under the grid cell it stands in,
+``<ns>/cell/<cx>/<cy>/robot/<i>/pose``, and subscribes to every cell that
+meets the disk of radius `reach` = R + margin around itself, re-declaring as
+it moves. docs/interest.md derives the numbers; in short, with d the most two
+robots can close in on each other between two of their poses:
+
+* hearing: a robot is heard from the moment it is within reach − d, so with
+  margin ≥ 2d it is heard well before it can be within R;
+* lockstep waits, at step k, for exactly the robots it heard at step k − 1
+  within `wait` = R + margin / 2 (the rest cannot reach R by step k, and their
+  step-k pose may not even be routed to it): the set is decided from what was
+  heard, so it is the same in every run of a seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from zenform.config.scenario import Scenario
+
+Cell = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class InterestGrid:
+    """Cells of side `cell` (m); an agent hears the cells within `reach` (m) of it."""
+
+    cell: float
+    reach: float
+    wait: float
+    range: float  # R, the largest APF range among the robots
+
+    def cell_of(self, x: float, y: float) -> Cell:
+        return math.floor(x / self.cell), math.floor(y / self.cell)
+
+    def cells_around(self, x: float, y: float, extra: float = 0.0) -> frozenset[Cell]:
+        """Every cell whose square comes within `reach` + extra of (x, y)."""
+        c, r = self.cell, self.reach + extra
+        cx0, cy0 = math.floor((x - r) / c), math.floor((y - r) / c)
+        cx1, cy1 = math.floor((x + r) / c), math.floor((y + r) / c)
+        out = set()
+        for cx in range(cx0, cx1 + 1):
+            dx = max(cx * c - x, 0.0, x - (cx + 1) * c)
+            for cy in range(cy0, cy1 + 1):
+                dy = max(cy * c - y, 0.0, y - (cy + 1) * c)
+                if dx * dx + dy * dy <= r * r:
+                    out.add((cx, cy))
+        return frozenset(out)
+
+
+def interest_of(sc: Scenario) -> InterestGrid | None:
+    """The scenario's interest grid, or None: every agent hears every robot.
+
+    None when [runtime].interest is off, and when neighbour poses are impaired
+    ([network]): a delayed pose is judged by where the robot was, which the
+    margin does not bound."""
+    rt = sc.runtime
+    if not rt.interest or not sc.network.is_perfect:
+        return None
+    big_r = float(sc.range.max())
+    reach = big_r + rt.interest_margin
+    cell = rt.interest_cell if rt.interest_cell is not None else reach / 2.0
+    return InterestGrid(cell=cell, reach=reach, wait=big_r + rt.interest_margin / 2.0, range=big_r)
