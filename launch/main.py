@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from launch.proc import Child, python_module, stop_children
+from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
@@ -34,6 +36,7 @@ from zenform.nodes.program import (
     settings_from_args,
     stop_on_signals,
 )
+from zenform.outputs.results import prepare_out
 
 
 def _add_zenoh_config(p: argparse.ArgumentParser) -> None:
@@ -68,6 +71,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 def add_run_args(p: argparse.ArgumentParser) -> None:
     _add_common(p)
     p.add_argument("--out", type=Path, default=Path("runs/run"), help="result folder")
+    add_force_arg(p)
     add_run_settings_args(p)
     p.add_argument(
         "-l",
@@ -142,6 +146,43 @@ def add_router_args(p: argparse.ArgumentParser) -> None:
     add_secure_arg(p)
 
 
+def add_force_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="clear a non-empty --out folder first (refused without it: stale results)",
+    )
+
+
+def check_namespace(namespace: str) -> None:
+    """A ScenarioError naming --namespace if it is no valid key prefix (wire.Keys' rule)."""
+    from zenform.transport.wire import Keys
+
+    try:
+        Keys(namespace)
+    except ValueError:
+        raise ScenarioError(
+            f"--namespace {fmt(namespace)}: expected non-empty chunks of [A-Za-z0-9_.-] "
+            "joined by /, no wildcards * $ ? #"
+        ) from None
+
+
+def open_listening(config: Any, listen: list[str]) -> Any:
+    """The router's bus; an endpoint it cannot listen on is a ScenarioError naming --listen."""
+    from zenform.transport.zenoh_bus import OpenError, open_bus
+
+    try:
+        return open_bus(config)
+    except OpenError as exc:
+        # zenoh's message ends in Rust source paths; the OS reason is what the user needs
+        m = re.search(r"([A-Z][^\[\]:]*?) \(os error \d+\)", str(exc))
+        reason = m.group(1) if m else str(exc).split(" at ")[0]
+        raise ScenarioError(
+            f"--listen {fmt(' '.join(listen))}: cannot listen there ({reason}); "
+            "expected a free port on a local address, e.g. tcp/127.0.0.1:7447"
+        ) from None
+
+
 def _client_endpoint(listen: str) -> str:
     """Where a local child connects for a router listening on `listen`."""
     return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
@@ -209,7 +250,7 @@ def merge_rrd(parts: list[Path], out: Path) -> bool:
 
 def run(ns: argparse.Namespace) -> int:
     from zenform.transport.wire import Control, Keys, safe_decode
-    from zenform.transport.zenoh_bus import free_tcp_port, make_config, open_bus, parse_cfg
+    from zenform.transport.zenoh_bus import free_tcp_port, make_config, parse_cfg
 
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
     settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
@@ -231,11 +272,10 @@ def run(ns: argparse.Namespace) -> int:
             return 2
     namespace = ns.namespace or (secure.namespace if secure else None)
     namespace = namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
+    check_namespace(namespace)
     keys = Keys(namespace)
     out: Path = ns.out
-    out.mkdir(parents=True, exist_ok=True)
-    logs = out / "logs"
-    logs.mkdir(exist_ok=True)
+    prepare_out(out, ns.force)
     proto = "tls" if secure else "tcp"
     listen = ns.listen or [f"{proto}/127.0.0.1:{free_tcp_port()}"]
     extra: dict[str, Any] = {"scouting/delay": 0}
@@ -245,7 +285,9 @@ def run(ns: argparse.Namespace) -> int:
     config = make_config(
         "router", listen=listen, config_file=ns.config, multicast=False, extra=extra
     )
-    router = open_bus(config)
+    router = open_listening(config, listen)  # a failure leaves --out empty, ready for a retry
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
     connect = [_client_endpoint(listen[0])]
     stop = stop_on_signals()
 
@@ -449,6 +491,7 @@ def agents(ns: argparse.Namespace) -> int:
     if not ns.namespace:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2
+    check_namespace(ns.namespace)
     stop = stop_on_signals()
     realtime = ns.run_mode == "realtime"
     common = _node_args(ns, ns.namespace, ns.connect, "drop" if realtime else "block", realtime)
@@ -473,7 +516,7 @@ def agents(ns: argparse.Namespace) -> int:
 
 def router(ns: argparse.Namespace) -> int:
     """A standalone Zenoh router (for runs spread over several hosts)."""
-    from zenform.transport.zenoh_bus import make_config, open_bus, parse_cfg
+    from zenform.transport.zenoh_bus import make_config, parse_cfg
 
     stop = stop_on_signals()
     listen = ns.listen or ["tcp/0.0.0.0:7447"]
@@ -483,8 +526,9 @@ def router(ns: argparse.Namespace) -> int:
 
         extra.update(secure_overrides(ns.secure, "router", "router"))
     extra.update(parse_cfg(ns.cfg))
-    bus = open_bus(
-        make_config("router", listen=listen, config_file=ns.config, multicast=False, extra=extra)
+    bus = open_listening(
+        make_config("router", listen=listen, config_file=ns.config, multicast=False, extra=extra),
+        listen,
     )
     print(f"zenoh router listening on {', '.join(listen)}", flush=True)
     try:

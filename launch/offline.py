@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import load_scenario
 from zenform.console import console, metrics_table, progress_bar
 from zenform.nodes.program import add_scenario_args
@@ -13,6 +14,11 @@ from zenform.nodes.program import add_scenario_args
 def add_simulate_args(p: argparse.ArgumentParser) -> None:
     add_scenario_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/simulate"), help="result folder")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="clear a non-empty --out folder first (refused without it: stale results)",
+    )
     p.add_argument("--log-every", type=int, default=1, help="record every k-th step")
     p.add_argument(
         "--pairs", choices=["auto", "dense", "verlet"], default="auto", help="APF pair finder"
@@ -23,9 +29,10 @@ def add_simulate_args(p: argparse.ArgumentParser) -> None:
 
 def simulate(ns: argparse.Namespace) -> int:
     from zenform.law.simulate import simulate as run
-    from zenform.outputs.results import write_results
+    from zenform.outputs.results import prepare_out, write_results
 
     sc = load_scenario(ns.scenario, ns.overrides)
+    prepare_out(ns.out, ns.force)  # before the run: its results only, never an earlier run's
     with progress_bar() as bar:
         task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
 
@@ -53,6 +60,11 @@ def add_report_args(p: argparse.ArgumentParser) -> None:
 def report(ns: argparse.Namespace) -> int:
     from zenform.outputs.results import rebuild
 
+    if not (ns.run_dir / "scenario.toml").is_file():
+        raise ScenarioError(
+            f"run_dir {fmt(str(ns.run_dir))}: no scenario.toml; expected a folder written by "
+            "zenform simulate or zenform run"
+        )
     metrics = rebuild(ns.run_dir, report=not ns.no_report)
     console.print(metrics_table(metrics, str(ns.run_dir)))
     return 0

@@ -41,9 +41,10 @@ from launch.proc import Child
 from zenform.console import console, error, progress_bar
 from zenform.experiments import sweep as sw
 from zenform.nodes.program import add_set_arg
+from zenform.outputs.results import RUNNER_LOG
 
 EXIT_SOME_FAILED = 3
-LOG = "runner.log"  # the child's stdout+stderr, inside its run folder
+LOG = RUNNER_LOG  # the child's stdout+stderr, inside its run folder (kept by --out checks)
 _ERROR_LINES = 6
 _GRACE = {"simulate": 3.0, "run": 45.0}  # s between SIGTERM and SIGKILL of a run
 _ROOT = Path(__file__).resolve().parent.parent

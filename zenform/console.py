@@ -28,10 +28,11 @@ console: Any = _Console()
 
 
 def error(text: str, label: str = "error") -> None:
-    """Print `label: text`; the text is escaped, so `[x, y, theta]` stays as written."""
+    """Print `label: text` on one line (soft_wrap: rich would break it at 80 columns
+    when stderr is no terminal); the text is escaped, so `[x, y, theta]` stays as written."""
     from rich.markup import escape
 
-    console.print(f"[red]{label}:[/red] {escape(text)}")
+    console.print(f"[red]{label}:[/red] {escape(text)}", soft_wrap=True)
 
 
 def metrics_table(metrics: Mapping[str, Any], title: str) -> Any:

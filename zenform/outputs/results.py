@@ -9,13 +9,55 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import Scenario, dump_scenario, load_scenario
 from zenform.law.simulate import Trajectory
 from zenform.outputs.metrics import compute_metrics
+
+# The log a supervisor (launch/sweep.py) keeps inside the folder it hands a run:
+# the run neither counts it as an earlier result nor clears it.
+RUNNER_LOG = "runner.log"
+
+
+def prepare_out(out: Path, force: bool, flag: str = "--out") -> None:
+    """Make `out` an empty, writable result folder, or raise a ScenarioError naming `flag`.
+
+    A folder holding an earlier run's files is refused unless `force`, which
+    clears it first: results left from another run must never pass for this one's.
+    """
+    where = f"{flag} {fmt(str(out))}"
+    if out.exists() and not out.is_dir():
+        raise ScenarioError(f"{where}: is a file; expected a folder for the results")
+    old = [p for p in out.iterdir() if p.name != RUNNER_LOG] if out.is_dir() else []
+    if old and not force:
+        raise ScenarioError(
+            f"{where}: folder is not empty (holds {old[0].name}, from an earlier run?); "
+            "expected a new or empty folder, or --force to clear it"
+        )
+    if old:
+        here = Path.cwd().resolve()
+        target = out.resolve()
+        if target in (Path.home().resolve(), *here.parents, here):
+            raise ScenarioError(f"{where}: refusing to clear this folder; expected a result folder")
+        for p in old:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise ScenarioError(
+            f"{where}: cannot write there ({exc.strerror or exc}); expected a writable folder"
+        ) from None
 
 
 def _jsonable(v: Any) -> Any:

@@ -460,6 +460,11 @@ def init_log() -> None:
         _log_ready = True
 
 
+# What a failed zenoh.open raises (an endpoint in use, a bad address): the launcher
+# catches it by this name, since only this module imports zenoh (tests/test_layout.py).
+OpenError = zenoh.ZError
+
+
 def open_bus(config: zenoh.Config, *, connect_timeout: float = 0.0, **bus_kwargs: Any) -> ZenohBus:
     """Open a session and wrap it; retry for up to connect_timeout (s) if the
     session cannot reach its router/peers yet (a client fails at once)."""

@@ -1,0 +1,130 @@
+"""Issue 12 ("Hardening"): each test sends exactly the input the issue names.
+
+Every child process is started in its own process group and killed by that
+group if it outlives its time; every endpoint is on loopback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from tests.conftest import ROOT, small_raw
+
+
+def _scenario(tmp_path: Path, n: int = 2, duration: float = 5.0, **extra: object) -> Path:
+    raw = small_raw(n=n, duration=duration, dt=0.05)
+    raw.update(extra)
+    path = tmp_path / "small.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path
+
+
+def _start(args: list[str]) -> subprocess.Popen[str]:
+    env = dict(os.environ, COLUMNS="80")  # rich's narrowest usual width: lines must not wrap
+    return subprocess.Popen(
+        [sys.executable, "-m", "launch.cli", *args],
+        cwd=ROOT,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def _finish(p: subprocess.Popen[str], timeout: float) -> tuple[int, str, str]:
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        out, err = p.communicate(timeout=10)
+        pytest.fail(f"zenform did not finish in {timeout} s:\n{err[-3000:]}")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)  # stragglers of its group, if any
+    return p.returncode, out, err
+
+
+def zenform(args: list[str], timeout: float = 60.0) -> tuple[int, str, str]:
+    return _finish(_start(args), timeout)
+
+
+def _one_error_line(err: str, *needles: str) -> None:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err, err
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], (n, err)
+
+
+# --- item 9: ordinary mistakes are one error line naming flag and value, exit 2 ---
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "expected"),
+    [
+        ("--robots", "20-30", "expected ids in 0..14"),
+        ("--robots", "x", "expected ids like 0-7,9"),
+        ("--namespace", "zenform/*/run", "no wildcards"),
+        ("--namespace", "zenform//run", "non-empty chunks"),
+    ],
+)
+def test_bad_run_flag_is_one_error_line(
+    tmp_path: Path, flag: str, value: str, expected: str
+) -> None:
+    sc = _scenario(tmp_path, n=15)
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out"), flag, value])
+    assert rc == 2
+    _one_error_line(err, flag, f'"{value}"', expected)
+
+
+def test_out_that_is_a_file_is_one_error_line(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for cmd in ("run", "simulate"):
+        rc, _, err = zenform([cmd, str(sc), "--out", str(afile)])
+        assert rc == 2
+        _one_error_line(err, "--out", f'"{afile}"', "is a file")
+
+
+def test_unwritable_out_is_one_error_line(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    bad = tmp_path / "afile" / "out"  # under a file: no user (root included) can write it
+    rc, _, err = zenform(["run", str(sc), "--out", str(bad)])
+    assert rc == 2
+    _one_error_line(err, "--out", f'"{bad}"', "cannot write there")
+
+
+def test_listen_port_in_use_is_one_error_line(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        out = tmp_path / "out"
+        rc, _, err = zenform(["run", str(sc), "--out", str(out), "--listen", endpoint])
+    assert rc == 2
+    _one_error_line(err, "--listen", f'"{endpoint}"', "Address already in use")
+    assert not any(out.iterdir())  # nothing left that would block a retry
+
+
+def test_error_keeps_square_brackets(capsys: pytest.CaptureFixture[str]) -> None:
+    from zenform.console import error
+
+    error("robots.poses = [foo]: expected a list of 2 [x, y, theta]")
+    err = capsys.readouterr().err
+    assert err == "error: robots.poses = [foo]: expected a list of 2 [x, y, theta]\n"
