@@ -27,7 +27,7 @@ from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
-from zenform.console import console, metrics_table, progress_bar
+from zenform.console import console, error, metrics_table, progress_bar
 from zenform.nodes.program import (
     add_run_settings_args,
     add_scenario_args,
@@ -344,9 +344,19 @@ def run(ns: argparse.Namespace) -> int:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
         faults = FaultRunner(sc.faults, children, argvs, logs, out / "pids.json")
+        deaths = DeathWatch(children, faults.killed)
         interrupted = _watch(
-            world, stop, status, lock, sc.n_steps, ns.quiet, progress_bar, faults.tick
+            world,
+            stop,
+            status,
+            lock,
+            sc.n_steps,
+            ns.quiet,
+            progress_bar,
+            faults.tick,
+            deaths.check,
         )
+        deaths.check()  # worldsim's own end, before the stop below signals everyone
     finally:
         sub.close()
         if any(c.alive() for c in children):
@@ -362,15 +372,66 @@ def run(ns: argparse.Namespace) -> int:
         merged = merge_rrd(sorted(parts_dir.glob("*.rrd")), out / "run.rrd")
         if merged:
             shutil.rmtree(parts_dir, ignore_errors=True)
+    # --out was empty when the run began (prepare_out), so a metrics.json is this run's
     metrics_path = out / "metrics.json"
-    if metrics_path.exists():
-        metrics = json.loads(metrics_path.read_text())
-        console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
+    if not metrics_path.exists():
+        error(
+            f"results are missing: no metrics.json in {out} "
+            f"({'interrupted' if interrupted else 'worldsim wrote none'}); see {logs}"
+        )
+        return 130 if interrupted else 1
+    metrics = json.loads(metrics_path.read_text())
+    console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
     console.print(
         f"results in [bold]{out}[/bold] (report.png, run.rrd, latency.json; "
         f"open the recording with: rerun {out / 'run.rrd'})"
     )
-    return 130 if interrupted else (0 if metrics_path.exists() else 1)
+    if deaths.died:
+        error(f"{', '.join(deaths.died)} died during the run: its results may be incomplete")
+    return 130 if interrupted else (1 if deaths.died else 0)
+
+
+def log_tail(path: Path | None, n: int = 10) -> list[str]:
+    """The last n lines of a child's log (its stdout and stderr)."""
+    if path is None or not path.exists():
+        return []
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 64 * 1024))  # a long log: only its end
+        lines = f.read().decode("utf-8", "replace").splitlines()
+    return lines[-n:]
+
+
+def _signame(sig: int) -> str:
+    try:
+        return signal.Signals(sig).name
+    except ValueError:
+        return f"signal {sig}"
+
+
+class DeathWatch:
+    """Reports each child that ends on its own during a run: worldsim ending
+    with an error, or any other child failing; not the ones a fault killed."""
+
+    def __init__(self, children: list[Child], killed: set[int]) -> None:
+        self.children, self.killed = children, killed
+        self.seen: set[int] = set()
+        self.died: list[str] = []
+
+    def check(self) -> None:
+        for c in list(self.children):
+            rc = c.proc.poll()
+            if rc is None or rc == 0 or c.pid in self.seen or c.pid in self.killed:
+                continue
+            self.seen.add(c.pid)
+            self.died.append(c.name)
+            why = f"killed by {_signame(-rc)}" if rc < 0 else f"exit code {rc}"
+            what = "results are missing" if c.name == "worldsim" else "the run goes on without it"
+            error(f"{c.name} (pid {c.pid}) died: {why}; {what}")
+            tail = log_tail(c.log_path)
+            head = f"  last {len(tail)} lines of {c.log_path}:"
+            console.print(head, soft_wrap=True, markup=False, highlight=False)
+            for line in tail or ["(empty)"]:
+                console.print(f"  | {line}", soft_wrap=True, markup=False, highlight=False)
 
 
 def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
@@ -378,6 +439,7 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     from zenform.nodes.inproc import run_inproc
 
     settings = settings_from_args(ns)
+    prepare_out(ns.out, ns.force)
     world = run_inproc(
         sc, settings, ns.out, report=not ns.no_report, namespace=ns.namespace or "zenform/memory"
     )
@@ -402,6 +464,7 @@ class FaultRunner:
     ) -> None:
         self.todo = [f for f in faults if f.kind in PROCESS_KINDS]
         self.resume: list[tuple[float, Child]] = []  # (sim time, stopped child) to SIGCONT
+        self.killed: set[int] = set()  # pids this runner killed: no failure to report
         self.children, self.argvs, self.logs, self.pids_file = children, argvs, logs, pids_file
 
     def _child(self, name: str) -> Child | None:
@@ -411,6 +474,7 @@ class FaultRunner:
     def _restart(self, name: str) -> None:
         old = self._child(name)
         if old is not None:
+            self.killed.add(old.pid)
             old.signal(signal.SIGKILL)
             old.proc.wait(timeout=10)
         self.children.append(Child(name, self.argvs[name], self.logs / f"{name}.log"))
@@ -426,6 +490,7 @@ class FaultRunner:
             name = "leader" if "leader" in f.kind else f"agent-{f.robot}"
             child = self._child(name)
             if f.kind in ("kill_agent", "kill_leader") and child is not None:
+                self.killed.add(child.pid)
                 child.signal(signal.SIGKILL)
             elif f.kind == "stop_agent" and child is not None:
                 child.signal(signal.SIGSTOP)
@@ -443,10 +508,12 @@ def _watch(
     quiet: bool,
     progress_bar: Any,
     on_time: Any = None,
+    on_poll: Any = None,
 ) -> bool:
     """Wait for worldsim to finish, showing its live status; True if interrupted.
 
-    on_time(t) is called with the run's simulation time (the fault schedule).
+    on_time(t) is called with the run's simulation time (the fault schedule),
+    on_poll() on every poll (the children's deaths).
     """
 
     def sim_time() -> None:
@@ -455,6 +522,8 @@ def _watch(
                 t = status.get("t")
             if t is not None:
                 on_time(float(t))
+        if on_poll is not None:
+            on_poll()
 
     def info() -> str:
         with lock:

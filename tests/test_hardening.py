@@ -7,11 +7,13 @@ group if it outlives its time; every endpoint is on loopback.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -128,3 +130,85 @@ def test_error_keeps_square_brackets(capsys: pytest.CaptureFixture[str]) -> None
     error("robots.poses = [foo]: expected a list of 2 [x, y, theta]")
     err = capsys.readouterr().err
     assert err == "error: robots.poses = [foo]: expected a list of 2 [x, y, theta]\n"
+
+
+# --- items 5 and 6: no stale results; a dead child is named, with its log ---
+
+
+def _wait_for_pids(out: Path, timeout: float = 30.0) -> dict[str, int]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError, ValueError):
+            return dict(json.loads((out / "pids.json").read_text()))
+        time.sleep(0.1)
+    pytest.fail(f"no {out / 'pids.json'} after {timeout} s")
+
+
+def _alive(pid: int) -> bool:
+    """True while pid runs (a zombie counts as gone: it runs no code)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _kill_pids(pids: dict[str, int]) -> None:
+    for pid in pids.values():
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pid, signal.SIGKILL)  # each child leads its own group
+
+
+def _long_run(sc: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "run",
+        str(sc),
+        "--out",
+        str(out),
+        "--run-mode",
+        "realtime",
+        "--no-rerun",
+        "--no-report",
+        "--quiet",
+        *extra,
+    ]
+
+
+def test_run_into_an_earlier_runs_folder_is_refused(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    out = tmp_path / "out"
+    assert zenform(["simulate", str(sc), "--out", str(out), "--no-report"])[0] == 0
+    before = sorted(p.name for p in out.iterdir())
+    for cmd in ("run", "simulate"):
+        rc, _, err = zenform([cmd, str(sc), "--out", str(out)])
+        assert rc == 2
+        _one_error_line(err, "--out", f'"{out}"', "not empty", "--force")
+    assert sorted(p.name for p in out.iterdir()) == before
+
+
+def test_failed_run_with_force_shows_no_stale_results_and_names_the_dead_child(
+    tmp_path: Path,
+) -> None:
+    sc = _scenario(tmp_path, duration=600.0)
+    out = tmp_path / "out"
+    assert zenform(["simulate", str(sc), "--out", str(out), "--no-report"])[0] == 0
+    assert (out / "metrics.json").exists()
+    p = _start(_long_run(sc, out, "--force"))
+    pids: dict[str, int] = {}
+    try:
+        pids = _wait_for_pids(out)
+        time.sleep(2.0)  # worldsim running, its log begun
+        os.kill(pids["worldsim"], signal.SIGKILL)  # the child dies: exactly the issue's input
+        rc, stdout, err = _finish(p, timeout=60)
+    finally:
+        _kill_pids(pids)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert rc != 0
+    assert "Traceback" not in err
+    assert f"worldsim (pid {pids['worldsim']}) died: killed by SIGKILL; results are missing" in err
+    assert f"lines of {out / 'logs' / 'worldsim.log'}" in err
+    assert "results are missing: no metrics.json" in err
+    assert "settle_time_s" not in stdout + err  # the earlier run's metrics are not shown
+    assert not (out / "metrics.json").exists()
+    assert not (out / "trajectory.npz").exists()  # `zenform report` cannot rebuild the old run
