@@ -7,13 +7,38 @@ and stop them by process group; the library in zenform/ starts no process.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A preexec_fn that has Linux send the child SIGTERM when its launcher dies.
+
+    Each child leads its own process group, so a SIGKILLed launcher (no chance to
+    run stop_children) would leave them all running: the kernel's parent-death
+    signal stops them instead, and SIGTERM lets worldsim write what it recorded.
+    The signal follows the *thread* that started the child: the launcher and the
+    sweep start children from their main thread. None off Linux.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up here, not after fork
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent:  # the launcher died before prctl took effect
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
 
 
 def python_module(module: str, args: Sequence[str]) -> list[str]:
@@ -30,7 +55,8 @@ def child_env() -> dict[str, str]:
 
 
 class Child:
-    """A child process in its own process group, stopped by its own pid/group."""
+    """A child process in its own process group, stopped by its own pid/group,
+    and sent SIGTERM by the kernel if its launcher dies first (die_with_parent)."""
 
     def __init__(
         self,
@@ -51,6 +77,8 @@ class Child:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
+            # preexec_fn only calls prctl, getppid and kill: takes no lock a thread could hold
+            preexec_fn=die_with_parent(),
         )
 
     @property

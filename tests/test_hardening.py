@@ -212,3 +212,29 @@ def test_failed_run_with_force_shows_no_stale_results_and_names_the_dead_child(
     assert "settle_time_s" not in stdout + err  # the earlier run's metrics are not shown
     assert not (out / "metrics.json").exists()
     assert not (out / "trajectory.npz").exists()  # `zenform report` cannot rebuild the old run
+
+
+# --- item 7: killing the launcher kills its children ---
+
+
+def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path, duration=3600.0)
+    out = tmp_path / "out"
+    p = _start(_long_run(sc, out))
+    pids: dict[str, int] = {}
+    try:
+        pids = _wait_for_pids(out)
+        assert set(pids) == {"worldsim", "leader", "agent-0", "agent-1"}
+        time.sleep(2.0)  # the run under way
+        assert all(_alive(pid) for pid in pids.values())
+        os.kill(p.pid, signal.SIGKILL)  # the launcher only: no chance to stop its children
+        p.communicate(timeout=10)
+        deadline = time.monotonic() + 15.0
+        while any(_alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        alive = {name: pid for name, pid in pids.items() if _alive(pid)}
+        assert not alive, f"children outlived their launcher by 15 s: {alive}"
+    finally:
+        _kill_pids(pids)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
