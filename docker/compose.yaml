@@ -24,7 +24,7 @@ x-zenform: &zenform
 services:
   router:
     <<: *zenform
-    command: router -l tcp/0.0.0.0:7447
+    command: router -l tcp/0.0.0.0:7447 --allow-open  # the compose network only
     healthcheck:
       test:
         - CMD

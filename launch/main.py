@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ipaddress
 import json
 import re
 import shutil
@@ -81,6 +82,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="router endpoint(s) (default tcp/127.0.0.1:<free port>)",
     )
+    add_allow_open_arg(p)
     p.add_argument("--robots", default=None, help="agents to start here, e.g. 0-7 (default all)")
     p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer live")
     add_secure_arg(p)
@@ -107,6 +109,53 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
         dest="batch",
         action="store_false",
         help="send every message at once (default in lockstep)",
+    )
+
+
+ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # loopback: a router reachable from elsewhere is asked for
+
+
+def add_allow_open_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-open",
+        action="store_true",
+        help="let --listen use a non-loopback address without --secure: no authentication, "
+        "anyone who reaches the port can join the run and command its robots",
+    )
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True if a Zenoh endpoint (tcp/HOST:PORT, tls/[::1]:PORT, unixsock-stream/PATH)
+    is reachable only from this host."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    addr = rest.split("#", 1)[0].split("?", 1)[0]
+    host = addr.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name (or 0.0.0.0's kin) may be reachable from anywhere
+
+
+def check_listen(listen: list[str], secure: object, allow_open: bool) -> None:
+    """Refuse an unauthenticated router reachable from other hosts unless --allow-open;
+    with it, warn. A --secure run (mTLS + ACL) may listen anywhere."""
+    exposed = [e for e in listen if not is_loopback(e)]
+    if not exposed or secure is not None:
+        return
+    if not allow_open:
+        raise ScenarioError(
+            f"--listen {fmt(exposed[0])}: not a loopback address, and without --secure anyone "
+            "who reaches it can join the run; expected tcp/127.0.0.1:PORT, --secure DIR, "
+            "or --allow-open to listen unauthenticated"
+        )
+    error(
+        f"--listen {fmt(exposed[0])}: listening beyond this host with no authentication "
+        "(--allow-open): anyone who reaches the port can join the run and command its robots",
+        label="warning",
     )
 
 
@@ -140,10 +189,11 @@ def add_router_args(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="endpoint(s), default tcp/0.0.0.0:7447",
+        help=f"endpoint(s), default {ROUTER_LISTEN} (loopback: see --allow-open)",
     )
     _add_zenoh_config(p)
     add_secure_arg(p)
+    add_allow_open_arg(p)
 
 
 def add_force_arg(p: argparse.ArgumentParser) -> None:
@@ -274,10 +324,11 @@ def run(ns: argparse.Namespace) -> int:
     namespace = namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
     check_namespace(namespace)
     keys = Keys(namespace)
-    out: Path = ns.out
-    prepare_out(out, ns.force)
     proto = "tls" if secure else "tcp"
     listen = ns.listen or [f"{proto}/127.0.0.1:{free_tcp_port()}"]
+    check_listen(listen, secure, ns.allow_open)
+    out: Path = ns.out
+    prepare_out(out, ns.force)  # the last check: with --force it clears the folder
     extra: dict[str, Any] = {"scouting/delay": 0}
     if secure is not None:
         extra.update(secure_overrides(secure, "router", "router"))
@@ -587,8 +638,9 @@ def router(ns: argparse.Namespace) -> int:
     """A standalone Zenoh router (for runs spread over several hosts)."""
     from zenform.transport.zenoh_bus import make_config, parse_cfg
 
+    listen = ns.listen or [ROUTER_LISTEN]
+    check_listen(listen, ns.secure, ns.allow_open)
     stop = stop_on_signals()
-    listen = ns.listen or ["tcp/0.0.0.0:7447"]
     extra: dict[str, Any] = {"scouting/delay": 0}
     if ns.secure is not None:
         from zenform.transport.security import secure_overrides

@@ -238,3 +238,40 @@ def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None
         _kill_pids(pids)
         with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
+
+
+# --- item 12: no unauthenticated router beyond loopback unless asked for ---
+
+
+def test_router_listens_on_loopback_by_default() -> None:
+    from launch.cli import build_parser
+    from launch.main import ROUTER_LISTEN, is_loopback
+
+    ns = build_parser().parse_args(["router"])
+    assert ns.listen == [] and not ns.allow_open
+    assert ROUTER_LISTEN == "tcp/127.0.0.1:7447"
+    local = ["tcp/127.0.0.1:7447", "tls/127.0.0.2:1", "tcp/[::1]:7447", "tcp/localhost:1"]
+    assert all(is_loopback(e) for e in [*local, "unixsock-stream//tmp/z.sock"])
+    exposed = ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/192.168.1.10:7447", "tcp/host-a:7447"]
+    assert not any(is_loopback(e) for e in exposed)
+
+
+@pytest.mark.parametrize("cmd", ["router", "run"])
+def test_open_listen_without_secure_or_allow_open_is_refused(tmp_path: Path, cmd: str) -> None:
+    endpoint = "tcp/0.0.0.0:7447"  # refused before anything binds it
+    args = ["router"] if cmd == "router" else ["run", str(_scenario(tmp_path))]
+    args += ["--out", str(tmp_path / "out")] if cmd == "run" else []
+    rc, _, err = zenform([*args, "--listen", endpoint], timeout=30)
+    assert rc == 2
+    _one_error_line(err, "--listen", f'"{endpoint}"', "--secure", "--allow-open")
+
+
+def test_allow_open_warns(capsys: pytest.CaptureFixture[str]) -> None:
+    from launch.main import check_listen
+
+    check_listen(["tcp/0.0.0.0:7447"], None, allow_open=True)  # checks, binds nothing
+    err = capsys.readouterr().err
+    assert err.startswith('warning: --listen "tcp/0.0.0.0:7447": listening beyond this host')
+    check_listen(["tcp/0.0.0.0:7447"], Path("secure"), allow_open=False)  # --secure: no warning
+    check_listen(["tcp/127.0.0.1:7447"], None, allow_open=False)
+    assert capsys.readouterr().err == ""

@@ -282,7 +282,7 @@ def _start(net: Net, procs: Procs, tmp_path: Path, remote: str = "agents") -> Se
         net.world,
         [
             *("run", str(sc), "--out", str(out), "--run-mode", "realtime"),
-            *("--listen", f"tcp/{WORLD_IP}:{PORT}", "--robots", "0-1"),
+            *("--listen", f"tcp/{WORLD_IP}:{PORT}", "--allow-open", "--robots", "0-1"),
             *("--watchdog", str(WATCHDOG), "--start-timeout", "60"),
             *("--quiet", "--no-rerun", "--no-report", *common),
         ],
