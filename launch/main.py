@@ -115,6 +115,20 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
 ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # loopback: a router reachable from elsewhere is asked for
 
 
+# Agent processes one host starts (`zenform run`, `zenform agents`): each is a Python
+# process of tens of MB with its own Zenoh session; more belong on other hosts.
+MAX_AGENT_PROCESSES = 200
+
+
+def check_agent_count(robots: str | None, n: int) -> None:
+    if n > MAX_AGENT_PROCESSES:
+        raise ScenarioError(
+            f"--robots {fmt(robots or 'all')}: {n} agent processes; expected at most "
+            f"{MAX_AGENT_PROCESSES} on one host (start the rest with zenform agents on "
+            "other hosts, or use --transport memory)"
+        )
+
+
 def add_allow_open_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-open",
@@ -307,6 +321,7 @@ def run(ns: argparse.Namespace) -> int:
     if ns.transport == "memory":
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
+    check_agent_count(ns.robots, len(robots))
 
     secure = None
     if ns.secure is not None:
@@ -608,6 +623,7 @@ def agents(ns: argparse.Namespace) -> int:
     """Start agents for some robots here, joining a run whose router is elsewhere."""
     sc = load_scenario(ns.scenario, ns.overrides)
     robots = parse_robots(ns.robots, sc.n_robots)
+    check_agent_count(ns.robots, len(robots))
     if not ns.namespace:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2

@@ -275,3 +275,91 @@ def test_allow_open_warns(capsys: pytest.CaptureFixture[str]) -> None:
     check_listen(["tcp/0.0.0.0:7447"], Path("secure"), allow_open=False)  # --secure: no warning
     check_listen(["tcp/127.0.0.1:7447"], None, allow_open=False)
     assert capsys.readouterr().err == ""
+
+
+# --- item 8: limits named with key and value ---
+
+
+def _raises(raw: dict[str, object], *needles: str) -> None:
+    from zenform.config.errors import ScenarioError
+    from zenform.config.scenario import parse_scenario
+
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(raw)
+    for n in needles:
+        assert n in str(exc.value), (n, str(exc.value))
+
+
+def test_scenario_limits_name_key_and_value() -> None:
+    from zenform.config.scenario import MAX_OBSTACLES
+    from zenform.transport import wire
+
+    assert MAX_OBSTACLES == wire.MAX_OBSTACLES == 1024
+    _raises(small_raw(n=1001), "robots.ring.count = 1001", "at most 1000 robots")
+    raw = small_raw(n=2)
+    raw["robots"] = {"displacements": [[float(i), 0.0] for i in range(1001)], "poses": []}
+    _raises(raw, 'robots.displacements = "<1001 entries>"', "at most 1000 robots")
+    obstacles = [[float(i), 50.0] for i in range(1025)]
+    _raises(small_raw(n=2, obstacles=obstacles), '"<1025 entries>"', "at most 1024 obstacles")
+    _raises(small_raw(n=2, duration=1e6, dt=0.01), "scenario.dt = 0.01", "at most 1e+07 steps")
+    for v, expected in ((101.0, "|v| <= 100 m/s"), (float("inf"), "a finite number")):
+        raw = small_raw(n=2)
+        raw["leader"]["segments"] = [{"duration": 1.0, "v": v, "w": 0.0}]  # type: ignore[index]
+        _raises(raw, f"leader.segments[0].v = {v!r}", expected)
+    raw = small_raw(n=2)
+    raw["leader"]["segments"] = [{"duration": 1.0, "v": 0.2, "w": float("nan")}]  # type: ignore[index]
+    _raises(raw, "leader.segments[0].w = nan", "a finite number")
+    from zenform.config.scenario import parse_scenario
+
+    raw = small_raw(n=1000)  # the limits themselves are accepted
+    del raw["robots"]["random_poses"]  # type: ignore[attr-defined]
+    raw["robots"]["poses"] = [[2.0 * i, -50.0, 0.0] for i in range(1000)]  # type: ignore[index]
+    assert parse_scenario(raw).n_robots == 1000
+    assert parse_scenario(small_raw(n=2, duration=1e5, dt=0.01)).n_steps == 10**7
+
+
+def test_run_refuses_more_agent_processes_than_the_cap(tmp_path: Path) -> None:
+    raw = small_raw(n=201)
+    raw["robots"]["random_poses"] = {  # type: ignore[index]
+        "x": [-200.0, 200.0],
+        "y": [-200.0, 200.0],
+        "min_spacing": 1.5,
+    }
+    sc = tmp_path / "many.toml"
+    sc.write_text(tomli_w.dumps(raw))
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out")])
+    assert rc == 2
+    _one_error_line(err, '--robots "all": 201 agent processes', "at most 200")
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out"), "--robots", "0-200"])
+    assert rc == 2
+    _one_error_line(err, '--robots "0-200": 201 agent processes')
+
+
+def test_nan_or_inf_poses_are_never_settled() -> None:
+    import numpy as np
+
+    from zenform.config.scenario import parse_scenario
+    from zenform.law.simulate import Trajectory
+    from zenform.outputs.metrics import compute_metrics
+
+    sc = parse_scenario(small_raw(n=2))
+    k = 10
+    t = np.arange(k) * sc.dt
+    leader = np.zeros((k, 3))
+    leader[:, 0] = t * 0.2
+    pose = np.zeros((k, 2, 3))
+    pose[..., :2] = leader[:, None, :2] + sc.displacements[None]  # exactly on the formation
+    zeros = np.zeros((k, 2))
+
+    def metrics(p: np.ndarray) -> dict[str, object]:
+        tr = Trajectory(t, p, p.copy(), zeros, zeros, zeros.astype(bool), leader)
+        return compute_metrics(tr, sc)
+
+    ok = metrics(pose)
+    assert ok["settled"] is True and ok["diverged"] is False
+    for bad in (float("nan"), float("inf")):
+        p = pose.copy()
+        p[5:, 1, 0] = bad
+        m = metrics(p)
+        assert m["settled"] is False and m["diverged"] is True, m
+        assert m["diverged_time_s"] == pytest.approx(t[5])

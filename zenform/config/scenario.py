@@ -80,6 +80,12 @@ class Scenario:
         return np.concatenate([self.range, self.obstacle_range])
 
 
+# What one machine is known to run; a scenario beyond these is an error naming the key.
+MAX_ROBOTS = 1000  # what the reference simulator (zenform/law/simulate.py) was benchmarked for
+MAX_OBSTACLES = 1024  # the obstacle list's wire limit, zenform/transport/wire.py MAX_OBSTACLES
+MAX_STEPS = 10**7  # duration / dt: the recorded trajectory grows with it
+MAX_LEADER_SPEED = 100.0  # m/s: beyond it a unicycle "formation" is a numerical accident
+
 _SECTIONS = {
     "scenario": {"name", "duration", "dt", "seed"},
     "control": {"c1", "c2", "t_u", "v_t", "excitation", "v_max", "w_max"},
@@ -178,6 +184,13 @@ def random_poses(
     return np.column_stack([np.array(pts).reshape(n, 2), th])
 
 
+def _leader_speed(seg: Mapping[str, Any], where: str) -> float:
+    v = _num(seg, "v", where)  # finite, as every number
+    if abs(v) > MAX_LEADER_SPEED:
+        raise fail(f"{where}.v", seg["v"], f"a speed |v| <= {MAX_LEADER_SPEED:g} m/s")
+    return v
+
+
 def _parse_leader(raw: Mapping[str, Any]) -> LeaderPlan:
     tbl = _table(raw, "leader", _SECTIONS["leader"])
     pose = _vec(tbl.get("pose", [0.0, 0.0, 0.0]), "leader.pose", 3)
@@ -193,7 +206,7 @@ def _parse_leader(raw: Mapping[str, Any]) -> LeaderPlan:
         out.append(
             Segment(
                 duration=_num(s, "duration", where, lo=0.0, lo_open=True),
-                v=_num(s, "v", where),
+                v=_leader_speed(s, where),
                 w=_num(s, "w", where, default=0.0),
             )
         )
@@ -234,6 +247,8 @@ def _parse_robots(raw: Mapping[str, Any], seed: int) -> tuple[FloatArray, ...]:
         count = ring.get("count")
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise fail("robots.ring.count", count, "an integer >= 1")
+        if count > MAX_ROBOTS:
+            raise fail("robots.ring.count", count, f"at most {MAX_ROBOTS} robots")
         disp = ring_displacements(
             _num(ring, "radius", "robots.ring", lo=0.0, lo_open=True),
             count,
@@ -243,6 +258,9 @@ def _parse_robots(raw: Mapping[str, Any], seed: int) -> tuple[FloatArray, ...]:
         d = tbl["displacements"]
         if not isinstance(d, list) or not d:
             raise fail("robots.displacements", d, "a non-empty list of [dx, dy]")
+        if len(d) > MAX_ROBOTS:
+            many = f"<{len(d)} entries>"
+            raise fail("robots.displacements", many, f"at most {MAX_ROBOTS} robots")
         disp = np.array([_vec(p, f"robots.displacements[{k}]", 2) for k, p in enumerate(d)])
     n = disp.shape[0]
     radius = _per_robot(tbl.get("radius", 0.3), "robots.radius", n, 0.0)
@@ -279,6 +297,8 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
     obs = raw.get("obstacles", [])
     if not isinstance(obs, list):
         raise fail("obstacles", obs, "an array of tables [[obstacles]]")
+    if len(obs) > MAX_OBSTACLES:
+        raise fail("obstacles", f"<{len(obs)} entries>", f"at most {MAX_OBSTACLES} obstacles")
     pos, rad, rng_ = [], [], []
     for k, o in enumerate(obs):
         where = f"obstacles[{k}]"
@@ -314,6 +334,13 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
     dt = _num(meta, "dt", "scenario", default=0.01, lo=0.0, lo_open=True)
     if dt > duration:
         raise fail("scenario.dt", dt, f"a step no longer than the duration {duration}")
+    if duration / dt > MAX_STEPS:
+        raise fail(
+            "scenario.dt",
+            dt,
+            f"at most {MAX_STEPS:.0e} steps of the duration {duration:g} s "
+            f"(dt >= {duration / MAX_STEPS:g}); got {duration / dt:.3g} steps",
+        )
     control = _parse_control(raw)
     leader = _parse_leader(raw)
     radius, rng_, disp, poses = _parse_robots(raw, seed)

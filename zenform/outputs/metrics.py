@@ -81,10 +81,15 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
     out["min_robot_distance"] = min_rr if np.isfinite(min_rr) else None
     out["min_obstacle_distance"] = min_ro if np.isfinite(min_ro) else None
 
+    # a NaN/inf pose (a run that blew up) is never "within tolerance": NaN > tol is False
+    finite = np.isfinite(tr.pose).all(axis=(1, 2)) if tr.pose.size else np.ones(0, dtype=bool)
+    out["diverged"] = bool(not finite.all())
+    if out["diverged"]:
+        out["diverged_time_s"] = float(tr.t[np.flatnonzero(~finite)[0]])
     err = position_error(tr, sc)
-    bad = np.flatnonzero((err > SETTLE_TOL).any(axis=1)) if err.size else np.array([])
+    bad = np.flatnonzero((~(err <= SETTLE_TOL)).any(axis=1)) if err.size else np.array([])
     out["settle_time_s"] = float(tr.t[bad[-1]]) if bad.size else 0.0
-    out["settled"] = bool(bad.size == 0 or bad[-1] < tr.t.size - 1)
+    out["settled"] = bool(bad.size == 0 or bad[-1] < tr.t.size - 1) and not out["diverged"]
     out["final_max_position_error"] = float(err[-1].max()) if err.size else None
     frozen = np.flatnonzero(tr.frozen.any(axis=1)) if tr.frozen.size else np.array([])
     out["last_freeze_time_s"] = float(tr.t[frozen[-1]]) if frozen.size else None
