@@ -28,7 +28,7 @@ from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
-from zenform.console import console, error, metrics_table, progress_bar
+from zenform.console import console, error, metrics_table, progress_bar, warn_all
 from zenform.nodes.program import (
     add_run_settings_args,
     add_scenario_args,
@@ -318,6 +318,7 @@ def run(ns: argparse.Namespace) -> int:
 
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
     settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
+    warn_all(sc.warnings)
     if ns.transport == "memory":
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))

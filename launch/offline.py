@@ -7,7 +7,7 @@ from pathlib import Path
 
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import load_scenario
-from zenform.console import console, metrics_table, progress_bar
+from zenform.console import console, metrics_table, progress_bar, warn_all
 from zenform.nodes.program import add_scenario_args
 
 
@@ -33,6 +33,7 @@ def simulate(ns: argparse.Namespace) -> int:
 
     sc = load_scenario(ns.scenario, ns.overrides)
     prepare_out(ns.out, ns.force)  # before the run: its results only, never an earlier run's
+    warn_all(sc.warnings)
     with progress_bar() as bar:
         task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
 

@@ -363,3 +363,33 @@ def test_nan_or_inf_poses_are_never_settled() -> None:
         m = metrics(p)
         assert m["settled"] is False and m["diverged"] is True, m
         assert m["diverged_time_s"] == pytest.approx(t[5])
+
+
+# --- item 10: an obstacle on a start pose is warned about on load ---
+
+
+def _on_obstacle() -> dict[str, object]:
+    raw = small_raw(n=2, duration=1.0, obstacles=[[0.4, 0.0], [20.0, 20.0]])
+    del raw["robots"]["random_poses"]  # type: ignore[attr-defined]
+    raw["robots"]["poses"] = [[-6.0, 0.0, 0.0], [0.0, 0.0, 0.0]]  # type: ignore[index]
+    return raw  # robot 1 is 0.4 m from obstacle 0: closer than 0.3 + 0.3 m
+
+
+def test_obstacle_on_a_start_pose_is_a_warning() -> None:
+    from zenform.config.scenario import parse_scenario
+
+    sc = parse_scenario(_on_obstacle())
+    assert len(sc.warnings) == 1
+    w = sc.warnings[0]
+    assert w.startswith("robots.poses[1] = [0.0, 0.0, 0.0] is 0.4 m from obstacles[0]"), w
+    assert "0.6 m: they collide at t = 0" in w
+    assert parse_scenario(small_raw(n=2)).warnings == ()
+
+
+def test_simulate_prints_the_obstacle_warning(tmp_path: Path) -> None:
+    sc = tmp_path / "on.toml"
+    sc.write_text(tomli_w.dumps(_on_obstacle()))
+    rc, _, err = zenform(["simulate", str(sc), "--out", str(tmp_path / "out"), "--no-report"])
+    assert rc == 0
+    lines = [ln for ln in err.splitlines() if ln.startswith("warning:")]
+    assert len(lines) == 1 and "robots.poses[1]" in lines[0] and "obstacles[0]" in lines[0]

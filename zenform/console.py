@@ -35,6 +35,12 @@ def error(text: str, label: str = "error") -> None:
     console.print(f"[red]{label}:[/red] {escape(text)}", soft_wrap=True)
 
 
+def warn_all(warnings: tuple[str, ...] | list[str]) -> None:
+    """Print each of a scenario's warnings (Scenario.warnings) as a `warning:` line."""
+    for w in warnings:
+        error(w, label="warning")
+
+
 def metrics_table(metrics: Mapping[str, Any], title: str) -> Any:
     from rich.table import Table
 

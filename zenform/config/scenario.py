@@ -58,6 +58,9 @@ class Scenario:
     # the [network], [[faults]] and [runtime] tables as written, kept only so
     # the resolved scenario.toml round-trips them; nodes read the typed fields
     sections: Mapping[str, Any] = field(default_factory=dict)
+    # what is valid but surely unintended (an obstacle on a start pose); the
+    # launcher and `zenform simulate` print these before a run
+    warnings: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def n_robots(self) -> int:
@@ -315,6 +318,27 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
     return np.array(pos).reshape(-1, 2), np.array(rad), np.array(rng_)
 
 
+def start_overlaps(
+    poses: FloatArray, radius: FloatArray, obstacles: FloatArray, obstacle_radius: FloatArray
+) -> list[str]:
+    """Warnings for obstacles on start poses: centre distance < r_robot + r_obstacle,
+    a collision at t = 0. At most 5 listed, then how many more."""
+    if not (poses.shape[0] and obstacles.shape[0]):
+        return []
+    d = np.hypot(*(poses[:, None, :2] - obstacles[None]).transpose(2, 0, 1))
+    reach = radius[:, None] + obstacle_radius[None]
+    hits = np.argwhere(d < reach)
+    out = [
+        f"robots.poses[{i}] = {poses[i].round(3).tolist()} is {d[i, j]:.3g} m from "
+        f"obstacles[{j}].position = {obstacles[j].round(3).tolist()}, less than robot "
+        f"radius + obstacle radius = {reach[i, j]:.3g} m: they collide at t = 0"
+        for i, j in hits[:5]
+    ]
+    if len(hits) > 5:
+        out.append(f"... and {len(hits) - 5} more robots on obstacles at t = 0")
+    return out
+
+
 def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
     """Validate a scenario mapping (as read from TOML) and resolve its generators."""
     if not isinstance(raw, Mapping):
@@ -371,6 +395,7 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
         faults=faults,
         runtime=runtime,
         sections={k: copy.deepcopy(raw[k]) for k in _EXTRA_SECTIONS if k in raw},
+        warnings=tuple(start_overlaps(poses, radius, obs, orad)),
     )
 
 
