@@ -26,14 +26,14 @@ venv: $(STAMP)
 
 # The paper's Section 5, distributed: one process per robot over Zenoh, in
 # realtime at 1x (about 4.5 minutes here), then the summary and where the
-# report and the rerun recording are.
+# report and the rerun recording are (--force: each demo replaces the last one's folder).
 demo: $(STAMP)
-	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --run-mode realtime --speed 1 \
+	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --force --run-mode realtime --speed 1 \
 		$(if $(DEMO_SET),--set $(DEMO_SET))
 
 
 simulate: $(STAMP)
-	$(BIN)/zenform simulate scenarios/paper.toml --out runs/simulate
+	$(BIN)/zenform simulate scenarios/paper.toml --out runs/simulate --force
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
