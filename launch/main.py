@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ipaddress
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -22,10 +24,11 @@ from pathlib import Path
 from typing import Any
 
 from launch.proc import Child, python_module, stop_children
+from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
-from zenform.console import console, metrics_table, progress_bar
+from zenform.console import console, error, metrics_table, progress_bar, warn_all
 from zenform.nodes.program import (
     add_run_settings_args,
     add_scenario_args,
@@ -34,6 +37,7 @@ from zenform.nodes.program import (
     settings_from_args,
     stop_on_signals,
 )
+from zenform.outputs.results import prepare_out
 
 
 def _add_zenoh_config(p: argparse.ArgumentParser) -> None:
@@ -68,6 +72,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 def add_run_args(p: argparse.ArgumentParser) -> None:
     _add_common(p)
     p.add_argument("--out", type=Path, default=Path("runs/run"), help="result folder")
+    add_force_arg(p)
     add_run_settings_args(p)
     p.add_argument(
         "-l",
@@ -77,6 +82,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="router endpoint(s) (default tcp/127.0.0.1:<free port>)",
     )
+    add_allow_open_arg(p)
     p.add_argument("--robots", default=None, help="agents to start here, e.g. 0-7 (default all)")
     p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer live")
     add_secure_arg(p)
@@ -103,6 +109,67 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
         dest="batch",
         action="store_false",
         help="send every message at once (default in lockstep)",
+    )
+
+
+ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # loopback: a router reachable from elsewhere is asked for
+
+
+# Agent processes one host starts (`zenform run`, `zenform agents`): each is a Python
+# process of tens of MB with its own Zenoh session; more belong on other hosts.
+MAX_AGENT_PROCESSES = 200
+
+
+def check_agent_count(robots: str | None, n: int) -> None:
+    if n > MAX_AGENT_PROCESSES:
+        raise ScenarioError(
+            f"--robots {fmt(robots or 'all')}: {n} agent processes; expected at most "
+            f"{MAX_AGENT_PROCESSES} on one host (start the rest with zenform agents on "
+            "other hosts, or use --transport memory)"
+        )
+
+
+def add_allow_open_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-open",
+        action="store_true",
+        help="let --listen use a non-loopback address without --secure: no authentication, "
+        "anyone who reaches the port can join the run and command its robots",
+    )
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True if a Zenoh endpoint (tcp/HOST:PORT, tls/[::1]:PORT, unixsock-stream/PATH)
+    is reachable only from this host."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    addr = rest.split("#", 1)[0].split("?", 1)[0]
+    host = addr.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name (or 0.0.0.0's kin) may be reachable from anywhere
+
+
+def check_listen(listen: list[str], secure: object, allow_open: bool) -> None:
+    """Refuse an unauthenticated router reachable from other hosts unless --allow-open;
+    with it, warn. A --secure run (mTLS + ACL) may listen anywhere."""
+    exposed = [e for e in listen if not is_loopback(e)]
+    if not exposed or secure is not None:
+        return
+    if not allow_open:
+        raise ScenarioError(
+            f"--listen {fmt(exposed[0])}: not a loopback address, and without --secure anyone "
+            "who reaches it can join the run; expected tcp/127.0.0.1:PORT, --secure DIR, "
+            "or --allow-open to listen unauthenticated"
+        )
+    error(
+        f"--listen {fmt(exposed[0])}: listening beyond this host with no authentication "
+        "(--allow-open): anyone who reaches the port can join the run and command its robots",
+        label="warning",
     )
 
 
@@ -136,10 +203,48 @@ def add_router_args(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="endpoint(s), default tcp/0.0.0.0:7447",
+        help=f"endpoint(s), default {ROUTER_LISTEN} (loopback: see --allow-open)",
     )
     _add_zenoh_config(p)
     add_secure_arg(p)
+    add_allow_open_arg(p)
+
+
+def add_force_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="clear a non-empty --out folder first (refused without it: stale results)",
+    )
+
+
+def check_namespace(namespace: str) -> None:
+    """A ScenarioError naming --namespace if it is no valid key prefix (wire.Keys' rule)."""
+    from zenform.transport.wire import Keys
+
+    try:
+        Keys(namespace)
+    except ValueError:
+        raise ScenarioError(
+            f"--namespace {fmt(namespace)}: expected non-empty chunks of [A-Za-z0-9_.-] "
+            "joined by /, no wildcards * $ ? #"
+        ) from None
+
+
+def open_listening(config: Any, listen: list[str]) -> Any:
+    """The router's bus; an endpoint it cannot listen on is a ScenarioError naming --listen."""
+    from zenform.transport.zenoh_bus import OpenError, open_bus
+
+    try:
+        return open_bus(config)
+    except OpenError as exc:
+        # zenoh's message ends in Rust source paths; the OS reason is what the user needs
+        m = re.search(r"([A-Z][^\[\]:]*?) \(os error \d+\)", str(exc))
+        reason = m.group(1) if m else str(exc).split(" at ")[0]
+        raise ScenarioError(
+            f"--listen {fmt(' '.join(listen))}: cannot listen there ({reason}); "
+            "expected a free port on a local address, e.g. tcp/127.0.0.1:7447"
+        ) from None
 
 
 def _client_endpoint(listen: str) -> str:
@@ -209,13 +314,15 @@ def merge_rrd(parts: list[Path], out: Path) -> bool:
 
 def run(ns: argparse.Namespace) -> int:
     from zenform.transport.wire import Control, Keys, safe_decode
-    from zenform.transport.zenoh_bus import free_tcp_port, make_config, open_bus, parse_cfg
+    from zenform.transport.zenoh_bus import free_tcp_port, make_config, parse_cfg
 
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
     settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
+    warn_all(sc.warnings)
     if ns.transport == "memory":
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
+    check_agent_count(ns.robots, len(robots))
 
     secure = None
     if ns.secure is not None:
@@ -231,13 +338,13 @@ def run(ns: argparse.Namespace) -> int:
             return 2
     namespace = ns.namespace or (secure.namespace if secure else None)
     namespace = namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
+    check_namespace(namespace)
     keys = Keys(namespace)
-    out: Path = ns.out
-    out.mkdir(parents=True, exist_ok=True)
-    logs = out / "logs"
-    logs.mkdir(exist_ok=True)
     proto = "tls" if secure else "tcp"
     listen = ns.listen or [f"{proto}/127.0.0.1:{free_tcp_port()}"]
+    check_listen(listen, secure, ns.allow_open)
+    out: Path = ns.out
+    prepare_out(out, ns.force)  # the last check: with --force it clears the folder
     extra: dict[str, Any] = {"scouting/delay": 0}
     if secure is not None:
         extra.update(secure_overrides(secure, "router", "router"))
@@ -245,7 +352,9 @@ def run(ns: argparse.Namespace) -> int:
     config = make_config(
         "router", listen=listen, config_file=ns.config, multicast=False, extra=extra
     )
-    router = open_bus(config)
+    router = open_listening(config, listen)  # a failure leaves --out empty, ready for a retry
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
     connect = [_client_endpoint(listen[0])]
     stop = stop_on_signals()
 
@@ -302,9 +411,19 @@ def run(ns: argparse.Namespace) -> int:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
         faults = FaultRunner(sc.faults, children, argvs, logs, out / "pids.json")
+        deaths = DeathWatch(children, faults.killed)
         interrupted = _watch(
-            world, stop, status, lock, sc.n_steps, ns.quiet, progress_bar, faults.tick
+            world,
+            stop,
+            status,
+            lock,
+            sc.n_steps,
+            ns.quiet,
+            progress_bar,
+            faults.tick,
+            deaths.check,
         )
+        deaths.check()  # worldsim's own end, before the stop below signals everyone
     finally:
         sub.close()
         if any(c.alive() for c in children):
@@ -320,15 +439,66 @@ def run(ns: argparse.Namespace) -> int:
         merged = merge_rrd(sorted(parts_dir.glob("*.rrd")), out / "run.rrd")
         if merged:
             shutil.rmtree(parts_dir, ignore_errors=True)
+    # --out was empty when the run began (prepare_out), so a metrics.json is this run's
     metrics_path = out / "metrics.json"
-    if metrics_path.exists():
-        metrics = json.loads(metrics_path.read_text())
-        console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
+    if not metrics_path.exists():
+        error(
+            f"results are missing: no metrics.json in {out} "
+            f"({'interrupted' if interrupted else 'worldsim wrote none'}); see {logs}"
+        )
+        return 130 if interrupted else 1
+    metrics = json.loads(metrics_path.read_text())
+    console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
     console.print(
         f"results in [bold]{out}[/bold] (report.png, run.rrd, latency.json; "
         f"open the recording with: rerun {out / 'run.rrd'})"
     )
-    return 130 if interrupted else (0 if metrics_path.exists() else 1)
+    if deaths.died:
+        error(f"{', '.join(deaths.died)} died during the run: its results may be incomplete")
+    return 130 if interrupted else (1 if deaths.died else 0)
+
+
+def log_tail(path: Path | None, n: int = 10) -> list[str]:
+    """The last n lines of a child's log (its stdout and stderr)."""
+    if path is None or not path.exists():
+        return []
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 64 * 1024))  # a long log: only its end
+        lines = f.read().decode("utf-8", "replace").splitlines()
+    return lines[-n:]
+
+
+def _signame(sig: int) -> str:
+    try:
+        return signal.Signals(sig).name
+    except ValueError:
+        return f"signal {sig}"
+
+
+class DeathWatch:
+    """Reports each child that ends on its own during a run: worldsim ending
+    with an error, or any other child failing; not the ones a fault killed."""
+
+    def __init__(self, children: list[Child], killed: set[int]) -> None:
+        self.children, self.killed = children, killed
+        self.seen: set[int] = set()
+        self.died: list[str] = []
+
+    def check(self) -> None:
+        for c in list(self.children):
+            rc = c.proc.poll()
+            if rc is None or rc == 0 or c.pid in self.seen or c.pid in self.killed:
+                continue
+            self.seen.add(c.pid)
+            self.died.append(c.name)
+            why = f"killed by {_signame(-rc)}" if rc < 0 else f"exit code {rc}"
+            what = "results are missing" if c.name == "worldsim" else "the run goes on without it"
+            error(f"{c.name} (pid {c.pid}) died: {why}; {what}")
+            tail = log_tail(c.log_path)
+            head = f"  last {len(tail)} lines of {c.log_path}:"
+            console.print(head, soft_wrap=True, markup=False, highlight=False)
+            for line in tail or ["(empty)"]:
+                console.print(f"  | {line}", soft_wrap=True, markup=False, highlight=False)
 
 
 def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
@@ -336,6 +506,7 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     from zenform.nodes.inproc import run_inproc
 
     settings = settings_from_args(ns)
+    prepare_out(ns.out, ns.force)
     world = run_inproc(
         sc, settings, ns.out, report=not ns.no_report, namespace=ns.namespace or "zenform/memory"
     )
@@ -360,6 +531,7 @@ class FaultRunner:
     ) -> None:
         self.todo = [f for f in faults if f.kind in PROCESS_KINDS]
         self.resume: list[tuple[float, Child]] = []  # (sim time, stopped child) to SIGCONT
+        self.killed: set[int] = set()  # pids this runner killed: no failure to report
         self.children, self.argvs, self.logs, self.pids_file = children, argvs, logs, pids_file
 
     def _child(self, name: str) -> Child | None:
@@ -369,6 +541,7 @@ class FaultRunner:
     def _restart(self, name: str) -> None:
         old = self._child(name)
         if old is not None:
+            self.killed.add(old.pid)
             old.signal(signal.SIGKILL)
             old.proc.wait(timeout=10)
         self.children.append(Child(name, self.argvs[name], self.logs / f"{name}.log"))
@@ -384,6 +557,7 @@ class FaultRunner:
             name = "leader" if "leader" in f.kind else f"agent-{f.robot}"
             child = self._child(name)
             if f.kind in ("kill_agent", "kill_leader") and child is not None:
+                self.killed.add(child.pid)
                 child.signal(signal.SIGKILL)
             elif f.kind == "stop_agent" and child is not None:
                 child.signal(signal.SIGSTOP)
@@ -401,10 +575,12 @@ def _watch(
     quiet: bool,
     progress_bar: Any,
     on_time: Any = None,
+    on_poll: Any = None,
 ) -> bool:
     """Wait for worldsim to finish, showing its live status; True if interrupted.
 
-    on_time(t) is called with the run's simulation time (the fault schedule).
+    on_time(t) is called with the run's simulation time (the fault schedule),
+    on_poll() on every poll (the children's deaths).
     """
 
     def sim_time() -> None:
@@ -413,6 +589,8 @@ def _watch(
                 t = status.get("t")
             if t is not None:
                 on_time(float(t))
+        if on_poll is not None:
+            on_poll()
 
     def info() -> str:
         with lock:
@@ -446,9 +624,11 @@ def agents(ns: argparse.Namespace) -> int:
     """Start agents for some robots here, joining a run whose router is elsewhere."""
     sc = load_scenario(ns.scenario, ns.overrides)
     robots = parse_robots(ns.robots, sc.n_robots)
+    check_agent_count(ns.robots, len(robots))
     if not ns.namespace:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2
+    check_namespace(ns.namespace)
     stop = stop_on_signals()
     realtime = ns.run_mode == "realtime"
     common = _node_args(ns, ns.namespace, ns.connect, "drop" if realtime else "block", realtime)
@@ -473,18 +653,20 @@ def agents(ns: argparse.Namespace) -> int:
 
 def router(ns: argparse.Namespace) -> int:
     """A standalone Zenoh router (for runs spread over several hosts)."""
-    from zenform.transport.zenoh_bus import make_config, open_bus, parse_cfg
+    from zenform.transport.zenoh_bus import make_config, parse_cfg
 
+    listen = ns.listen or [ROUTER_LISTEN]
+    check_listen(listen, ns.secure, ns.allow_open)
     stop = stop_on_signals()
-    listen = ns.listen or ["tcp/0.0.0.0:7447"]
     extra: dict[str, Any] = {"scouting/delay": 0}
     if ns.secure is not None:
         from zenform.transport.security import secure_overrides
 
         extra.update(secure_overrides(ns.secure, "router", "router"))
     extra.update(parse_cfg(ns.cfg))
-    bus = open_bus(
-        make_config("router", listen=listen, config_file=ns.config, multicast=False, extra=extra)
+    bus = open_listening(
+        make_config("router", listen=listen, config_file=ns.config, multicast=False, extra=extra),
+        listen,
     )
     print(f"zenoh router listening on {', '.join(listen)}", flush=True)
     try:

@@ -28,10 +28,17 @@ console: Any = _Console()
 
 
 def error(text: str, label: str = "error") -> None:
-    """Print `label: text`; the text is escaped, so `[x, y, theta]` stays as written."""
+    """Print `label: text` on one line (soft_wrap: rich would break it at 80 columns
+    when stderr is no terminal); the text is escaped, so `[x, y, theta]` stays as written."""
     from rich.markup import escape
 
-    console.print(f"[red]{label}:[/red] {escape(text)}")
+    console.print(f"[red]{label}:[/red] {escape(text)}", soft_wrap=True)
+
+
+def warn_all(warnings: tuple[str, ...] | list[str]) -> None:
+    """Print each of a scenario's warnings (Scenario.warnings) as a `warning:` line."""
+    for w in warnings:
+        error(w, label="warning")
 
 
 def metrics_table(metrics: Mapping[str, Any], title: str) -> Any:

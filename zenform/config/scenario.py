@@ -58,6 +58,9 @@ class Scenario:
     # the [network], [[faults]] and [runtime] tables as written, kept only so
     # the resolved scenario.toml round-trips them; nodes read the typed fields
     sections: Mapping[str, Any] = field(default_factory=dict)
+    # what is valid but surely unintended (an obstacle on a start pose); the
+    # launcher and `zenform simulate` print these before a run
+    warnings: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def n_robots(self) -> int:
@@ -79,6 +82,12 @@ class Scenario:
         """(N+M,) APF ranges of robots then obstacles."""
         return np.concatenate([self.range, self.obstacle_range])
 
+
+# What one machine is known to run; a scenario beyond these is an error naming the key.
+MAX_ROBOTS = 1000  # what the reference simulator (zenform/law/simulate.py) was benchmarked for
+MAX_OBSTACLES = 1024  # the obstacle list's wire limit, zenform/transport/wire.py MAX_OBSTACLES
+MAX_STEPS = 10**7  # duration / dt: the recorded trajectory grows with it
+MAX_LEADER_SPEED = 100.0  # m/s: beyond it a unicycle "formation" is a numerical accident
 
 _SECTIONS = {
     "scenario": {"name", "duration", "dt", "seed"},
@@ -178,6 +187,13 @@ def random_poses(
     return np.column_stack([np.array(pts).reshape(n, 2), th])
 
 
+def _leader_speed(seg: Mapping[str, Any], where: str) -> float:
+    v = _num(seg, "v", where)  # finite, as every number
+    if abs(v) > MAX_LEADER_SPEED:
+        raise fail(f"{where}.v", seg["v"], f"a speed |v| <= {MAX_LEADER_SPEED:g} m/s")
+    return v
+
+
 def _parse_leader(raw: Mapping[str, Any]) -> LeaderPlan:
     tbl = _table(raw, "leader", _SECTIONS["leader"])
     pose = _vec(tbl.get("pose", [0.0, 0.0, 0.0]), "leader.pose", 3)
@@ -193,7 +209,7 @@ def _parse_leader(raw: Mapping[str, Any]) -> LeaderPlan:
         out.append(
             Segment(
                 duration=_num(s, "duration", where, lo=0.0, lo_open=True),
-                v=_num(s, "v", where),
+                v=_leader_speed(s, where),
                 w=_num(s, "w", where, default=0.0),
             )
         )
@@ -234,6 +250,8 @@ def _parse_robots(raw: Mapping[str, Any], seed: int) -> tuple[FloatArray, ...]:
         count = ring.get("count")
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise fail("robots.ring.count", count, "an integer >= 1")
+        if count > MAX_ROBOTS:
+            raise fail("robots.ring.count", count, f"at most {MAX_ROBOTS} robots")
         disp = ring_displacements(
             _num(ring, "radius", "robots.ring", lo=0.0, lo_open=True),
             count,
@@ -243,6 +261,9 @@ def _parse_robots(raw: Mapping[str, Any], seed: int) -> tuple[FloatArray, ...]:
         d = tbl["displacements"]
         if not isinstance(d, list) or not d:
             raise fail("robots.displacements", d, "a non-empty list of [dx, dy]")
+        if len(d) > MAX_ROBOTS:
+            many = f"<{len(d)} entries>"
+            raise fail("robots.displacements", many, f"at most {MAX_ROBOTS} robots")
         disp = np.array([_vec(p, f"robots.displacements[{k}]", 2) for k, p in enumerate(d)])
     n = disp.shape[0]
     radius = _per_robot(tbl.get("radius", 0.3), "robots.radius", n, 0.0)
@@ -279,6 +300,8 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
     obs = raw.get("obstacles", [])
     if not isinstance(obs, list):
         raise fail("obstacles", obs, "an array of tables [[obstacles]]")
+    if len(obs) > MAX_OBSTACLES:
+        raise fail("obstacles", f"<{len(obs)} entries>", f"at most {MAX_OBSTACLES} obstacles")
     pos, rad, rng_ = [], [], []
     for k, o in enumerate(obs):
         where = f"obstacles[{k}]"
@@ -293,6 +316,27 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
         rad.append(r)
         rng_.append(R)
     return np.array(pos).reshape(-1, 2), np.array(rad), np.array(rng_)
+
+
+def start_overlaps(
+    poses: FloatArray, radius: FloatArray, obstacles: FloatArray, obstacle_radius: FloatArray
+) -> list[str]:
+    """Warnings for obstacles on start poses: centre distance < r_robot + r_obstacle,
+    a collision at t = 0. At most 5 listed, then how many more."""
+    if not (poses.shape[0] and obstacles.shape[0]):
+        return []
+    d = np.hypot(*(poses[:, None, :2] - obstacles[None]).transpose(2, 0, 1))
+    reach = radius[:, None] + obstacle_radius[None]
+    hits = np.argwhere(d < reach)
+    out = [
+        f"robots.poses[{i}] = {poses[i].round(3).tolist()} is {d[i, j]:.3g} m from "
+        f"obstacles[{j}].position = {obstacles[j].round(3).tolist()}, less than robot "
+        f"radius + obstacle radius = {reach[i, j]:.3g} m: they collide at t = 0"
+        for i, j in hits[:5]
+    ]
+    if len(hits) > 5:
+        out.append(f"... and {len(hits) - 5} more robots on obstacles at t = 0")
+    return out
 
 
 def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
@@ -314,6 +358,13 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
     dt = _num(meta, "dt", "scenario", default=0.01, lo=0.0, lo_open=True)
     if dt > duration:
         raise fail("scenario.dt", dt, f"a step no longer than the duration {duration}")
+    if duration / dt > MAX_STEPS:
+        raise fail(
+            "scenario.dt",
+            dt,
+            f"at most {MAX_STEPS:.0e} steps of the duration {duration:g} s "
+            f"(dt >= {duration / MAX_STEPS:g}); got {duration / dt:.3g} steps",
+        )
     control = _parse_control(raw)
     leader = _parse_leader(raw)
     radius, rng_, disp, poses = _parse_robots(raw, seed)
@@ -344,6 +395,7 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
         faults=faults,
         runtime=runtime,
         sections={k: copy.deepcopy(raw[k]) for k in _EXTRA_SECTIONS if k in raw},
+        warnings=tuple(start_overlaps(poses, radius, obs, orad)),
     )
 
 

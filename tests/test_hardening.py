@@ -1,0 +1,395 @@
+"""Issue 12 ("Hardening"): each test sends exactly the input the issue names.
+
+Every child process is started in its own process group and killed by that
+group if it outlives its time; every endpoint is on loopback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from tests.conftest import ROOT, small_raw
+
+
+def _scenario(tmp_path: Path, n: int = 2, duration: float = 5.0, **extra: object) -> Path:
+    raw = small_raw(n=n, duration=duration, dt=0.05)
+    raw.update(extra)
+    path = tmp_path / "small.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path
+
+
+def _start(args: list[str]) -> subprocess.Popen[str]:
+    env = dict(os.environ, COLUMNS="80")  # rich's narrowest usual width: lines must not wrap
+    return subprocess.Popen(
+        [sys.executable, "-m", "launch.cli", *args],
+        cwd=ROOT,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def _finish(p: subprocess.Popen[str], timeout: float) -> tuple[int, str, str]:
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        out, err = p.communicate(timeout=10)
+        pytest.fail(f"zenform did not finish in {timeout} s:\n{err[-3000:]}")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)  # stragglers of its group, if any
+    return p.returncode, out, err
+
+
+def zenform(args: list[str], timeout: float = 60.0) -> tuple[int, str, str]:
+    return _finish(_start(args), timeout)
+
+
+def _one_error_line(err: str, *needles: str) -> None:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err, err
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], (n, err)
+
+
+# --- item 9: ordinary mistakes are one error line naming flag and value, exit 2 ---
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "expected"),
+    [
+        ("--robots", "20-30", "expected ids in 0..14"),
+        ("--robots", "x", "expected ids like 0-7,9"),
+        ("--namespace", "zenform/*/run", "no wildcards"),
+        ("--namespace", "zenform//run", "non-empty chunks"),
+    ],
+)
+def test_bad_run_flag_is_one_error_line(
+    tmp_path: Path, flag: str, value: str, expected: str
+) -> None:
+    sc = _scenario(tmp_path, n=15)
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out"), flag, value])
+    assert rc == 2
+    _one_error_line(err, flag, f'"{value}"', expected)
+
+
+def test_out_that_is_a_file_is_one_error_line(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for cmd in ("run", "simulate"):
+        rc, _, err = zenform([cmd, str(sc), "--out", str(afile)])
+        assert rc == 2
+        _one_error_line(err, "--out", f'"{afile}"', "is a file")
+
+
+def test_unwritable_out_is_one_error_line(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    bad = tmp_path / "afile" / "out"  # under a file: no user (root included) can write it
+    rc, _, err = zenform(["run", str(sc), "--out", str(bad)])
+    assert rc == 2
+    _one_error_line(err, "--out", f'"{bad}"', "cannot write there")
+
+
+def test_listen_port_in_use_is_one_error_line(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        out = tmp_path / "out"
+        rc, _, err = zenform(["run", str(sc), "--out", str(out), "--listen", endpoint])
+    assert rc == 2
+    _one_error_line(err, "--listen", f'"{endpoint}"', "Address already in use")
+    assert not any(out.iterdir())  # nothing left that would block a retry
+
+
+def test_error_keeps_square_brackets(capsys: pytest.CaptureFixture[str]) -> None:
+    from zenform.console import error
+
+    error("robots.poses = [foo]: expected a list of 2 [x, y, theta]")
+    err = capsys.readouterr().err
+    assert err == "error: robots.poses = [foo]: expected a list of 2 [x, y, theta]\n"
+
+
+# --- items 5 and 6: no stale results; a dead child is named, with its log ---
+
+
+def _wait_for_pids(out: Path, timeout: float = 30.0) -> dict[str, int]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError, ValueError):
+            return dict(json.loads((out / "pids.json").read_text()))
+        time.sleep(0.1)
+    pytest.fail(f"no {out / 'pids.json'} after {timeout} s")
+
+
+def _alive(pid: int) -> bool:
+    """True while pid runs (a zombie counts as gone: it runs no code)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _kill_pids(pids: dict[str, int]) -> None:
+    for pid in pids.values():
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pid, signal.SIGKILL)  # each child leads its own group
+
+
+def _long_run(sc: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "run",
+        str(sc),
+        "--out",
+        str(out),
+        "--run-mode",
+        "realtime",
+        "--no-rerun",
+        "--no-report",
+        "--quiet",
+        *extra,
+    ]
+
+
+def test_run_into_an_earlier_runs_folder_is_refused(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    out = tmp_path / "out"
+    assert zenform(["simulate", str(sc), "--out", str(out), "--no-report"])[0] == 0
+    before = sorted(p.name for p in out.iterdir())
+    for cmd in ("run", "simulate"):
+        rc, _, err = zenform([cmd, str(sc), "--out", str(out)])
+        assert rc == 2
+        _one_error_line(err, "--out", f'"{out}"', "not empty", "--force")
+    assert sorted(p.name for p in out.iterdir()) == before
+
+
+def test_failed_run_with_force_shows_no_stale_results_and_names_the_dead_child(
+    tmp_path: Path,
+) -> None:
+    sc = _scenario(tmp_path, duration=600.0)
+    out = tmp_path / "out"
+    assert zenform(["simulate", str(sc), "--out", str(out), "--no-report"])[0] == 0
+    assert (out / "metrics.json").exists()
+    p = _start(_long_run(sc, out, "--force"))
+    pids: dict[str, int] = {}
+    try:
+        pids = _wait_for_pids(out)
+        time.sleep(2.0)  # worldsim running, its log begun
+        os.kill(pids["worldsim"], signal.SIGKILL)  # the child dies: exactly the issue's input
+        rc, stdout, err = _finish(p, timeout=60)
+    finally:
+        _kill_pids(pids)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert rc != 0
+    assert "Traceback" not in err
+    assert f"worldsim (pid {pids['worldsim']}) died: killed by SIGKILL; results are missing" in err
+    assert f"lines of {out / 'logs' / 'worldsim.log'}" in err
+    assert "results are missing: no metrics.json" in err
+    assert "settle_time_s" not in stdout + err  # the earlier run's metrics are not shown
+    assert not (out / "metrics.json").exists()
+    assert not (out / "trajectory.npz").exists()  # `zenform report` cannot rebuild the old run
+
+
+# --- item 7: killing the launcher kills its children ---
+
+
+def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path, duration=3600.0)
+    out = tmp_path / "out"
+    p = _start(_long_run(sc, out))
+    pids: dict[str, int] = {}
+    try:
+        pids = _wait_for_pids(out)
+        assert set(pids) == {"worldsim", "leader", "agent-0", "agent-1"}
+        time.sleep(2.0)  # the run under way
+        assert all(_alive(pid) for pid in pids.values())
+        os.kill(p.pid, signal.SIGKILL)  # the launcher only: no chance to stop its children
+        p.communicate(timeout=10)
+        deadline = time.monotonic() + 15.0
+        while any(_alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        alive = {name: pid for name, pid in pids.items() if _alive(pid)}
+        assert not alive, f"children outlived their launcher by 15 s: {alive}"
+    finally:
+        _kill_pids(pids)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+
+
+# --- item 12: no unauthenticated router beyond loopback unless asked for ---
+
+
+def test_router_listens_on_loopback_by_default() -> None:
+    from launch.cli import build_parser
+    from launch.main import ROUTER_LISTEN, is_loopback
+
+    ns = build_parser().parse_args(["router"])
+    assert ns.listen == [] and not ns.allow_open
+    assert ROUTER_LISTEN == "tcp/127.0.0.1:7447"
+    local = ["tcp/127.0.0.1:7447", "tls/127.0.0.2:1", "tcp/[::1]:7447", "tcp/localhost:1"]
+    assert all(is_loopback(e) for e in [*local, "unixsock-stream//tmp/z.sock"])
+    exposed = ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/192.168.1.10:7447", "tcp/host-a:7447"]
+    assert not any(is_loopback(e) for e in exposed)
+
+
+@pytest.mark.parametrize("cmd", ["router", "run"])
+def test_open_listen_without_secure_or_allow_open_is_refused(tmp_path: Path, cmd: str) -> None:
+    endpoint = "tcp/0.0.0.0:7447"  # refused before anything binds it
+    args = ["router"] if cmd == "router" else ["run", str(_scenario(tmp_path))]
+    args += ["--out", str(tmp_path / "out")] if cmd == "run" else []
+    rc, _, err = zenform([*args, "--listen", endpoint], timeout=30)
+    assert rc == 2
+    _one_error_line(err, "--listen", f'"{endpoint}"', "--secure", "--allow-open")
+
+
+def test_allow_open_warns(capsys: pytest.CaptureFixture[str]) -> None:
+    from launch.main import check_listen
+
+    check_listen(["tcp/0.0.0.0:7447"], None, allow_open=True)  # checks, binds nothing
+    err = capsys.readouterr().err
+    assert err.startswith('warning: --listen "tcp/0.0.0.0:7447": listening beyond this host')
+    check_listen(["tcp/0.0.0.0:7447"], Path("secure"), allow_open=False)  # --secure: no warning
+    check_listen(["tcp/127.0.0.1:7447"], None, allow_open=False)
+    assert capsys.readouterr().err == ""
+
+
+# --- item 8: limits named with key and value ---
+
+
+def _raises(raw: dict[str, object], *needles: str) -> None:
+    from zenform.config.errors import ScenarioError
+    from zenform.config.scenario import parse_scenario
+
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(raw)
+    for n in needles:
+        assert n in str(exc.value), (n, str(exc.value))
+
+
+def test_scenario_limits_name_key_and_value() -> None:
+    from zenform.config.scenario import MAX_OBSTACLES
+    from zenform.transport import wire
+
+    assert MAX_OBSTACLES == wire.MAX_OBSTACLES == 1024
+    _raises(small_raw(n=1001), "robots.ring.count = 1001", "at most 1000 robots")
+    raw = small_raw(n=2)
+    raw["robots"] = {"displacements": [[float(i), 0.0] for i in range(1001)], "poses": []}
+    _raises(raw, 'robots.displacements = "<1001 entries>"', "at most 1000 robots")
+    obstacles = [[float(i), 50.0] for i in range(1025)]
+    _raises(small_raw(n=2, obstacles=obstacles), '"<1025 entries>"', "at most 1024 obstacles")
+    _raises(small_raw(n=2, duration=1e6, dt=0.01), "scenario.dt = 0.01", "at most 1e+07 steps")
+    for v, expected in ((101.0, "|v| <= 100 m/s"), (float("inf"), "a finite number")):
+        raw = small_raw(n=2)
+        raw["leader"]["segments"] = [{"duration": 1.0, "v": v, "w": 0.0}]  # type: ignore[index]
+        _raises(raw, f"leader.segments[0].v = {v!r}", expected)
+    raw = small_raw(n=2)
+    raw["leader"]["segments"] = [{"duration": 1.0, "v": 0.2, "w": float("nan")}]  # type: ignore[index]
+    _raises(raw, "leader.segments[0].w = nan", "a finite number")
+    from zenform.config.scenario import parse_scenario
+
+    raw = small_raw(n=1000)  # the limits themselves are accepted
+    del raw["robots"]["random_poses"]  # type: ignore[attr-defined]
+    raw["robots"]["poses"] = [[2.0 * i, -50.0, 0.0] for i in range(1000)]  # type: ignore[index]
+    assert parse_scenario(raw).n_robots == 1000
+    assert parse_scenario(small_raw(n=2, duration=1e5, dt=0.01)).n_steps == 10**7
+
+
+def test_run_refuses_more_agent_processes_than_the_cap(tmp_path: Path) -> None:
+    raw = small_raw(n=201)
+    raw["robots"]["random_poses"] = {  # type: ignore[index]
+        "x": [-200.0, 200.0],
+        "y": [-200.0, 200.0],
+        "min_spacing": 1.5,
+    }
+    sc = tmp_path / "many.toml"
+    sc.write_text(tomli_w.dumps(raw))
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out")])
+    assert rc == 2
+    _one_error_line(err, '--robots "all": 201 agent processes', "at most 200")
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out"), "--robots", "0-200"])
+    assert rc == 2
+    _one_error_line(err, '--robots "0-200": 201 agent processes')
+
+
+def test_nan_or_inf_poses_are_never_settled() -> None:
+    import numpy as np
+
+    from zenform.config.scenario import parse_scenario
+    from zenform.law.simulate import Trajectory
+    from zenform.outputs.metrics import compute_metrics
+
+    sc = parse_scenario(small_raw(n=2))
+    k = 10
+    t = np.arange(k) * sc.dt
+    leader = np.zeros((k, 3))
+    leader[:, 0] = t * 0.2
+    pose = np.zeros((k, 2, 3))
+    pose[..., :2] = leader[:, None, :2] + sc.displacements[None]  # exactly on the formation
+    zeros = np.zeros((k, 2))
+
+    def metrics(p: np.ndarray) -> dict[str, object]:
+        tr = Trajectory(t, p, p.copy(), zeros, zeros, zeros.astype(bool), leader)
+        return compute_metrics(tr, sc)
+
+    ok = metrics(pose)
+    assert ok["settled"] is True and ok["diverged"] is False
+    for bad in (float("nan"), float("inf")):
+        p = pose.copy()
+        p[5:, 1, 0] = bad
+        m = metrics(p)
+        assert m["settled"] is False and m["diverged"] is True, m
+        assert m["diverged_time_s"] == pytest.approx(t[5])
+
+
+# --- item 10: an obstacle on a start pose is warned about on load ---
+
+
+def _on_obstacle() -> dict[str, object]:
+    raw = small_raw(n=2, duration=1.0, obstacles=[[0.4, 0.0], [20.0, 20.0]])
+    del raw["robots"]["random_poses"]  # type: ignore[attr-defined]
+    raw["robots"]["poses"] = [[-6.0, 0.0, 0.0], [0.0, 0.0, 0.0]]  # type: ignore[index]
+    return raw  # robot 1 is 0.4 m from obstacle 0: closer than 0.3 + 0.3 m
+
+
+def test_obstacle_on_a_start_pose_is_a_warning() -> None:
+    from zenform.config.scenario import parse_scenario
+
+    sc = parse_scenario(_on_obstacle())
+    assert len(sc.warnings) == 1
+    w = sc.warnings[0]
+    assert w.startswith("robots.poses[1] = [0.0, 0.0, 0.0] is 0.4 m from obstacles[0]"), w
+    assert "0.6 m: they collide at t = 0" in w
+    assert parse_scenario(small_raw(n=2)).warnings == ()
+
+
+def test_simulate_prints_the_obstacle_warning(tmp_path: Path) -> None:
+    sc = tmp_path / "on.toml"
+    sc.write_text(tomli_w.dumps(_on_obstacle()))
+    rc, _, err = zenform(["simulate", str(sc), "--out", str(tmp_path / "out"), "--no-report"])
+    assert rc == 0
+    lines = [ln for ln in err.splitlines() if ln.startswith("warning:")]
+    assert len(lines) == 1 and "robots.poses[1]" in lines[0] and "obstacles[0]" in lines[0]
