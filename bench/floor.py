@@ -24,9 +24,14 @@ Pose routing, as in zenform:
 
 * all-to-all (default): ``<ns>/robot/<i>/pose``, every agent subscribes to
   ``<ns>/robot/*/pose`` and ignores its own;
-* ``--interest``: ``<ns>/robot/<i>/pose/<cx>/<cy>`` with (cx, cy) = floor(p/cell),
-  and an agent subscribes to ``<ns>/robot/*/pose/<cx>/<cy>`` for every cell that
-  intersects the disk of radius `reach` around itself.
+* ``--interest``: zenform's keys (docs/interest.md), ``<ns>/cell/<cx>/<cy>/robot/<i>/pose``
+  with (cx, cy) = floor(p/cell), and an agent subscribes to
+  ``<ns>/cell/<cx>/<cy>/robot/*/pose`` for every cell that comes within `reach` of
+  itself (zenform's defaults: cell 1.6 m, reach R + margin = 3.2 m).
+
+Agents act on their own timer (the phase schedule above), or with
+``--odom-trigger`` as soon as their odometry arrives (zenform's
+``[runtime] trigger = "odom"``).
 
 Publications use congestion control DROP without express (Zenoh may batch), as
 zenform does in realtime. Every process is started, waits until all are
@@ -60,6 +65,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections import deque
@@ -260,18 +266,25 @@ def role_agent(a: argparse.Namespace) -> None:
     x, y, th = position(i, n)
     inbox: deque[bytes] = deque()
 
+    woken = threading.Event()
+
     def on_input(sample: zenoh.Sample) -> None:
         # deque.append is atomic: the agent's own thread drains it at its tick
         inbox.append(sample.payload.to_bytes())
 
+    def on_odom(sample: zenoh.Sample) -> None:
+        inbox.append(sample.payload.to_bytes())
+        woken.set()  # odometry-triggered: the agent acts on its arrival
+
     with zenoh.open(_client_config(a.endpoint)) as session:
-        subs = [session.declare_subscriber(f"{a.ns}/robot/{i}/odom", on_input)]
+        odom_cb = on_odom if a.odom_trigger else on_input
+        subs = [session.declare_subscriber(f"{a.ns}/robot/{i}/odom", odom_cb)]
         if a.interest:
             cx, cy = cell_of(x, y, a.cell)
-            pose_key = f"{a.ns}/robot/{i}/pose/{cx}/{cy}"
+            pose_key = f"{a.ns}/cell/{cx}/{cy}/robot/{i}/pose"
             for ccx, ccy in cells_in_reach(x, y, a.cell, a.reach):
                 subs.append(
-                    session.declare_subscriber(f"{a.ns}/robot/*/pose/{ccx}/{ccy}", on_input)
+                    session.declare_subscriber(f"{a.ns}/cell/{ccx}/{ccy}/robot/*/pose", on_input)
                 )
         else:
             pose_key = f"{a.ns}/robot/{i}/pose"
@@ -284,7 +297,39 @@ def role_agent(a: argparse.Namespace) -> None:
         sched = Schedule(wall0 + (AGENT_PHASE + AGENT_SPREAD * i / n) * period, period)
         ticks = neighbour_poses = all_poses = odoms = 0
         odom_k, t_sense_wall = -1, 0.0
-        while True:
+        acted, missed_odom = -1, 0
+        while a.odom_trigger:
+            woken.wait(0.05)
+            woken.clear()
+            now = time.time()
+            if now >= stop + TAIL:
+                break
+            counted = now < stop
+            n_nb = n_all = n_odom = 0
+            while inbox:
+                msg = msgpack.unpackb(inbox.popleft())
+                if msg[1] == KIND_POSE:
+                    n_all += 1
+                    n_nb += msg[2] != i
+                elif msg[1] == KIND_ODOM:
+                    n_odom += 1
+                    if msg[3] > odom_k:
+                        odom_k, t_sense_wall = msg[3], msg[5]
+            if counted:
+                neighbour_poses += n_nb
+                all_poses += n_all
+                odoms += n_odom
+            if odom_k <= acted:
+                continue
+            if acted >= 0 and counted:
+                missed_odom += odom_k - acted - 1  # odometry never acted on
+            acted, t = odom_k, odom_k * period
+            pose_pub.put(msgpack.packb([1, KIND_POSE, i, odom_k, t, time.time(), x, y, th]))
+            cmd = [1, KIND_CMD, i, odom_k, t, time.time(), 0.0, 0.0, t_sense_wall]
+            cmd_pub.put(msgpack.packb(cmd))
+            ticks += counted
+        sched.missed += missed_odom
+        while not a.odom_trigger:
             deadline = sched.next()
             # the window is in world time: tick k belongs to period [wall0 + kP, ...)
             tick_start = wall0 + sched.k * period
@@ -380,9 +425,10 @@ def run_floor(
     duration: float,
     interest: bool,
     *,
-    cell: float = 1.5,
-    reach: float = 2.0,
+    cell: float = 1.6,
+    reach: float = 3.2,
     env: dict[str, str] | None = None,
+    odom_trigger: bool = False,
 ) -> dict[str, float]:
     """One floor run: router, world and n agents for `duration` s at `hz`.
 
@@ -438,7 +484,8 @@ def run_floor(
             start("world", ["--role", "world"])
             agents = [f"agent-{i}" for i in range(n)]
             for i in range(n):
-                start(agents[i], ["--role", "agent", "--i", str(i)] + ["--interest"] * interest)
+                flags = ["--interest"] * interest + ["--odom-trigger"] * odom_trigger
+                start(agents[i], ["--role", "agent", "--i", str(i), *flags])
             wait_ready(list(procs), until)
 
             wall0 = time.time() + WARMUP
@@ -555,8 +602,11 @@ def main(argv: list[str] | None = None) -> int:
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--interest", action="store_true", help="spatial-interest pose keys")
     mode.add_argument("--both", action="store_true", help="all-to-all and interest, one table")
-    p.add_argument("--cell", type=float, default=1.5, help="interest cell size, m (1.5)")
-    p.add_argument("--reach", type=float, default=2.0, help="interest radius, m (2.0)")
+    p.add_argument("--cell", type=float, default=1.6, help="interest cell size, m (1.6)")
+    p.add_argument("--reach", type=float, default=3.2, help="interest radius, m (3.2)")
+    p.add_argument(
+        "--odom-trigger", action="store_true", help="agents act on their odometry's arrival"
+    )
     p.add_argument(
         "--no-rust-backtrace",
         action="store_true",
@@ -588,8 +638,18 @@ def main(argv: list[str] | None = None) -> int:
     cases = [False, True] if a.both else [bool(a.interest)]
     rows: list[tuple[str, dict[str, float]]] = []
     for interest in cases:
-        r = run_floor(a.n, a.hz, a.duration, interest, cell=a.cell, reach=a.reach, env=env)
-        rows.append(("interest" if interest else "all-to-all", r))
+        r = run_floor(
+            a.n,
+            a.hz,
+            a.duration,
+            interest,
+            cell=a.cell,
+            reach=a.reach,
+            env=env,
+            odom_trigger=a.odom_trigger,
+        )
+        trig = ", odom" if a.odom_trigger else ""
+        rows.append(("interest" + trig if interest else "all-to-all" + trig, r))
     print_table(rows, f"= {rb}" if rb is not None else "unset")
     if a.json is not None:
         a.json.write_text(json.dumps([{"case": c, **r} for c, r in rows], indent=1))

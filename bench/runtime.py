@@ -1,18 +1,22 @@
-"""The distributed runtime under load: `zenform run` for N agents at 50 and 100 Hz.
+"""The distributed runtime under load: `zenform run` beside the bare-Zenoh floor.
 
-    .venv/bin/python bench/runtime.py [--ns 5,15,30] [--rates 50,100] [--duration 20]
-                                      [--lockstep-steps 1000] [--quick] [--json FILE]
+    .venv/bin/python bench/runtime.py [--rows 15@100,30@100,50@50] [--triggers odom,timer]
+                                      [--duration 20] [--all-to-all] [--no-floor]
+                                      [--lockstep-ns 15] [--lockstep-steps 1000]
+                                      [--quick] [--json FILE]
 
-For every N it runs, one after the other in this one invocation (so the rows
-are comparable on the same machine state):
+Everything runs one after the other in this one invocation (so the rows are
+comparable on the same machine state):
 
-* realtime at each rate, speed 1, over Zenoh (router in the launcher,
-  worldsim, leader and one process per agent). "50 Hz" is dt = 0.02 s and
-  "100 Hz" dt = 0.01 s: physics and control both at the rate (the control
-  rate is also passed explicitly as --control-rate);
-* lockstep over Zenoh for --lockstep-steps steps (dt = 0.01 s);
-* lockstep over the in-memory bus (`--transport memory`: the same nodes in the
-  launcher's one process), for comparison only.
+* for every realtime row N@Hz and every agent trigger: zenform realtime at
+  speed 1 over Zenoh (router in the launcher, worldsim, leader and one process
+  per agent; spatial interest on, and with --all-to-all also off). "50 Hz" is
+  dt = 0.02 s and "100 Hz" dt = 0.01 s: physics and control both at the rate;
+  then right after it bench/floor.py, the same processes and message pattern
+  in bare zenoh-python with a minimal agent (zenform's interest keys, the
+  same trigger), so each zenform row has its floor beside it;
+* lockstep over Zenoh for --lockstep-steps steps (dt = 0.01 s), and over the
+  in-memory bus (`--transport memory`), for comparison only.
 
 N = 15 is scenarios/paper.toml itself; other N the paper's layout scaled (a
 ring with neighbours ≥ 2 m apart, a random start box behind a barrier of
@@ -23,11 +27,10 @@ CPU and RSS come from /proc/<pid>/stat and /proc/<pid>/status of the launcher
 and every child in pids.json, sampled every --sample s and, following
 events.jsonl, exactly at the stepping window's edges (run_started + the
 realtime start delay, and run_finished); only the window's samples count.
-PSS (/proc/<pid>/smaps_rollup) is read at the two edges only.
+PSS (/proc/<pid>/smaps_rollup) is read at the two edges only. The floor
+measures itself the same way (bench/floor.py).
 
-Goals (this 2-core machine): N = 15 at 100 Hz with p99 sense→act ≤ 5 ms and
-< 0.1 % missed deadlines; lockstep ≥ 250 steps/s at N = 15; ≤ 60 MB RSS per
-agent process.
+Goals (this 2-core machine): see REALTIME_GOALS, GOAL_STEPS_PER_S, GOAL_RSS_MB.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from rich.console import Console
 from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/floor.py
 
 from zenform.config.settings import RunSettings
 from zenform.outputs.recording import read_events
@@ -65,12 +69,15 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 KB_TO_MB = 1.0 / 1024  # VmRSS is in kB
 
-GOAL_P99_MS = 5.0
-GOAL_MISSED_PCT = 0.1
+# (N, Hz) → (p99 sense→act ms, missed %, total CPU % or None): the goals of this machine
+REALTIME_GOALS: dict[tuple[int, float], tuple[float, float, float | None]] = {
+    (15, 100.0): (5.0, 0.1, 100.0),
+    (30, 100.0): (10.0, 1.0, None),
+    (50, 50.0): (20.0, 1.0, None),
+}
 GOAL_STEPS_PER_S = 250.0
-GOAL_RSS_MB = 60.0
+GOAL_RSS_MB = 50.0
 GOAL_N = 15
-GOAL_RATE = 100.0
 
 err = Console(stderr=True)
 
@@ -121,15 +128,18 @@ def scenario_file(n: int, workdir: Path) -> Path:
 class Case:
     n: int
     mode: str  # realtime | lockstep
-    transport: str  # zenoh | memory
+    transport: str  # zenoh | memory | floor (bench/floor.py) | floor-all (all-to-all)
     rate: float | None  # Hz (realtime); None in lockstep
     dt: float
     duration: float  # s of simulation
+    trigger: str = "odom"  # realtime agents: on their odometry, or on their own timer
+    interest: bool = True
 
     @property
     def slug(self) -> str:
         rate = f"-{self.rate:g}hz" if self.rate else ""
-        return f"n{self.n}-{self.mode}-{self.transport}{rate}"
+        extra = f"-{self.trigger}" + ("" if self.interest else "-all")
+        return f"n{self.n}-{self.mode}-{self.transport}{rate}{extra}"
 
     @property
     def steps(self) -> int:
@@ -139,6 +149,11 @@ class Case:
     def label(self) -> str:
         if self.transport == "memory":
             return "lockstep in-memory"
+        if self.transport.startswith("floor"):
+            pattern = "interest" if self.transport == "floor" else "all-to-all"
+            return f"floor, {pattern}, {self.trigger}"
+        if self.mode == "realtime":
+            return f"zenform, {'interest' if self.interest else 'all-to-all'}, {self.trigger}"
         return self.mode
 
 
@@ -361,6 +376,8 @@ def run_case(case: Case, scenario: Path, root: Path, timeout: float, every: floa
     ]  # fmt: skip
     if case.rate:
         argv += ["--control-rate", f"{case.rate:g}"]
+    argv += ["--set", f'runtime.trigger="{case.trigger}"']
+    argv += ["--set", f"runtime.interest={str(case.interest).lower()}"]
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")  # as the launcher gives its children
@@ -482,15 +499,45 @@ def _analyse(row: Row, run_dir: Path, samples: list[Sample]) -> None:
     row.ok = True
 
 
+def run_floor_case(case: Case) -> Row:
+    """The same pattern without zenform (bench/floor.py), as a row of this table."""
+    import floor  # bench/ is on sys.path: this script's own folder
+
+    row = Row(case)
+    assert case.rate is not None
+    try:
+        r = floor.run_floor(
+            case.n,
+            case.rate,
+            case.duration,
+            interest=case.transport == "floor",
+            odom_trigger=case.trigger == "odom",
+        )
+    except Exception as exc:  # a failed floor run is a row that says why
+        row.reason = f"{type(exc).__name__}: {exc}"
+        return row
+    row.sense_act_ms = {"p50": r["p50_ms"], "p99": r["p99_ms"], "max": r["max_ms"]}
+    row.missed_pct, row.cpu_total = r["missed_pct"], r["cpu_total_pct"]
+    row.cpu_agent_median = r.get("cpu_agent_pct_median")
+    row.rss_agent_median, row.rss_agent_max = r["rss_agent_mb_median"], r["rss_agent_mb_max"]
+    row.ok = True
+    return row
+
+
 def judge(row: Row) -> None:
     c = row.case
     if not row.ok or c.transport != "zenoh":
         return
     p99 = row.sense_act_ms.get("p99")
-    if c.mode == "realtime" and c.n == GOAL_N and c.rate == GOAL_RATE:
-        row.goals.append((f"p99≤{GOAL_P99_MS:g}ms", p99 is not None and p99 <= GOAL_P99_MS))
+    goal = REALTIME_GOALS.get((c.n, c.rate or 0.0)) if c.mode == "realtime" else None
+    if goal is not None:
+        g_p99, g_miss, g_cpu = goal
+        row.goals.append((f"p99≤{g_p99:g}ms", p99 is not None and p99 <= g_p99))
         pct = row.missed_pct
-        row.goals.append((f"miss<{GOAL_MISSED_PCT:g}%", pct is not None and pct < GOAL_MISSED_PCT))
+        row.goals.append((f"miss<{g_miss:g}%", pct is not None and pct < g_miss))
+        if g_cpu is not None:
+            cpu = row.cpu_total
+            row.goals.append((f"CPU≤{g_cpu:g}%", cpu is not None and cpu <= g_cpu))
     if c.mode == "lockstep" and c.n == GOAL_N:
         sps = row.steps_per_s
         row.goals.append(
@@ -563,15 +610,31 @@ RSS MB/agent: median over agents of each agent's largest VmRSS sampled in the wi
   largest agent (in-memory: the one process). PSS MB/agent: median proportional set size
   (shared pages split among the processes mapping them), the larger of the window's two ends.
 steps/s: lockstep steps / (run_finished − run_started) wall s.
-Goals: N=15 at 100 Hz p99 ≤ 5 ms and < 0.1 % missed; lockstep (Zenoh) N=15 ≥ 250 steps/s;
-  RSS ≤ 60 MB for every agent process (checked on the max column).
+floor: bench/floor.py, the same processes and messages in bare zenoh-python with a minimal agent
+  (interest: zenform's cell keys; odom/timer: the agents' trigger), run right after the zenform
+  row it follows, so the two compare on the same machine state.
+Goals: N=15 at 100 Hz p99 ≤ 5 ms, < 0.1 % missed, total CPU ≤ 100 %; N=30 at 100 Hz p99 ≤ 10 ms,
+  < 1 % missed; N=50 at 50 Hz p99 ≤ 20 ms, < 1 % missed; lockstep (Zenoh) N=15 ≥ 250 steps/s;
+  RSS ≤ 50 MB for every agent process (checked on the max column).
+RUST_BACKTRACE in this run: {rb}.
 Load average before the runs: {load}."""
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ns", default="5,15,30", help="agent counts (default 5,15,30)")
-    ap.add_argument("--rates", default="50,100", help="realtime control rates in Hz")
+    ap.add_argument(
+        "--rows",
+        default="15@100,30@100,50@50",
+        help="realtime rows as N@Hz (default: the goals' 15@100,30@100,50@50)",
+    )
+    ap.add_argument(
+        "--triggers", default="odom,timer", help="agent triggers per realtime row (odom,timer)"
+    )
+    ap.add_argument("--no-floor", action="store_true", help="skip the bench/floor.py rows")
+    ap.add_argument(
+        "--all-to-all", action="store_true", help="also zenform without spatial interest"
+    )
+    ap.add_argument("--lockstep-ns", default="15", help="lockstep rows' agent counts (15)")
     ap.add_argument("--duration", type=float, default=20.0, help="s of simulation per realtime run")
     ap.add_argument("--lockstep-steps", type=int, default=1000, help="steps per lockstep run")
     ap.add_argument("--no-lockstep", action="store_true", help="realtime rows only")
@@ -582,11 +645,12 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=None, help="wall s allowed per run")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE", help="also dump the rows")
     args = ap.parse_args()
-    ns = [int(x) for x in args.ns.split(",") if x.strip()]
-    rates = [float(x) for x in args.rates.split(",") if x.strip()]
+    rt_rows = [(int(a), float(b)) for a, b in (x.split("@") for x in args.rows.split(",") if x)]
+    triggers = [x for x in args.triggers.split(",") if x]
+    lock_ns = [int(x) for x in args.lockstep_ns.split(",") if x.strip()]
     duration, steps = args.duration, args.lockstep_steps
     if args.quick:
-        ns, duration, steps = [3], 5.0, min(steps, 200)
+        rt_rows, lock_ns, duration, steps = [(3, 50.0)], [3], 5.0, min(steps, 200)
 
     # a SIGTERM must still reach the finally blocks that kill the runs
     def on_term(signum: int, frame: object) -> None:
@@ -595,12 +659,19 @@ def main() -> int:
     signal.signal(signal.SIGTERM, on_term)
     args.out.mkdir(parents=True, exist_ok=True)
     cases: list[Case] = []
-    for n in ns:
-        cases += [Case(n, "realtime", "zenoh", r, 1.0 / r, duration) for r in rates]
-        if not args.no_lockstep:
-            cases.append(Case(n, "lockstep", "zenoh", None, 0.01, steps * 0.01))
-            if not args.no_memory:
-                cases.append(Case(n, "lockstep", "memory", None, 0.01, steps * 0.01))
+    for n, r in rt_rows:
+        for trig in triggers:
+            cases.append(Case(n, "realtime", "zenoh", r, 1.0 / r, duration, trig))
+            if args.all_to_all:
+                cases.append(Case(n, "realtime", "zenoh", r, 1.0 / r, duration, trig, False))
+            if not args.no_floor:
+                cases.append(Case(n, "realtime", "floor", r, 1.0 / r, duration, trig))
+                if args.all_to_all:
+                    cases.append(Case(n, "realtime", "floor-all", r, 1.0 / r, duration, trig))
+    for n in [] if args.no_lockstep else lock_ns:
+        cases.append(Case(n, "lockstep", "zenoh", None, 0.01, steps * 0.01))
+        if not args.no_memory:
+            cases.append(Case(n, "lockstep", "memory", None, 0.01, steps * 0.01))
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     rows: list[Row] = []
     try:
@@ -613,7 +684,10 @@ def main() -> int:
             rate = f"{case.rate:g} Hz" if case.rate else ""
             err.print(f"[{k}/{len(cases)}] N={case.n} {case.label} {rate}", end=" … ")
             t = time.monotonic()
-            row = run_case(case, scenario, args.out, budget, args.sample)
+            if case.transport.startswith("floor"):
+                row = run_floor_case(case)
+            else:
+                row = run_case(case, scenario, args.out, budget, args.sample)
             judge(row)
             rows.append(row)
             err.print("ok" if row.ok else "[red]failed[/red]", f"({time.monotonic() - t:.0f} s)")
@@ -622,7 +696,13 @@ def main() -> int:
     out = Console(width=None if sys.stdout.isatty() else 140)
     out.print(table(rows))
     cpus = os.cpu_count() or 1
-    out.print(LEGEND.format(cpus=cpus, full=100 * cpus, load=load), markup=False, highlight=False)
+    rb = os.environ.get("RUST_BACKTRACE")
+    rb_text = f"{rb} (this shell's)" if rb is not None else "unset"
+    out.print(
+        LEGEND.format(cpus=cpus, full=100 * cpus, load=load, rb=rb_text),
+        markup=False,
+        highlight=False,
+    )
     for k, r in enumerate(rows, 1):
         if not r.ok:
             out.print(f"({k}) {r.case.slug} FAILED: {r.reason}", markup=False, highlight=False)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import small_raw
+from zenform.config.errors import ScenarioError
 from zenform.config.scenario import parse_scenario
 from zenform.config.settings import RunSettings
 from zenform.law.simulate import Trajectory, simulate
@@ -32,7 +33,8 @@ def test_lockstep_equals_the_reference_simulator(tmp_path):
 
 def test_realtime_converges_without_collisions(tmp_path):
     raw = small_raw(n=4, duration=60.0, dt=0.02, obstacles=[[-2.0, 0.0]])
-    raw["runtime"] = {"interest": False}  # every agent hears every robot: ages by schedule
+    # every agent hears every robot, each on its own timer: the ages follow the schedule
+    raw["runtime"] = {"interest": False, "trigger": "timer"}
     sc = parse_scenario(raw)
     world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0), tmp_path)
     m = world.metrics
@@ -238,3 +240,28 @@ def test_slot_claims_never_share_a_slot_and_free_slots_return(tmp_path):
     again = {claim_slot(hub.client(), keys, timeout=1) for _ in range(3)}
     assert again == {0, 1, 2}
     world.close()
+
+
+@pytest.mark.parametrize("trigger", ["odom", "timer"])
+def test_odometry_trigger_acts_on_arrival_the_timer_on_its_phase(tmp_path, trigger):
+    """In memory every node ticks exactly on its schedule, so sense→act is the
+    schedule's own delay: 0 when the odometry triggers the control, the agent's
+    phase offset (0.15 + 0.5·i/N of a period) on its own timer."""
+    raw = small_raw(n=4, duration=10.0, dt=0.02, obstacles=[[-2.0, 0.0]])
+    raw["runtime"] = {"trigger": trigger}
+    sc = parse_scenario(raw)
+    world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0), tmp_path)
+    assert world.done and world.metrics["collisions"] == 0
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    s = RunSettings()
+    for i, a in lat["agents"].items():
+        want = 0.0 if trigger == "odom" else (s.agent_phase + s.agent_spread * int(i) / 4) * 20
+        assert a["sense_act_ms"]["p50"] == pytest.approx(want, abs=0.05), (i, a["sense_act_ms"])
+        assert a["missed_deadlines"] == 0 and a["computes"] >= 490  # one per 20 ms for 10 s
+
+
+def test_an_unknown_trigger_is_named():
+    raw = small_raw()
+    raw["runtime"] = {"trigger": "sometimes"}
+    with pytest.raises(ScenarioError, match=r'runtime.trigger = "sometimes": expected one of'):
+        parse_scenario(raw)

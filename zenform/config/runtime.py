@@ -18,7 +18,8 @@ from typing import Any
 from zenform.config.errors import ScenarioError, check_keys, fail
 
 _AGENT_KEYS = {"clock_offset", "clock_drift", "control_rate"}
-_INTEREST_KEYS = {"interest", "interest_margin", "interest_cell"}
+_INTEREST_KEYS = {"interest", "interest_margin", "interest_cell", "trigger"}
+TRIGGERS = ("odom", "timer")
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,7 @@ class RuntimeConfig:
     interest: bool = True
     interest_margin: float = 2.0
     interest_cell: float | None = None
+    trigger: str = "odom"
 
     def clock(self, robot: int) -> AgentClock:
         """Robot `robot`'s own clock (its control rate: config.settings.agent_control_rate)."""
@@ -61,6 +63,7 @@ class RuntimeConfig:
                 self.interest,
                 self.interest_margin,
                 self.interest_cell,
+                self.trigger,
             )
         )
 
@@ -113,4 +116,7 @@ def parse_runtime(raw: Any, n_robots: int) -> RuntimeConfig:
         cell = _number(cell, "runtime.interest_cell")
         if cell <= 0:
             raise fail("runtime.interest_cell", cell, "a cell side > 0 (m)")
-    return RuntimeConfig(rate, agents, interest, margin, cell)
+    trigger = raw.get("trigger", "odom")
+    if trigger not in TRIGGERS:
+        raise fail("runtime.trigger", trigger, 'one of "odom", "timer"')
+    return RuntimeConfig(rate, agents, interest, margin, cell, trigger)

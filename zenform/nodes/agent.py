@@ -126,6 +126,10 @@ class AgentNode:
         self._inputs: dict[str, Any] = {}  # the input subscriptions by kind
         self._inputs_deferred = False
         self.grid = interest_of(sc)  # None: hear every robot
+        # realtime: compute on each new odometry (as robot controllers do) or on
+        # the agent's own timer; the freeze/refresh clock is the agent's either way
+        self.on_odom = sc.runtime.trigger == "odom"
+        self._odom_done = -1  # the newest odometry step computed from (odom trigger)
         self._cells: dict[Cell, Any] = {}  # the grid cells subscribed to, by cell
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
@@ -170,9 +174,11 @@ class AgentNode:
         k, cb = self.keys, self.inbox.callback
         # rings of ~8 periods of samples: room for a tick or two running late
         own = 8 if deferred else 0
+        # an odometry-triggered agent is woken by its odometry: a callback, never deferred
+        odom_ring = 0 if self.on_odom else own
         poses = 8 * (self.sc.n_robots + 2) if deferred else 0
         new = {
-            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=own),
+            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=odom_ring),
             "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=own),
         }
         # all-to-all: every pose; with spatial interest the cells come from _follow,
@@ -262,6 +268,8 @@ class AgentNode:
             self.bus.publish(key, encode(out))
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
+        elif self.on_odom and self.started and not self.stopped:
+            self._odom_ready(now)
 
     def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
         if kind == "alive":
@@ -370,13 +378,17 @@ class AgentNode:
         return max(0.0, (now - self.wall0) * self.settings.speed)
 
     def tick_period(self) -> float | None:
-        """For the serve loop: None until started, and in lockstep."""
+        """For the serve loop: None until started, in lockstep, and when the
+        odometry triggers the control (the loop then wakes on arrivals)."""
         if not self.started or self.stopped or self.settings.mode != "realtime":
             return None
-        return self.control_period()
+        return None if self.on_odom else self.control_period()
 
     def anchor(self) -> float:
-        """Wall time of tick 0: the run's start, shifted by the agents' phase."""
+        """Wall time of tick 0: the run's start, shifted by the agents' phase
+        (odometry-triggered: worldsim's own phase, which its odometry follows)."""
+        if self.on_odom:
+            return self.wall0
         s = self.settings
         phase = s.agent_phase + s.agent_spread * self.i / max(1, self.sc.n_robots)
         return self.wall0 + phase * self.control_period()
@@ -499,10 +511,30 @@ class AgentNode:
         self._before_command(step)
         self.bus.publish(self.keys.cmd(self.i), encode(cmd))
 
+    def _odom_ready(self, now: float) -> None:
+        """Realtime, odometry-triggered: compute as soon as a new odometry arrived
+        (every control period's worth of steps), on the agent's own clock."""
+        if self.settings.mode != "realtime" or self.odom is None or self.leader is None:
+            return
+        step = self.odom.msg.step
+        every = max(1, round(1.0 / (self.rate() * self.sc.dt)))
+        if step < self._odom_done + every:
+            return
+        if self._odom_done >= 0:  # odometry we never computed from: a missed period
+            self.stats.missed_deadlines += max(0, (step - self._odom_done) // every - 1)
+        self._odom_done = step
+        self.stats.ticks += 1
+        self._compute_now(now)
+
     def tick(self, now: float) -> None:
         """Realtime: one control tick on the agent's own clock."""
+        if self.on_odom:
+            return  # computed in poll, on the odometry's arrival
         if not self.started or self.stopped or self.odom is None or self.leader is None:
             return
+        self._compute_now(now)
+
+    def _compute_now(self, now: float) -> None:
         t_run = max(0.0, (now - self.wall0) * self.settings.speed)
         if self.grid is not None:
             self._forget_far(t_run)
