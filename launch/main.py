@@ -88,6 +88,11 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     add_secure_arg(p)
     p.add_argument("--no-rerun", action="store_true", help="do not record run.rrd")
     p.add_argument("--no-report", action="store_true", help="skip report.png")
+    p.add_argument(
+        "--mcap",
+        action="store_true",
+        help="also write run.mcap: every message of the run as JSON (Foxglove, mcap CLI)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--transport",
@@ -319,6 +324,8 @@ def run(ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
     settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
     warn_all(sc.warnings)
+    if ns.mcap and ns.transport == "memory":
+        raise ScenarioError("--mcap records the Zenoh traffic; expected --transport zenoh")
     if ns.transport == "memory":
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
@@ -393,6 +400,13 @@ def run(ns: argparse.Namespace) -> int:
                 status.update(msg.params)
 
     sub = router.subscribe(keys.status(), on_status)
+    recorder = mcap_sub = None
+    if ns.mcap:
+        from zenform.outputs.mcap import McapRecorder
+
+        # the router is in this process: its subscriber hears every message of the run
+        recorder = McapRecorder(out / "run.mcap", keys)
+        mcap_sub = router.subscribe(keys.everything(), recorder.on_sample)
     children: list[Child] = []
     try:
         world = Child("worldsim", python_module("worldsim", world_args), logs / "worldsim.log")
@@ -434,6 +448,10 @@ def run(ns: argparse.Namespace) -> int:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     world_child.proc.wait(timeout=30)
             stop_children(children)
+        if mcap_sub is not None:
+            mcap_sub.close()
+        if recorder is not None:
+            recorder.close()
         router.close()
     if use_rerun:
         merged = merge_rrd(sorted(parts_dir.glob("*.rrd")), out / "run.rrd")
@@ -453,9 +471,33 @@ def run(ns: argparse.Namespace) -> int:
         f"results in [bold]{out}[/bold] (report.png, run.rrd, latency.json; "
         f"open the recording with: rerun {out / 'run.rrd'})"
     )
+    line = dropped_line(out / "latency.json")
+    if line:
+        error(line, label="warning")
     if deaths.died:
         error(f"{', '.join(deaths.died)} died during the run: its results may be incomplete")
     return 130 if interrupted else (1 if deaths.died else 0)
+
+
+def dropped_line(latency_path: Path) -> str | None:
+    """'dropped messages: N (reason: count, ...)' from a run's latency.json, None if N = 0.
+
+    worldsim counts its drops by reason; an agent's summary carries its total
+    only, shown as 'agent i: count'.
+    """
+    try:
+        lat = json.loads(latency_path.read_text())
+    except (OSError, ValueError):
+        return None
+    parts = [(str(r), int(c)) for r, c in sorted((lat.get("worldsim_dropped") or {}).items())]
+    for i, a in sorted((lat.get("agents") or {}).items(), key=lambda kv: int(kv[0])):
+        n = (a or {}).get("dropped_messages") or 0
+        parts.append((f"agent {i}", int(n)))
+    parts = [(what, n) for what, n in parts if n > 0]
+    total = sum(n for _, n in parts)
+    if total == 0:
+        return None
+    return f"dropped messages: {total} ({', '.join(f'{w}: {n}' for w, n in parts)})"
 
 
 def log_tail(path: Path | None, n: int = 10) -> list[str]:
