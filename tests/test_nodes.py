@@ -54,7 +54,8 @@ def test_realtime_converges_without_collisions(tmp_path):
 )
 def test_agent_reads_its_inputs_at_its_ticks_only_in_unimpaired_realtime(mode, network, deferred):
     raw = small_raw(n=3, duration=5.0)
-    raw["runtime"] = {"interest": False}  # the plain pose key (interest: test_interest.py)
+    # the plain pose key (interest: test_interest.py), on its own timer: deferred inputs
+    raw["runtime"] = {"interest": False, "trigger": "timer"}
     if network:
         raw["network"] = network
     sc = parse_scenario(raw)
@@ -245,8 +246,9 @@ def test_slot_claims_never_share_a_slot_and_free_slots_return(tmp_path):
 @pytest.mark.parametrize("trigger", ["odom", "timer"])
 def test_odometry_trigger_acts_on_arrival_the_timer_on_its_phase(tmp_path, trigger):
     """In memory every node ticks exactly on its schedule, so sense→act is the
-    schedule's own delay: 0 when the odometry triggers the control, the agent's
-    phase offset (0.15 + 0.5·i/N of a period) on its own timer."""
+    schedule's own delay: odometry-triggered, the agent acts once the step's
+    leader state is in too (the leader's phase, 0.05 of a period); on its own
+    timer, at its phase offset (0.15 + 0.5·i/N of a period)."""
     raw = small_raw(n=4, duration=10.0, dt=0.02, obstacles=[[-2.0, 0.0]])
     raw["runtime"] = {"trigger": trigger}
     sc = parse_scenario(raw)
@@ -255,7 +257,8 @@ def test_odometry_trigger_acts_on_arrival_the_timer_on_its_phase(tmp_path, trigg
     lat = json.loads((tmp_path / "latency.json").read_text())
     s = RunSettings()
     for i, a in lat["agents"].items():
-        want = 0.0 if trigger == "odom" else (s.agent_phase + s.agent_spread * int(i) / 4) * 20
+        phase = s.leader_phase if trigger == "odom" else s.agent_phase + s.agent_spread * int(i) / 4
+        want = phase * 20
         assert a["sense_act_ms"]["p50"] == pytest.approx(want, abs=0.05), (i, a["sense_act_ms"])
         assert a["missed_deadlines"] == 0 and a["computes"] >= 490  # one per 20 ms for 10 s
 

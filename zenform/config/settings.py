@@ -51,6 +51,10 @@ class RunSettings:
     # agents are spread over this much of the period (robot i at i/N of it), so
     # they do not all wake at one instant and queue for the cores
     agent_spread: float = 0.5
+    # odometry-triggered agents wait at most this much of a period after their
+    # odometry for the step's poses of the neighbours they expect, so each acts
+    # on one consistent instant when the machine keeps up (docs/interest.md)
+    gather: float = 0.3
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -61,7 +65,7 @@ class RunSettings:
                 isinstance(v, int | float) and math.isfinite(v) and v > 0
             ):
                 raise ValueError(f"{name} = {v!r}: expected a finite number > 0")
-        for name in ("start_delay", "leader_phase", "agent_phase", "agent_spread"):
+        for name in ("start_delay", "leader_phase", "agent_phase", "agent_spread", "gather"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and 0 <= v < 1e6):
                 raise ValueError(f"{name} = {v!r}: expected a finite number >= 0")

@@ -130,6 +130,7 @@ class AgentNode:
         # the agent's own timer; the freeze/refresh clock is the agent's either way
         self.on_odom = sc.runtime.trigger == "odom"
         self._odom_done = -1  # the newest odometry step computed from (odom trigger)
+        self._gather: tuple[int, float] | None = None  # (odometry step, wall deadline)
         self._cells: dict[Cell, Any] = {}  # the grid cells subscribed to, by cell
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
@@ -176,7 +177,8 @@ class AgentNode:
         own = 8 if deferred else 0
         # an odometry-triggered agent is woken by its odometry: a callback, never deferred
         odom_ring = 0 if self.on_odom else own
-        poses = 8 * (self.sc.n_robots + 2) if deferred else 0
+        # an odometry-triggered agent gathers the step's neighbour poses: each wakes it
+        poses = 8 * (self.sc.n_robots + 2) if deferred and not self.on_odom else 0
         new = {
             "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=odom_ring),
             "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=own),
@@ -216,7 +218,8 @@ class AgentNode:
         want = self.grid.cells_around(x, y, FOLLOW_QUANTUM)
         if not force and want == self._cells.keys():
             return
-        deferred = 8 * (self.sc.n_robots + 2) if self._inputs_deferred else 0
+        ring = self._inputs_deferred and not self.on_odom
+        deferred = 8 * (self.sc.n_robots + 2) if ring else 0
         cb = self.inbox.callback("pose")
         for c in want - self._cells.keys():
             self._cells[c] = self.bus.subscribe(self.keys.cell_poses(c), cb, deferred=deferred)
@@ -520,11 +523,36 @@ class AgentNode:
         every = max(1, round(1.0 / (self.rate() * self.sc.dt)))
         if step < self._odom_done + every:
             return
+        if self._gather is None or self._gather[0] != step:
+            self._gather = (step, now + self.settings.gather * self.control_period())
+        late_leader = self.leader_alive and self.leader.msg.step < step
+        if now < self._gather[1] and (
+            late_leader or any(self.neighbours[j].msg.step < step for j in self._expected())
+        ):
+            return  # the leader, or a neighbour it expects, has not sent this step yet
+        self._gather = None
         if self._odom_done >= 0:  # odometry we never computed from: a missed period
             self.stats.missed_deadlines += max(0, (step - self._odom_done) // every - 1)
         self._odom_done = step
         self.stats.ticks += 1
         self._compute_now(now)
+
+    def _expected(self) -> list[int]:
+        """The live neighbours whose pose of the current step an odometry-triggered
+        agent waits for: those heard within the wait radius (R + margin/2)."""
+        assert self.odom is not None
+        o = self.odom.msg
+        w = self.grid.wait if self.grid is not None else float(self.sc.range.max()) + 1.0
+        w2 = w * w
+        return [
+            j
+            for j, h in self.neighbours.items()
+            if j not in self.dead and (h.msg.x - o.x) ** 2 + (h.msg.y - o.y) ** 2 < w2
+        ]
+
+    def next_wake(self, now: float) -> float | None:
+        """For the serve loop: seconds until the gather deadline, if gathering."""
+        return None if self._gather is None else max(0.0, self._gather[1] - now)
 
     def tick(self, now: float) -> None:
         """Realtime: one control tick on the agent's own clock."""

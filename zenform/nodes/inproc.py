@@ -80,6 +80,11 @@ def run_inproc(
                     node.poll(clock[0])
                     node.tick(clock[0])
                     due[id(node)] += periods[id(node)]
+            # odometry-triggered agents act when their neighbours' poses of the step
+            # are in: in memory those were all published in this same instant
+            for a in agents:
+                if a.on_odom:
+                    a.poll(clock[0])
             if world.phase == "draining":
                 poll_all()
                 clock[0] += 1e-3

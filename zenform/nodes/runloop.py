@@ -69,7 +69,10 @@ def serve(
                 break
         p = period()
         if p is None:
-            node.inbox.wait(idle_wait)
+            # a node that waits for something until a deadline says when to look again
+            wake = getattr(node, "next_wake", None)
+            left = wake(clock()) if wake is not None else None
+            node.inbox.wait(idle_wait if left is None else min(idle_wait, left))
             node.poll(clock())
             k = None
             continue
