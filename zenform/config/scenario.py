@@ -245,8 +245,9 @@ def _parse_robots(raw: Mapping[str, Any], seed: int) -> tuple[FloatArray, ...]:
         raise ScenarioError("robots: expected exactly one of displacements = [...] or ring = {...}")
     if "ring" in tbl:
         ring = tbl["ring"]
-        if not isinstance(ring, dict) or set(ring) - {"radius", "count", "phase"}:
+        if not isinstance(ring, dict):
             raise fail("robots.ring", ring, "a table {radius, count, phase}")
+        check_keys(ring, "robots.ring", {"radius", "count", "phase"})
         count = ring.get("count")
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise fail("robots.ring.count", count, "an integer >= 1")

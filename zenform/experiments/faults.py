@@ -1,12 +1,26 @@
 """Carrying out the scripted faults of a scenario (parsed in zenform.config.faults).
 
 Network faults are carried out by every receiver itself, on its own
-simulation clock, so they are deterministic in lockstep.
+simulation clock, so they are deterministic in lockstep; worldsim records
+their edges itself (zenform.nodes.world.events.fault_edges).
+
+Process faults are carried out by whoever owns the processes: the launcher
+(launch/main.py) or the in-memory runner (zenform.nodes.inproc). worldsim
+cannot know that a process was killed or stopped, so it records a process
+fault only when its executor reports it on the control key with
+`fault_report` (under docker compose nobody does, and nothing is recorded).
 """
 
 from __future__ import annotations
 
-from zenform.config.faults import Fault
+import math
+from typing import Any
+
+from zenform.config.faults import PROCESS_KINDS, Fault
+from zenform.transport.wire import Control
+
+REPORT = "fault"  # the Control command: a process fault was carried out
+EDGES = ("begin", "end")  # "end": a stopped process resumed
 
 
 def partitioned(faults: tuple[Fault, ...], t: float, a: int, b: int) -> bool:
@@ -19,3 +33,61 @@ def partitioned(faults: tuple[Fault, ...], t: float, a: int, b: int) -> bool:
 
 def pose_feed_cut(faults: tuple[Fault, ...], t: float, robot: int) -> bool:
     return any(f.kind == "cut_pose_feed" and f.robot == robot and f.active(t) for f in faults)
+
+
+def step_of(t: float, dt: float) -> int:
+    """The first step at or after simulation time t (compares steps, not floats)."""
+    return max(0, math.ceil(t / dt - 1e-9))
+
+
+def process_edges(faults: tuple[Fault, ...], k: int, dt: float) -> list[tuple[int, Fault, str]]:
+    """(index in `faults`, fault, "begin" or "end") of the process faults to
+    carry out at step k; "end" is a stopped agent's resumption."""
+    out = []
+    for n, f in enumerate(faults):
+        if f.kind not in PROCESS_KINDS:
+            continue
+        if step_of(f.at, dt) == k:
+            out.append((n, f, "begin"))
+        if f.kind == "stop_agent" and step_of(f.at + f.duration, dt) == k:
+            out.append((n, f, "end"))
+    return out
+
+
+def fault_report(index: int, edge: str) -> Control:
+    """The message an executor publishes on Keys.control() once it HAS carried
+    out process fault `index` of the scenario's faults (edge "begin"/"end")."""
+    if edge not in EDGES:
+        raise ValueError(f"fault edge {edge!r}: expected one of {list(EDGES)}")
+    return Control(command=REPORT, params={"index": index, "edge": edge})
+
+
+def read_fault_report(params: dict[str, Any], faults: tuple[Fault, ...]) -> tuple[Fault, str]:
+    """The (fault, edge) a report names; ValueError for one naming no process
+    fault of this scenario (a receiver drops and counts it)."""
+    index, edge = params.get("index"), params.get("edge")
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(faults):
+        raise ValueError(f"fault report: index {index!r} is not a fault of the scenario")
+    f = faults[index]
+    if f.kind not in PROCESS_KINDS:
+        raise ValueError(f"fault report: {f.kind} is a network fault, recorded by worldsim")
+    if edge not in EDGES or (edge == "end" and f.kind != "stop_agent"):
+        raise ValueError(f"fault report: edge {edge!r} of {f.kind}")
+    return f, edge
+
+
+def robots_mask(robots: set[int] | list[int]) -> str:
+    """Robot ids as a hex bit mask: the start message's "alive" (Control params
+    are scalars of at most 256 characters; 1000 robots make 250 hex digits)."""
+    return format(sum(1 << j for j in set(robots)), "x")
+
+
+def robots_of_mask(mask: object) -> frozenset[int] | None:
+    """The ids of a robots_mask; None for anything that is not one."""
+    if not isinstance(mask, str) or not mask or len(mask) > 256:
+        return None
+    try:
+        bits = int(mask, 16)
+    except ValueError:
+        return None
+    return frozenset(j for j in range(bits.bit_length()) if bits >> j & 1)

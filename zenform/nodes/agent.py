@@ -21,7 +21,7 @@ import numpy as np
 
 from zenform.config.scenario import Scenario
 from zenform.config.settings import RunSettings, accept_start, agent_control_rate
-from zenform.experiments.faults import partitioned
+from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.law.control import FreezeState, PairSet, control_step, repulsion
 from zenform.law.kinematics import FloatArray
@@ -391,6 +391,11 @@ class AgentNode:
 
     # --- control ----------------------------------------------------------------
 
+    # lockstep: the robots alive when worldsim started the run (its start message,
+    # asked for once); None: not asked yet, or a worldsim that does not say
+    _present: frozenset[int] | None = None
+    _present_asked: bool = False
+
     def _lockstep_ready(self, now: float) -> None:
         if self.arrived_odom < self.next_step:
             self.wait_since = None
@@ -427,7 +432,23 @@ class AgentNode:
         heard at step k − 1 within `wait` of this robot's step k − 1 pose (at
         step 0: the scenario's start poses). Decided only from what was heard,
         so the same in every run of a seed (docs/interest.md)."""
-        others = [j for j in range(self.sc.n_robots) if j != self.i and j not in self.dead]
+        if not self._present_asked:
+            # the start message we acted on, again from worldsim's run state: a robot
+            # that was not there at the start is never waited for (it would cost
+            # every step a step timeout); one that left is in self.dead
+            self._present_asked = True
+            for data in self.bus.query(self.keys.run_state(), timeout=1.0):
+                msg = safe_decode(data, Control, None, self.drops)
+                alive = robots_of_mask(msg.params.get("alive")) if msg is not None else None
+                if alive is not None:
+                    self._present = alive
+                    break
+        present = self._present
+        others = [
+            j
+            for j in range(self.sc.n_robots)
+            if j != self.i and j not in self.dead and (present is None or j in present)
+        ]
         if self.grid is None:
             return others
         if k == 0:

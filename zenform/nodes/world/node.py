@@ -18,7 +18,7 @@ import numpy as np
 
 from zenform.config.scenario import Scenario, dump_scenario
 from zenform.config.settings import RunSettings
-from zenform.experiments.faults import pose_feed_cut
+from zenform.experiments.faults import REPORT, pose_feed_cut, read_fault_report, robots_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.world.collisions import Collisions
@@ -87,7 +87,7 @@ class WorldNode:
         self.status = Status()
         self.view = LiveView(viz, sc, viz_period)
         self.arrived_cmd = np.full(self.n, -1, dtype=np.int64)  # before impairment
-        self._start_msg: bytes | None = None
+        self._start_params: dict[str, Any] | None = None
         self.tel_step = np.full(self.n, -1, dtype=np.int64)
         self.tel_values: list[dict[str, Any]] = [{} for _ in range(self.n)]
         self.leader = np.full(3, np.nan)
@@ -155,7 +155,7 @@ class WorldNode:
         reply = encode(Obstacles(step=0, t=0.0, obstacles=obstacles))
         self.subs.add(self.bus.queryable(k.obstacles(), lambda key, payload: reply))
         # a process (re)started mid-run asks how the run goes: the start message
-        self.subs.add(self.bus.queryable(k.run_state(), lambda key, payload: self._start_msg))
+        self.subs.add(self.bus.queryable(k.run_state(), self._run_state))
         self.subs.add(self.bus.queryable(k.slots(), self._claim))
         # commands are stamped on arrival (sense→act); in realtime the side
         # streams wait in rings for the next tick, with no wake-up per sample
@@ -165,6 +165,8 @@ class WorldNode:
         self.subs.add(self.bus.subscribe(k.leader(), cb("leader"), deferred=side and 16))
         self.subs.add(self.bus.watch_liveliness(k.all_alive(), cb("alive")))
         self.subs.add(self.bus.watch_liveliness(k.leader_alive(), cb("leader_alive")))
+        # the process faults' executor (launcher, in-memory runner) reports here
+        self.subs.add(self.bus.subscribe(k.control(), cb("control")))
         self.subs.add(self.bus.liveliness_token(k.world_alive()))
         self.phase_since = now
         self.view.start()
@@ -207,6 +209,14 @@ class WorldNode:
             if not waiting_for or now - self.phase_since > self.drain_timeout:
                 self._finish(now)
 
+    def _run_state(self, key: str, payload: bytes) -> bytes | None:
+        """The start message for a process (re)joining the run under way, with
+        the robots alive now (on the bus's thread: list() copies the set in one step)."""
+        if self._start_params is None:
+            return None
+        params = {**self._start_params, "alive": robots_mask(list(self.alive))}
+        return encode(Control(command="start", params=params))
+
     def _claim(self, key: str, payload: bytes) -> bytes | None:
         """Answer a slot claim (on the bus's thread): every claim gets its own slot."""
         msg = safe_decode(payload, Control, None, self.drops)
@@ -231,13 +241,15 @@ class WorldNode:
             if j is None or not 0 <= j < self.n:
                 return
             was_alive = self.slots.set_alive(j, bool(payload))
-            if not payload and was_alive:
+            if not payload and was_alive and self._during_run():
                 self._event(self.step * self.sc.dt, "agent_lost", robot=j)
 
         elif kind == "leader_alive":
-            self.leader_alive = bool(payload)
-            if not payload:
+            was_alive, self.leader_alive = self.leader_alive, bool(payload)
+            if was_alive and not payload and self._during_run():
                 self._event(self.step * self.sc.dt, "leader_lost")
+        elif kind == "control":
+            self._fault_reported(key, payload)
         elif kind == "cmd":
             msg = safe_decode(payload, Command, key, self.drops)
             if msg is None or not 0 <= msg.robot < self.n:
@@ -262,6 +274,24 @@ class WorldNode:
                 self.leader_step = msg.step
                 self.leader[:] = (msg.x, msg.y, msg.theta)
 
+    def _during_run(self) -> bool:
+        """Before the stop: after it, every process leaving is the normal end."""
+        return self.phase in (WAITING, RUNNING)
+
+    def _fault_reported(self, key: str, payload: bytes) -> None:
+        """Record a process fault its executor reports having carried out; the
+        other control messages (start, stop: our own) are not for us."""
+        msg = safe_decode(payload, Control, key, self.drops)
+        if msg is None or msg.command != REPORT:
+            return
+        try:
+            f, edge = read_fault_report(msg.params, self.faults)
+        except ValueError:
+            self.drops.count("fault_report")
+            return
+        kind = "fault" if edge == "begin" else "fault_end"
+        self._event(self.step * self.sc.dt, kind, what=f.describe())
+
     # --- the run ------------------------------------------------------------------
 
     def _begin(self, now: float, ready: bool) -> None:
@@ -270,8 +300,10 @@ class WorldNode:
             self._event(0.0, "start_without", robots=missing, leader=self.leader_alive)
         self.wall0 = now + (self.settings.start_delay if self.settings.mode == "realtime" else 0.0)
         params: dict[str, Any] = {**self.settings.to_params(), "wall0": self.wall0}
-        self._start_msg = encode(Control(command="start", params=params))
-        self.bus.publish(self.keys.control(), self._start_msg)
+        # who is there: lockstep agents wait for no robot absent (_run_state: now)
+        params["alive"] = robots_mask(self.alive)
+        self.bus.publish(self.keys.control(), encode(Control(command="start", params=params)))
+        self._start_params = params
         self.phase, self.phase_since = RUNNING, now
         self._event(0.0, "run_started", alive=sorted(self.alive))
         if self.settings.mode == "lockstep":
@@ -421,6 +453,23 @@ class WorldNode:
             "dropped_messages": self.drops.total
             + sum(a["dropped_messages"] or 0 for a in lat["agents"].values()),
             "in_range_unheard": lat["in_range_unheard_total"],
+            # lockstep is reproducible only if no step had to go on without someone
+            "deterministic": self.settings.mode == "lockstep"
+            and self.step_timeouts == 0
+            and not any(s.get("waits_timed_out") for s in self.summaries.values()),
         }
+        _hold_first_heard(tr.leader, tr.desired)
         self.metrics = write_results(self.out, tr, self.sc, extra_metrics=extra, report=self.report)
         self.phase = DONE
+
+
+def _hold_first_heard(*series: np.ndarray) -> None:
+    """In place: rows recorded before the first value was heard (NaN: in realtime
+    worldsim records t = 0 before the leader's and the agents' first messages)
+    take the first value heard, as trajectory.npz documents (README)."""
+    for a in series:
+        for c in np.ndindex(a.shape[1:]):
+            col = a[(slice(None), *c)]  # a view: filled in place
+            heard = np.flatnonzero(~np.isnan(col))
+            if heard.size and heard[0] > 0:
+                col[: heard[0]] = col[heard[0]]

@@ -1,0 +1,228 @@
+"""The in-memory runner carries out process faults; lockstep without a robot;
+the small result-folder fixes (issue items 1, 4, 5)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import tomli_w
+
+from tests.conftest import finish_run, launch_run, small_raw
+from zenform.config.scenario import ScenarioError, parse_scenario
+from zenform.config.settings import RunSettings
+from zenform.experiments.faults import (
+    fault_report,
+    read_fault_report,
+    robots_mask,
+    robots_of_mask,
+)
+from zenform.nodes.inproc import run_inproc
+from zenform.outputs.recording import load_record, read_events
+
+# fast lockstep waits: a stopped agent costs the run one step timeout a step
+FAST = {"step_timeout": 0.05, "watchdog": 0.1}
+
+
+def _faulted(fault: dict[str, Any], n: int = 4, duration: float = 4.0) -> Any:
+    raw = small_raw(n=n, duration=duration, dt=0.02)
+    raw["faults"] = [fault]
+    return parse_scenario(raw)
+
+
+def _fault_events(out: Path) -> list[tuple[str, float]]:
+    return [(e["kind"], e["t"]) for e in read_events(out) if e["kind"].startswith("fault")]
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_killed_agent_stops_and_its_robot_is_watchdog_stopped(tmp_path, mode):
+    sc = _faulted({"at": 1.0, "kind": "kill_agent", "robot": 3})
+    seen: dict[str, Any] = {}
+
+    def grab(now, world, agents, leader):
+        seen["agents"] = [a.i for a in agents]
+
+    run_inproc(sc, RunSettings(mode=mode, **FAST), tmp_path, hook=grab)
+    tr, _ = load_record(tmp_path)
+    events = read_events(tmp_path)
+    assert _fault_events(tmp_path) == [("fault", 1.0)]
+    assert any(e["kind"] == "agent_lost" and e["robot"] == 3 for e in events)
+    stop = [e["t"] for e in events if e["kind"] == "watchdog_stop" and e["robot"] == 3]
+    assert stop and 1.0 <= stop[0] <= 1.3, stop
+    after = tr.t > stop[0]
+    assert np.all(tr.v[after, 3] == 0.0) and np.ptp(tr.pose[after, 3, 0]) == 0.0
+    assert np.any(tr.v[tr.t < 1.0, 3] != 0.0)  # it did drive before
+    assert np.any(tr.v[after, 0] != 0.0)  # the others drive on
+    assert seen["agents"] == [0, 1, 2]  # its node is gone
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_stopped_agent_pauses_for_its_duration_then_resumes(tmp_path, mode):
+    sc = _faulted({"at": 1.0, "kind": "stop_agent", "robot": 2, "duration": 1.0})
+    run_inproc(sc, RunSettings(mode=mode, **FAST), tmp_path)
+    tr, _ = load_record(tmp_path)
+    events = read_events(tmp_path)
+    assert _fault_events(tmp_path) == [("fault", 1.0), ("fault_end", 2.0)]
+    stop = [e["t"] for e in events if e["kind"] == "watchdog_stop" and e["robot"] == 2]
+    assert stop and 1.0 <= stop[0] < 2.0, stop
+    paused = (tr.t > stop[0]) & (tr.t < 2.0)
+    assert paused.any() and np.all(tr.v[paused, 2] == 0.0)
+    assert np.any(tr.v[tr.t > 2.1, 2] != 0.0)  # commanded again
+    assert not any(e["kind"] == "agent_lost" for e in events)  # alive all along
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_restarted_agent_rejoins_through_the_run_state(tmp_path, mode):
+    sc = _faulted({"at": 1.0, "kind": "restart_agent", "robot": 1})
+    seen: list[Any] = []
+
+    def grab(now, world, agents, leader):
+        if not seen or seen[-1] is not agents[1]:
+            seen.append(agents[1])
+
+    run_inproc(sc, RunSettings(mode=mode, **FAST), tmp_path, hook=grab)
+    tr, _ = load_record(tmp_path)
+    events = read_events(tmp_path)
+    assert _fault_events(tmp_path) == [("fault", 1.0)]
+    assert any(e["kind"] == "agent_lost" and e["robot"] == 1 for e in events)
+    assert len(seen) == 2 and seen[1].started and seen[1].stats.computes > 0
+    assert seen[1].next_step > 0 or mode == "realtime"
+    assert np.any(tr.v[tr.t > 1.5, 1] != 0.0)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_killed_and_restarted_leader(tmp_path, mode):
+    raw = small_raw(n=3, duration=5.0, dt=0.02)
+    raw["faults"] = [{"at": 1.0, "kind": "kill_leader"}, {"at": 3.0, "kind": "restart_leader"}]
+    sc = parse_scenario(raw)
+    run_inproc(sc, RunSettings(mode=mode, **FAST), tmp_path)
+    tr, _ = load_record(tmp_path)
+    events = read_events(tmp_path)
+    assert _fault_events(tmp_path) == [("fault", 1.0), ("fault", 3.0)]
+    lost = [e["t"] for e in events if e["kind"] == "leader_lost"]
+    assert lost == [1.0], lost  # and none at the run's normal end
+    gap = (tr.t > 1.2) & (tr.t < 3.0)
+    assert tr.frozen[gap].all()  # no leader: every agent holds its reference
+    assert np.ptp(tr.leader[gap, 0]) == 0.0  # nobody publishes the leader
+    assert np.ptp(tr.leader[tr.t > 3.2, 0]) > 0.0  # the fresh leader does
+
+
+def test_lockstep_runs_with_process_faults_are_deterministic(tmp_path):
+    raw = small_raw(n=4, duration=4.0, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.5, "kind": "stop_agent", "robot": 2, "duration": 0.5},
+        {"at": 1.0, "kind": "kill_agent", "robot": 0},
+        {"at": 1.5, "kind": "restart_agent", "robot": 3},
+        {"at": 2.0, "kind": "kill_leader"},
+        {"at": 2.5, "kind": "restart_leader"},
+    ]
+    sc = parse_scenario(raw)
+    worlds = [run_inproc(sc, RunSettings(mode="lockstep", **FAST), tmp_path / k) for k in "ab"]
+    a, _ = load_record(tmp_path / "a")
+    b, _ = load_record(tmp_path / "b")
+    for f in ("pose", "v", "w", "frozen", "leader"):
+        assert np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True), f
+    assert _fault_events(tmp_path / "a") == _fault_events(tmp_path / "b")
+    assert len(_fault_events(tmp_path / "a")) == 6  # five faults and the stop's end
+    # the stopped agent cost step timeouts: the metrics say so
+    assert worlds[0].metrics["deterministic"] is False and worlds[0].step_timeouts > 0
+
+
+def test_a_reported_fault_must_name_a_process_fault():
+    raw = small_raw(n=3)
+    raw["faults"] = [
+        {"at": 1.0, "kind": "partition", "duration": 1.0, "robots": [0]},
+        {"at": 2.0, "kind": "kill_agent", "robot": 1},
+    ]
+    faults = parse_scenario(raw).faults
+    assert read_fault_report(fault_report(1, "begin").params, faults) == (faults[1], "begin")
+    for params in (
+        fault_report(0, "begin").params,  # worldsim records network faults itself
+        fault_report(1, "end").params,  # only a stop has an end
+        {"index": 7, "edge": "begin"},
+        {"index": True, "edge": "begin"},
+    ):
+        with pytest.raises(ValueError):
+            read_fault_report(params, faults)
+    assert robots_of_mask(robots_mask({0, 3, 999})) == {0, 3, 999}
+    assert robots_of_mask("zz") is None and robots_of_mask(5) is None
+    assert len(robots_mask(set(range(1000)))) <= 256
+
+
+def test_without_an_executor_no_process_fault_is_recorded(tmp_path):
+    """As under docker compose: nobody carries out the faults, so none is recorded."""
+    from zenform.nodes.world import WorldNode
+    from zenform.transport.memory import InMemoryBus
+    from zenform.transport.wire import Keys
+
+    raw = small_raw(n=2, duration=0.2, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.02, "kind": "kill_agent", "robot": 1},
+        {"at": 0.04, "kind": "cut_pose_feed", "robot": 0, "duration": 0.02},
+    ]
+    sc = parse_scenario(raw)
+    world = WorldNode(InMemoryBus(), Keys("zenform/x"), sc, RunSettings(mode="realtime"), tmp_path)
+    world.start(0.0)
+    world.poll(0.0)
+    world.poll(100.0)  # start without anyone
+    now = world.wall0
+    while not world.done and now < world.wall0 + 10:
+        world.tick(now)
+        world.poll(now)
+        now += sc.dt
+    assert _fault_events(tmp_path) == [("fault", 0.04), ("fault_end", 0.06)]
+
+
+def test_lockstep_does_not_wait_for_a_robot_absent_at_the_start(tmp_path):
+    sc = parse_scenario(small_raw(n=4, duration=2.0, dt=0.02))
+    settings = RunSettings(mode="lockstep", start_timeout=1.0)
+    world = run_inproc(sc, settings, tmp_path, robots=[0, 1, 2])
+    assert world.done and world.step == sc.n_steps
+    assert world.step_timeouts == 0
+    assert world.metrics["deterministic"] is True
+    events = read_events(tmp_path)
+    assert [e["robots"] for e in events if e["kind"] == "start_without"] == [[3]]
+    assert not any(e["kind"] == "step_timeout" for e in events)
+    tr, _ = load_record(tmp_path)
+    assert np.all(tr.v[:, 3] == 0.0) and np.any(tr.v[:, 0] != 0.0)
+    assert all(s["waits_timed_out"] == 0 for s in world.summaries.values())
+
+
+def test_realtime_first_row_is_not_nan_and_no_leader_lost_at_the_end(tmp_path):
+    sc = parse_scenario(small_raw(n=3, duration=2.0, dt=0.02))
+    world = run_inproc(sc, RunSettings(mode="realtime"), tmp_path)
+    tr = np.load(tmp_path / "trajectory.npz")
+    assert not np.isnan(tr["leader"]).any() and not np.isnan(tr["desired"]).any()
+    # row 0 holds the first value heard
+    assert np.array_equal(tr["leader"][0], tr["leader"][1])
+    kinds = [e["kind"] for e in read_events(tmp_path)]
+    assert "leader_lost" not in kinds and "agent_lost" not in kinds
+    assert world.metrics["deterministic"] is False  # realtime never is
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["deterministic"] is False
+
+
+def test_a_typo_inside_robots_ring_is_named():
+    raw = small_raw(n=3)
+    raw["robots"]["ring"] = {"raduis": 4.0, "count": 3}
+    with pytest.raises(ScenarioError, match=r"robots\.ring\.raduis: unknown key"):
+        parse_scenario(raw)
+
+
+@pytest.mark.zenoh
+def test_zenform_run_lockstep_without_one_robot(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=4, duration=1.0, dt=0.02)))
+    out = tmp_path / "run"
+    args = [str(f), "--out", str(out), "--run-mode", "lockstep", "--robots", "0-2"]
+    args += ["--start-timeout", "5", "--quiet", "--no-rerun", "--no-report"]
+    code, log = finish_run(launch_run(args), 180)
+    assert code == 0, log
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["step_timeouts"] == 0 and m["deterministic"] is True, m
+    events = read_events(out)
+    assert [e["robots"] for e in events if e["kind"] == "start_without"] == [[3]]
+    assert "leader_lost" not in [e["kind"] for e in events]
