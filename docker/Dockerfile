@@ -8,7 +8,7 @@
 # runtime, no compilers) → netem (base + iproute2) and runtime (base, the
 # default because it is the last stage).
 
-FROM python:3.11-slim AS builder
+FROM python:3.11.11-slim-bookworm AS builder
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
 WORKDIR /src
 COPY pyproject.toml README.md ./
@@ -21,7 +21,7 @@ COPY launch/ launch/
 RUN pip wheel . -w /wheels
 
 
-FROM python:3.11-slim AS base
+FROM python:3.11.11-slim-bookworm AS base
 ENV PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \

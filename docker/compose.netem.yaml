@@ -1,4 +1,5 @@
-# Override: every agent's egress through tc netem (delay, jitter, loss).
+# Override: every agent's egress through tc netem (delay, jitter, loss; over Zenoh's TCP
+# a lost segment is retransmitted: loss shows as delay, not as lost messages).
 #
 #   docker compose -f docker/compose.yaml -f docker/compose.netem.yaml up --scale agent=15
 #   NETEM_DELAY=100ms NETEM_JITTER=20ms NETEM_LOSS=1% docker compose -f ... up --scale agent=15

@@ -41,7 +41,7 @@ services:
       worldsim ${ZENFORM_SCENARIO:-/opt/zenform/scenarios/paper.toml}
       --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
-      --mode client --connect tcp/router:7447 --congestion drop
+      --mode client --connect tcp/router:7447 --congestion drop --batch
       --out /data/${ZENFORM_RUN:-run}
       --run-mode realtime --speed ${ZENFORM_SPEED:-1}
       --start-timeout 180
@@ -59,7 +59,7 @@ services:
       leader ${ZENFORM_SCENARIO:-/opt/zenform/scenarios/paper.toml}
       --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
-      --mode client --connect tcp/router:7447 --congestion drop
+      --mode client --connect tcp/router:7447 --congestion drop --batch
     depends_on:
       router:
         condition: service_healthy
@@ -72,7 +72,7 @@ services:
       ${ZENFORM_SCENARIO:-/opt/zenform/scenarios/paper.toml}
       --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
-      --mode client --connect tcp/router:7447 --congestion drop
+      --mode client --connect tcp/router:7447 --congestion drop --batch
       --ready-timeout 180
     depends_on:
       router:

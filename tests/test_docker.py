@@ -361,6 +361,8 @@ def test_the_nodes_form_one_run(tmp_path):
             assert m and m[1] == "router" and int(m[2]) in ports, endpoint
     world = parsed["worldsim"]
     assert world.run_mode == "realtime" and world.congestion == "drop"
+    # batched as `zenform run` is in realtime, so latencies compare with the README's
+    assert all(n.batch for n in nodes)
     assert str(world.out).startswith("/data/"), "results go to the `runs` volume at /data"
     assert parsed["agent"].robot == 2 and parsed["netem:agent"].robot == 2  # zenform-agent-3
 
@@ -488,7 +490,8 @@ def test_netem_entrypoint_stops_when_tc_fails(tmp_path):
 
 def test_dockerfile_builder_makes_wheels():
     builder = dockerfile_stages()[0]
-    assert re.fullmatch(r"python:3\.11-slim", builder["from"])
+    # an exact tag: a rebuild gets the same Python and Debian release
+    assert re.fullmatch(r"python:3\.11\.\d+-slim-bookworm", builder["from"])
     runs = [rest for instr, rest in builder["instr"] if instr == "RUN"]
     assert any(re.search(r"pip wheel \. (-w|--wheel-dir) /wheels", r) for r in runs), runs
 
@@ -496,7 +499,7 @@ def test_dockerfile_builder_makes_wheels():
 @pytest.mark.parametrize("target", [None, "netem"], ids=["default", "netem"])
 def test_dockerfile_image(target):
     chain = stage_chain(target)
-    assert re.fullmatch(r"python:3\.\d+-slim(-\w+)?", chain[0]["from"]), chain[0]["from"]
+    assert re.fullmatch(r"python:3\.\d+\.\d+-slim-\w+", chain[0]["from"]), chain[0]["from"]
     assert all(s["name"] != "builder" for s in chain), "the builder is not part of the image"
     users = chain_instr(chain, "USER")
     assert users and users[-1].split(":")[0] not in {"root", "0"}, users
