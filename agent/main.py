@@ -51,7 +51,15 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
             return 1
         print(f"agent: claimed robot {robot}", file=sys.stderr, flush=True)
     # the run's settings arrive in worldsim's start message; these are placeholders
-    node = AgentNode(bus, Keys(ns.namespace), sc, robot, RunSettings(), viz=open_viz(ns))
+    node = AgentNode(
+        bus,
+        Keys(ns.namespace),
+        sc,
+        robot,
+        RunSettings(),
+        viz=open_viz(ns),
+        run_token=ns.run_token,
+    )
     deadline = time.monotonic() + ns.ready_timeout
     while not node.start(obstacle_timeout=1.0):
         if stop.is_set() or time.monotonic() > deadline:

@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import ipaddress
 import json
+import math
 import re
 import shutil
 import signal
@@ -372,6 +373,10 @@ def run(ns: argparse.Namespace) -> int:
     congestion = "block" if ns.run_mode == "lockstep" else "drop"
     batch = ns.batch if ns.batch is not None else ns.run_mode == "realtime"
     common = _node_args(ns, namespace, connect, congestion, batch)
+    # only worldsim may start, stop or report on the run: its control messages carry
+    # this token and every other process drops those without it (zenform/transport/wire.py)
+    run_token = uuid.uuid4().hex
+    common += ["--run-token", run_token]
 
     world_args = [
         *common,
@@ -388,9 +393,19 @@ def run(ns: argparse.Namespace) -> int:
 
     def on_status(key: str, payload: bytes) -> None:
         msg = safe_decode(payload, Control, key)
-        if msg is not None and msg.command == "status":
-            with lock:
-                status.update(msg.params)
+        if msg is None or msg.command != "status" or msg.params.get("run_token") != run_token:
+            return
+        # the progress display does arithmetic on these: numbers only, finite
+        good = {
+            k: v
+            for k, v in msg.params.items()
+            if k != "run_token"
+            and not isinstance(v, bool)
+            and isinstance(v, int | float)
+            and math.isfinite(v)
+        }
+        with lock:
+            status.update(good)
 
     sub = router.subscribe(keys.status(), on_status)
     children: list[Child] = []

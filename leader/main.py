@@ -25,7 +25,9 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     stop = stop_on_signals()
     bus = open_node_bus(ns, conf)
     # the run's settings arrive in worldsim's start message; these are placeholders
-    node = LeaderNode(bus, Keys(ns.namespace), sc, RunSettings(), viz=open_viz(ns))
+    node = LeaderNode(
+        bus, Keys(ns.namespace), sc, RunSettings(), viz=open_viz(ns), run_token=ns.run_token
+    )
     node.start()
     return run_node(
         node, bus, stop, period=node.tick_period, anchor=node.anchor, finished=lambda: node.stopped

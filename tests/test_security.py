@@ -554,7 +554,7 @@ def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
     )
     runs = {}
     for name, extra in (("open", []), ("secure", ["--secure", str(sec)])):
-        out = tmp_path / name
+        out = tmp_path / f"run-{name}"
         args = [str(f), "--out", str(out), "--run-mode", "lockstep", "--quiet", "--no-report"]
         code, log = finish_run(launch_run([*args, "--no-rerun", *extra]), 180)
         assert code == 0, log[-2000:]

@@ -50,6 +50,7 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
         expected=expected,
         report=not ns.no_report,
         viz=viz,
+        run_token=ns.run_token,
     )
 
     def keep_recording() -> None:

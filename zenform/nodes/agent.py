@@ -31,9 +31,11 @@ from zenform.nodes.interest import Cell, interest_of
 from zenform.outputs.histogram import Histogram
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
+    NO_ROBOT,
     Command,
     Control,
     DropCounter,
+    GapCounter,
     Keys,
     LeaderState,
     Obstacles,
@@ -42,9 +44,13 @@ from zenform.transport.wire import (
     WireError,
     decode,
     encode,
+    from_future,
+    future_window,
     safe_decode,
+    token_ok,
 )
 
+SUMMARY_ITEMS = 64  # wire.MAX_TELEMETRY_ITEMS: the summary's per-link entries fill what is left
 FOLLOW_QUANTUM = 0.05  # m: re-choose the subscribed cells after moving this far
 _Q2 = FOLLOW_QUANTUM**2
 
@@ -87,6 +93,7 @@ class AgentNode:
         robot: int,
         settings: RunSettings,
         viz: Any = None,
+        run_token: str | None = None,
     ) -> None:
         if not 0 <= robot < sc.n_robots:
             raise ValueError(f"robot {robot}: expected an id in 0..{sc.n_robots - 1}")
@@ -94,6 +101,9 @@ class AgentNode:
         self.inbox = Inbox()
         self.subs = Subscriptions(bus)
         self.drops = DropCounter()
+        self.run_token = run_token  # control messages without it are dropped (wire.py)
+        self.start_step = 0  # worldsim's step when the start was sent (a late joiner's clock)
+        self.gaps = GapCounter()  # lockstep: odometry, poses, leader states lost
         self.stats = AgentStats()
         self.odom: _Heard | None = None
         self.leader: _Heard | None = None
@@ -277,9 +287,24 @@ class AgentNode:
         if kind == "leader_alive":
             self.leader_alive = bool(payload)
             return
+        if kind in ("odom", "pose", "leader"):
+            self._input(kind, key, payload, now)
+        elif kind == "control":
+            self._control(key, payload, now)
+
+    def _current_step(self, now: float) -> int:
+        """This agent's own idea of the run's step, for the future window."""
+        if self.settings.mode == "lockstep" or not self.started:
+            return max(self.arrived_odom, self.start_step)
+        return max(self.start_step, int(self._run_time(now) / self.sc.dt))
+
+    def _input(self, kind: str, key: str, payload: Any, now: float) -> None:
+        """Own odometry, a neighbour's pose or the leader's state."""
+        window = future_window(self.sc.dt, self.settings.speed)
+        current = self._current_step(now)
         if kind == "odom":
             msg = safe_decode(payload, Pose, key, self.drops)
-            if msg is None:
+            if msg is None or from_future(msg.step, current, window, self.drops):
                 return
             self.arrived_odom = max(self.arrived_odom, msg.step)
             self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
@@ -288,7 +313,7 @@ class AgentNode:
             if j == self.i:
                 return
             msg = safe_decode(payload, Pose, key, self.drops)
-            if msg is None:
+            if msg is None or from_future(msg.step, current, window, self.drops):
                 return
             if not 0 <= msg.robot < self.sc.n_robots:
                 self.drops.count("unknown_robot")
@@ -304,30 +329,36 @@ class AgentNode:
             self._deliver(self.net.admit("neighbour_pose", msg.robot, item, msg.step, now), now)
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
-            if msg is None:
+            if msg is None or from_future(msg.step, current, window, self.drops):
                 return
             self.arrived_leader = max(self.arrived_leader, msg.step)
             self._deliver(self.net.admit("leader", None, ("leader", msg), msg.step, now), now)
-        elif kind == "control":
-            msg = safe_decode(payload, Control, key, self.drops)
-            if msg is None:
+
+    def _control(self, key: str, payload: Any, now: float) -> None:
+        """worldsim's start / stop; a message without the run token is not worldsim's."""
+        msg = safe_decode(payload, Control, key, self.drops)
+        if msg is None or not token_ok(msg.params, self.run_token, self.drops):
+            return
+        if msg.command == "start":
+            start = accept_start(msg.params, f"agent {self.i}", self.drops)
+            if start is None:
                 return
-            if msg.command == "start":
-                start = accept_start(msg.params, f"agent {self.i}", self.drops)
-                if start is None:
-                    return
-                (self.settings, self.wall0), self.started = start, True
-                self.net.mode = self.settings.mode
-                # an impaired network delays from the true arrival: keep its stamps
-                realtime = self.settings.mode == "realtime"
-                if realtime and self.net.perfect and not self._inputs_deferred:
-                    self._subscribe_inputs(deferred=True)
-            elif msg.command == "stop":
-                self._stop(now)
+            (self.settings, self.wall0), self.started = start, True
+            self.start_step = max(self.start_step, msg.step)
+            self.net.mode = self.settings.mode
+            # an impaired network delays from the true arrival: keep its stamps
+            realtime = self.settings.mode == "realtime"
+            if realtime and self.net.perfect and not self._inputs_deferred:
+                self._subscribe_inputs(deferred=True)
+        elif msg.command == "stop":
+            self._stop(now)
 
     def _deliver(self, items: list[tuple[str, Any]], now: float) -> None:
         """Take in messages the (impaired) network has delivered; never step back."""
+        lockstep = self.settings.mode == "lockstep"
         for kind, msg in items:
+            if lockstep:  # one message per step and sender: a gap is a loss
+                self.gaps.see(kind, NO_ROBOT if kind != "pose" else msg.robot, msg.step)
             if kind == "odom":
                 if self.odom is None or msg.step >= self.odom.msg.step:
                     self.odom = _Heard(msg, now)
@@ -602,6 +633,16 @@ class AgentNode:
             for q in ("p50", "p99", "max"):
                 if h[q] is not None:
                     values[f"{name}_{q}"] = float(h[q])
+        values["ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
+        for reason, n in sorted(self.drops.snapshot().items()):
+            values[f"drop_{reason}"] = n
+        values["lost_total"] = self.gaps.total()
+        for kind, n in sorted(self.gaps.per_kind().items()):
+            values[f"lost_{kind}"] = n
+        # per link (sender → this robot), the worst first, as many as the summary holds
+        links = sorted(self.gaps.lost.items(), key=lambda kv: (-kv[1], kv[0]))
+        for (kind, j), n in links[: max(0, SUMMARY_ITEMS - len(values))]:
+            values[f"lost_{kind}_from_{'leader' if j == NO_ROBOT else j}"] = n
         step = self.odom.msg.step if self.odom else 0
         return Telemetry(robot=self.i, step=step, t=self._sim_time(now), values=values)
 

@@ -7,6 +7,7 @@ the plan (zenform.law.leader), so it is the reference simulator's to the bit.
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from zenform.config.scenario import Scenario
@@ -20,18 +21,33 @@ from zenform.transport.wire import (
     Keys,
     LeaderState,
     encode,
+    from_future,
+    future_window,
     safe_decode,
+    token_ok,
 )
+
+_log = logging.getLogger(__name__)
 
 
 class LeaderNode:
     def __init__(
-        self, bus: Bus, keys: Keys, sc: Scenario, settings: RunSettings, viz: Any = None
+        self,
+        bus: Bus,
+        keys: Keys,
+        sc: Scenario,
+        settings: RunSettings,
+        viz: Any = None,
+        run_token: str | None = None,
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
         self.inbox = Inbox()
         self.subs = Subscriptions(bus)
+        # every drop by reason, clock garbage included; logged at close (the
+        # leader has no telemetry stream of its own)
         self.drops = DropCounter()
+        self.run_token = run_token  # control messages without it are dropped (wire.py)
+        self.step = 0  # the newest clock step answered, or the start's (a late joiner)
         self.started = False
         self.stopped = False
         self.wall0 = 0.0
@@ -48,6 +64,8 @@ class LeaderNode:
             self.inbox.put("control", self.keys.control(), data)
 
     def close(self) -> None:
+        if self.drops.total:
+            _log.warning("leader: dropped messages by reason %s", self.drops.snapshot())
         self.subs.close()
         if self.viz is not None:
             self.viz.close()
@@ -59,18 +77,25 @@ class LeaderNode:
     def _handle(self, kind: str, key: str, payload: Any) -> None:
         if kind == "control":
             msg = safe_decode(payload, Control, key, self.drops)
-            if msg is None:
+            if msg is None or not token_ok(msg.params, self.run_token, self.drops):
                 return
             if msg.command == "start":
                 start = accept_start(msg.params, "leader", self.drops)
                 if start is None:
                     return
                 (self.settings, self.wall0), self.started = start, True
+                self.step = max(self.step, msg.step)
             elif msg.command == "stop":
                 self.stopped = True
-        elif kind == "clock" and self.settings.mode == "lockstep":
+        elif kind == "clock":  # decoded in realtime too: garbage is counted
             msg = safe_decode(payload, Clock, key, self.drops)
-            if msg is not None and msg.running:
+            if msg is None or self.settings.mode != "lockstep":
+                return
+            window = future_window(self.sc.dt, self.settings.speed)
+            if from_future(msg.step, self.step, window, self.drops):
+                return
+            if msg.running:
+                self.step = max(self.step, msg.step)
                 self.publish(msg.step, msg.t)
 
     def publish(self, step: int, t: float) -> None:

@@ -72,6 +72,12 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
         help="let Zenoh batch puts (≤1 ms added delay, far fewer wake-ups; "
         "the launcher uses it in realtime) instead of sending each at once",
     )
+    p.add_argument(
+        "--run-token",
+        default=None,
+        help="the run's token (the launcher draws one): worldsim puts it in its control "
+        "messages, the others drop control messages without it",
+    )
     add_secure_arg(p)
     p.add_argument(
         "--identity",

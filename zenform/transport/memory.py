@@ -76,6 +76,7 @@ class InMemoryHub:
         # expression on every publish dominated in-memory runs. Cleared whenever
         # a subscription comes or goes.
         self._routes: dict[str, list[_Entry]] = {}
+        self.ring_overflow = 0  # samples a full deferred ring dropped (its oldest), all handles
 
     def client(self) -> InMemoryBus:
         """A new bus handle on this hub (like a new Zenoh session)."""
@@ -117,6 +118,7 @@ class InMemoryBus:
         self._closed = False
         self._mine: list[_Entry] = []
         self._my_tokens: list[_Entry] = []
+        self.ring_overflow = 0  # samples this handle's full deferred rings dropped
 
     @classmethod
     def create_hub(cls, *, strict: bool = True) -> InMemoryHub:
@@ -172,7 +174,11 @@ class InMemoryBus:
             if s.closed:
                 continue
             if s.ring is not None:
-                s.ring.append((key, data))  # a full ring drops its oldest
+                if len(s.ring) == s.ring.maxlen:  # a full ring drops its oldest: counted
+                    with hub._lock:
+                        s.owner.ring_overflow += 1
+                        hub.ring_overflow += 1
+                s.ring.append((key, data))
             else:
                 hub._call(s.fn, key, data)
 

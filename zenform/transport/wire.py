@@ -51,6 +51,24 @@ float is expected (some encoders shrink 0.0 to 0), a bool never is.
 `decode` validates everything and raises `WireError` naming the field and the
 bad value; `safe_decode` never raises on bad input and counts the drop reason
 in a `DropCounter` instead.
+
+What a receiver checks beyond the schema
+----------------------------------------
+* Steps from the future: a message whose step is more than `future_window`
+  steps ahead of the receiver's own current step is dropped (reason
+  "future"), so one message stamped 2^63 - 1 cannot be kept forever while
+  every later real one is dropped as older.
+* The run token: the launcher draws a random token per run and hands it to
+  worldsim, the leader and the agents (``--run-token``); worldsim puts it in
+  every control and status message (params["run_token"]) and receivers drop a
+  control message without it (reason "token"). This keeps a stray or
+  hostile "stop" on an open network from halting a run; it is no
+  authentication (it travels in clear): `--secure` is the answer to a
+  hostile network, where the ACL lets only worldsim publish control.
+* Lost messages are counted from `step` gaps on the streams that carry
+  exactly one message per step (lockstep odometry, poses, leader states and
+  commands), per kind and per sender → receiver link; no sequence number is
+  added to the wire for it.
 """
 
 from __future__ import annotations
@@ -92,6 +110,47 @@ RANGE = "range"  # id, step, length or value out of its range
 ID_MISMATCH = "id_mismatch"  # the message's robot id is not the key's
 INTERNAL = "internal"  # an unexpected exception inside decode (a bug)
 REASONS = (OVERSIZE, MALFORMED, VERSION, KIND, SHAPE, TYPE, NONFINITE, RANGE, ID_MISMATCH, INTERNAL)
+# Drop reasons of the receivers' own checks (not of decode).
+FUTURE = "future"  # a step too far ahead of the receiver's clock (see future_window)
+TOKEN = "token"  # a control message without the run's token
+
+FUTURE_SECONDS = 2.0  # simulation seconds a message may be ahead, times max(1, speed)
+TOKEN_PARAM = "run_token"  # the params key of the run token in control messages
+
+
+def future_window(dt: float, speed: float = 1.0) -> int:
+    """How many steps ahead of a receiver's current step a message may be.
+
+    FUTURE_SECONDS of simulation time, stretched by the speed in realtime
+    (wall clocks of two processes agree to a fraction of a wall second, which
+    is `speed` simulation seconds); in lockstep senders are at most a step
+    or two ahead, so the window is only a bound on the damage of a forged
+    message (it is overtaken within the window).
+    """
+    return max(4, math.ceil(FUTURE_SECONDS * max(1.0, speed) / dt))
+
+
+def from_future(step: int, current: int, window: int, counter: DropCounter | None = None) -> bool:
+    """True (and counted as FUTURE) if `step` is more than `window` ahead of `current`."""
+    if step <= max(current, 0) + window:
+        return False
+    if counter is not None:
+        counter.count(FUTURE, f"step = {step}: more than {window} ahead of {current}")
+    return True
+
+
+def with_token(params: Mapping[str, Any], token: str | None) -> dict[str, Any]:
+    """`params` with the run token added (unchanged without one)."""
+    return {**params, TOKEN_PARAM: token} if token else dict(params)
+
+
+def token_ok(params: Mapping[str, Any], token: str | None, counter: DropCounter | None) -> bool:
+    """A receiver's check of a control message's token (any message passes with no token set)."""
+    if not token or params.get(TOKEN_PARAM) == token:
+        return True
+    if counter is not None:
+        counter.count(TOKEN, "control message without the run token")
+    return False
 
 
 class WireError(ValueError):
@@ -842,3 +901,36 @@ def safe_decode(
     if counter is not None:
         counter.ok()
     return msg
+
+
+class GapCounter:
+    """Messages lost on streams of one message per step, counted from step gaps.
+
+    `see(kind, sender, step)` for every message used; a step more than one
+    past the newest seen of that (kind, sender) counts the steps between as
+    lost, an older or repeated one counts nothing (the gap it fills was
+    counted: reordering shows as loss). The first message of a link sets its
+    start, so a receiver that joined late counts nothing it never expected.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, int], int] = {}
+        self.lost: dict[tuple[str, int], int] = {}
+
+    def see(self, kind: str, sender: int, step: int) -> None:
+        k = (kind, sender)
+        last = self._last.get(k)
+        if last is None or step > last:
+            self._last[k] = step
+            if last is not None and step > last + 1:
+                self.lost[k] = self.lost.get(k, 0) + step - last - 1
+
+    def per_kind(self) -> dict[str, int]:
+        """Lost messages per kind, 0 for a kind heard without loss."""
+        out: dict[str, int] = {kind: 0 for kind, _ in self._last}
+        for (kind, _), n in self.lost.items():
+            out[kind] += n
+        return out
+
+    def total(self) -> int:
+        return sum(self.lost.values())

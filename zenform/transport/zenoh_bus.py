@@ -112,6 +112,11 @@ class ZenohBus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: set[_Declared] = set()
         self._rings: dict[_Declared, tuple[Any, Callable[[Any], None], int]] = {}
+        # pumps that found a deferred ring full: zenoh's RingChannel overwrites its
+        # oldest sample without telling, so this counts the times samples may have
+        # been lost, not how many (the step gaps of zenform.transport.wire.GapCounter
+        # count those on the streams of one message per step)
+        self.ring_overflow = 0
 
     # -- plumbing
     @property
@@ -211,6 +216,7 @@ class ZenohBus:
         n = 0
         for d, (sub, on_sample, size) in rings:
             # at most two ringfuls: a publisher faster than us cannot keep us here
+            got = 0
             for _ in range(2 * size):
                 if d._done:
                     break
@@ -218,7 +224,10 @@ class ZenohBus:
                 if sample is None:
                     break
                 on_sample(sample)
-                n += 1
+                got += 1
+            if got >= size:
+                self.ring_overflow += 1
+            n += got
         return n
 
     # -- query/reply

@@ -34,17 +34,22 @@ from zenform.outputs.recording import Recorder, load_record
 from zenform.outputs.results import write_json, write_results
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
+    NO_ROBOT,
     Clock,
     Command,
     Control,
     DropCounter,
+    GapCounter,
     Keys,
     LeaderState,
     Obstacles,
     Pose,
     Telemetry,
     encode,
+    from_future,
+    future_window,
     safe_decode,
+    with_token,
 )
 
 WAITING, RUNNING, DRAINING, DONE = "waiting", "running", "draining", "done"
@@ -67,8 +72,10 @@ class WorldNode:
         report: bool = True,
         viz: Any = None,
         viz_period: float = 0.1,
+        run_token: str | None = None,
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
+        self.run_token = run_token  # put in every control / status message (wire.py)
         self.out = Path(out)
         self.n = sc.n_robots
         self.expected = set(range(self.n)) if expected is None else set(expected)
@@ -78,7 +85,9 @@ class WorldNode:
         self.recorder = Recorder(self.out, self.n)
         self.net = NetFilter(sc, "world", settings.mode)
         self.faults = sc.faults
-        self.physics = Physics(sc.poses, sc.dt)
+        self.physics = Physics(sc.poses, sc.dt, sc.control.v_max, sc.control.w_max)
+        self._clamping: set[int] = set()  # robots whose last command was clamped
+        self.gaps = GapCounter()  # lockstep commands and leader states lost
         # lockstep's watchdog counts steps of simulation time, realtime's wall seconds
         self.watchdog = Watchdog(self.n, settings.watchdog, sc.dt, settings.mode == "lockstep")
         self.slots = Slots(self.expected)
@@ -87,7 +96,7 @@ class WorldNode:
         self.status = Status()
         self.view = LiveView(viz, sc, viz_period)
         self.arrived_cmd = np.full(self.n, -1, dtype=np.int64)  # before impairment
-        self._start_msg: bytes | None = None
+        self._start_params: dict[str, Any] | None = None
         self.tel_step = np.full(self.n, -1, dtype=np.int64)
         self.tel_values: list[dict[str, Any]] = [{} for _ in range(self.n)]
         self.leader = np.full(3, np.nan)
@@ -155,7 +164,7 @@ class WorldNode:
         reply = encode(Obstacles(step=0, t=0.0, obstacles=obstacles))
         self.subs.add(self.bus.queryable(k.obstacles(), lambda key, payload: reply))
         # a process (re)started mid-run asks how the run goes: the start message
-        self.subs.add(self.bus.queryable(k.run_state(), lambda key, payload: self._start_msg))
+        self.subs.add(self.bus.queryable(k.run_state(), self._run_state))
         self.subs.add(self.bus.queryable(k.slots(), self._claim))
         # commands are stamped on arrival (sense→act); in realtime the side
         # streams wait in rings for the next tick, with no wake-up per sample
@@ -187,7 +196,7 @@ class WorldNode:
         if self.phase in (DRAINING, DONE):
             return
         self._event(self.step * self.sc.dt, "run_interrupted", reason=reason)
-        self.bus.publish(self.keys.control(), encode(Control(command="stop")))
+        self.bus.publish(self.keys.control(), self._control("stop"))
         self.phase, self.phase_since = DRAINING, now
 
     # --- input --------------------------------------------------------------------
@@ -207,6 +216,21 @@ class WorldNode:
             if not waiting_for or now - self.phase_since > self.drain_timeout:
                 self._finish(now)
 
+    def _control(self, command: str, params: dict[str, Any] | None = None, step: int = 0) -> bytes:
+        """A control message of this run, with its token."""
+        p = with_token(params or {}, self.run_token)
+        return encode(Control(command=command, params=p, step=step, t=step * self.sc.dt))
+
+    def _run_state(self, key: str, payload: bytes) -> bytes | None:
+        """The start message while the run is on, stamped with the current step:
+        a process joining late takes its clock from it (the future window)."""
+        if self._start_params is None:
+            return None
+        return self._control("start", self._start_params, step=self.step)
+
+    def _window(self) -> int:
+        return future_window(self.sc.dt, self.settings.speed)
+
     def _claim(self, key: str, payload: bytes) -> bytes | None:
         """Answer a slot claim (on the bus's thread): every claim gets its own slot."""
         msg = safe_decode(payload, Control, None, self.drops)
@@ -219,9 +243,17 @@ class WorldNode:
         return encode(Control(command="slot", params={"robot": robot, "token": token}))
 
     def _latch(self, msg: Command, now: float) -> None:
+        if self.settings.mode == "lockstep":
+            self.gaps.see("command", msg.robot, msg.step)
         if not self.physics.latch(msg, now):
             self.drops.count("stale")
             return
+        # one event per robot per burst of clamped commands; physics counts each
+        if self.physics.last_clamped and msg.robot not in self._clamping:
+            self._clamping.add(msg.robot)
+            self._event(self.step * self.sc.dt, "command_clamped", robot=msg.robot)
+        elif not self.physics.last_clamped:
+            self._clamping.discard(msg.robot)
         if msg.t_sense_wall > 0.0:  # 0: the agent had no odometry to sense from
             self.latencies.add(msg.robot, now - msg.t_sense_wall)
 
@@ -242,12 +274,16 @@ class WorldNode:
             msg = safe_decode(payload, Command, key, self.drops)
             if msg is None or not 0 <= msg.robot < self.n:
                 return
+            if from_future(msg.step, self.step, self._window(), self.drops):
+                return
             self.arrived_cmd[msg.robot] = max(self.arrived_cmd[msg.robot], msg.step)
             for m in self.net.admit("command", msg.robot, msg, msg.step, now):
                 self._latch(m, now)
         elif kind == "telemetry":
             msg = safe_decode(payload, Telemetry, key, self.drops)
             if msg is None or not 0 <= msg.robot < self.n:
+                return
+            if from_future(msg.step, self.step, self._window(), self.drops):
                 return
             i, vals = msg.robot, msg.values
             if vals.get("summary"):
@@ -258,7 +294,11 @@ class WorldNode:
                 self.tel_values[i] = vals
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
-            if msg is not None and msg.step >= self.leader_step:
+            if msg is None or from_future(msg.step, self.step, self._window(), self.drops):
+                return
+            if self.settings.mode == "lockstep":
+                self.gaps.see("leader", NO_ROBOT, msg.step)
+            if msg.step >= self.leader_step:
                 self.leader_step = msg.step
                 self.leader[:] = (msg.x, msg.y, msg.theta)
 
@@ -270,8 +310,8 @@ class WorldNode:
             self._event(0.0, "start_without", robots=missing, leader=self.leader_alive)
         self.wall0 = now + (self.settings.start_delay if self.settings.mode == "realtime" else 0.0)
         params: dict[str, Any] = {**self.settings.to_params(), "wall0": self.wall0}
-        self._start_msg = encode(Control(command="start", params=params))
-        self.bus.publish(self.keys.control(), self._start_msg)
+        self._start_params = params
+        self.bus.publish(self.keys.control(), self._control("start", params))
         self.phase, self.phase_since = RUNNING, now
         self._event(0.0, "run_started", alive=sorted(self.alive))
         if self.settings.mode == "lockstep":
@@ -366,7 +406,7 @@ class WorldNode:
                 self.keys.clock(),
                 encode(Clock(step=self.step, t=self.step * self.sc.dt, running=False)),
             )
-            self.bus.publish(self.keys.control(), encode(Control(command="stop")))
+            self.bus.publish(self.keys.control(), self._control("stop"))
             self.phase, self.phase_since = DRAINING, now
 
     def _event(self, t: float, kind: str, **data: Any) -> None:
@@ -386,12 +426,12 @@ class WorldNode:
             pose=self.physics.pose,
             alive=len(self.alive),
         )
-        self.bus.publish(self.keys.status(), encode(Control(command="status", params=params)))
+        self.bus.publish(self.keys.status(), self._control("status", params))
 
     # --- results ------------------------------------------------------------------
 
     def latency(self) -> dict[str, Any]:
-        return self.latencies.report(
+        lat = self.latencies.report(
             self.summaries,
             mode=self.settings.mode,
             speed=self.settings.speed,
@@ -400,6 +440,22 @@ class WorldNode:
             step_timeouts=self.step_timeouts,
             watchdog_stops=self.watchdog_stops,
         )
+        # what worldsim bounded, and what every receiver counted lost (step gaps)
+        lat["commands_clamped"] = self.physics.clamped
+        lat["command_bounds"] = {"v_max": self.physics.v_max, "w_max": self.physics.w_max}
+        lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
+        lat["worldsim_lost"] = {
+            "per_kind": self.gaps.per_kind(),
+            "per_link": {f"{kind}:{j}->world": n for (kind, j), n in self.gaps.lost.items()},
+        }
+        lost_total = self.gaps.total()
+        for i, a in lat["agents"].items():
+            s = self.summaries.get(int(i), {})
+            a["lost"] = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
+            a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
+            lost_total += int(s.get("lost_total", 0))
+        lat["lost_total"] = lost_total
+        return lat
 
     def _finish(self, now: float) -> None:
         self._event(self.step * self.sc.dt, "run_finished", collisions=self.collisions)
@@ -421,6 +477,8 @@ class WorldNode:
             "dropped_messages": self.drops.total
             + sum(a["dropped_messages"] or 0 for a in lat["agents"].values()),
             "in_range_unheard": lat["in_range_unheard_total"],
+            "lost_messages": lat["lost_total"],
+            "commands_clamped": lat["commands_clamped"],
         }
         self.metrics = write_results(self.out, tr, self.sc, extra_metrics=extra, report=self.report)
         self.phase = DONE

@@ -14,6 +14,12 @@ import numpy as np
 from zenform.law.kinematics import integrate_unicycle
 from zenform.transport.wire import Command
 
+# What a base applies at most when the scenario sets no v_max / w_max: far
+# beyond any robot of this project, small enough that the integrator stays
+# finite (a finite 1e308 m/s times dt overflows it).
+V_BOUND = 100.0  # m/s
+W_BOUND = 100.0  # rad/s
+
 
 class Physics:
     """The true poses of `n` robots and the commands their bases hold.
@@ -24,8 +30,15 @@ class Physics:
     alongside.
     """
 
-    def __init__(self, poses: np.ndarray, dt: float) -> None:
+    def __init__(
+        self, poses: np.ndarray, dt: float, v_max: float = V_BOUND, w_max: float = W_BOUND
+    ) -> None:
         self.pose = np.array(poses, dtype=np.float64)
+        # the bounds every latched command is clamped to (the scenario's, else the physical)
+        self.v_max = min(v_max, V_BOUND)
+        self.w_max = min(w_max, W_BOUND)
+        self.clamped = 0  # commands clamped
+        self.last_clamped = False  # whether the last latched command was
         self.n = len(self.pose)
         self.dt = dt
         self.cmd = np.zeros((self.n, 2))
@@ -41,7 +54,11 @@ class Physics:
         i = msg.robot
         if msg.step < self.cmd_step[i]:
             return False
-        self.cmd[i] = (msg.v, msg.w)
+        v = min(max(msg.v, -self.v_max), self.v_max)
+        w = min(max(msg.w, -self.w_max), self.w_max)
+        self.last_clamped = v != msg.v or w != msg.w
+        self.clamped += self.last_clamped
+        self.cmd[i] = (v, w)
         self.cmd_step[i] = msg.step
         self.desired[i] = (msg.ref_x, msg.ref_y, msg.ref_theta)
         self.frozen[i] = msg.frozen

@@ -1,0 +1,389 @@
+"""Hostile and broken input from a plain client: every node survives, drops and counts it.
+
+Node-level tests run the real nodes on the in-memory bus (a lockstep driver
+like zenform.nodes.inproc's, with the run token) and inject with a sibling
+hub client; the Zenoh tests launch a real run and inject from a plain
+session on its router.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import finish_run, launch_run, small_raw
+from zenform.config.scenario import Scenario, parse_scenario
+from zenform.config.settings import RunSettings
+from zenform.nodes.agent import AgentNode
+from zenform.nodes.inproc import run_inproc
+from zenform.nodes.leader import LeaderNode
+from zenform.nodes.world import WorldNode
+from zenform.nodes.world.physics import V_BOUND
+from zenform.outputs.recording import load_record
+from zenform.transport.memory import InMemoryBus
+from zenform.transport.wire import (
+    MAX_STEP,
+    Clock,
+    Command,
+    Control,
+    Keys,
+    LeaderState,
+    Pose,
+    encode,
+)
+
+NS = "zenform/hostile"
+KEYS = Keys(NS)
+TOKEN = "0123456789abcdef0123456789abcdef"
+
+Inject = Callable[[float, WorldNode, list[AgentNode], LeaderNode, InMemoryBus], None]
+
+
+def _lockstep(
+    sc: Scenario,
+    out: Path,
+    inject: Inject | None = None,
+    token: str | None = TOKEN,
+    settings: RunSettings | None = None,
+) -> tuple[WorldNode, list[AgentNode], LeaderNode]:
+    """A lockstep run of the real nodes in memory, `inject` called every round
+    with a plain client of the hub."""
+    settings = settings or RunSettings(mode="lockstep")
+    hub = InMemoryBus.create_hub()
+    clock = [1000.0]
+    world = WorldNode(hub.client(), KEYS, sc, settings, out, report=False, run_token=token)
+    leader = LeaderNode(hub.client(), KEYS, sc, settings, run_token=token)
+    agents = [
+        AgentNode(hub.client(), KEYS, sc, i, settings, run_token=token) for i in range(sc.n_robots)
+    ]
+    evil = hub.client()
+    nodes: list[Any] = [world, leader, *agents]
+    for node in nodes:
+        node.inbox.clock = lambda: clock[0]
+    world.start(clock[0])
+    leader.start()
+    for a in agents:
+        assert a.start()
+    rounds = 0
+    while not world.done and rounds < 200_000:  # bounded: a stuck run fails below
+        for node in nodes:
+            node.poll(clock[0])
+        if inject is not None:
+            inject(clock[0], world, agents, leader, evil)
+        clock[0] += 1e-4
+        rounds += 1
+    for node in nodes:
+        node.close()
+    assert world.done, "the run did not finish"
+    return world, agents, leader
+
+
+def _scenario(**control: Any) -> Scenario:
+    return parse_scenario(small_raw(n=4, duration=1.5, **control))
+
+
+def _once(at_step: int, fn: Callable[[WorldNode, InMemoryBus], None]) -> Inject:
+    """An injection made once, in the first round where worldsim is at `at_step`."""
+    done = [False]
+
+    def inject(now, world, agents, leader, evil):
+        if not done[0] and world.step == at_step:
+            done[0] = True
+            fn(world, evil)
+
+    return inject
+
+
+def _events(out: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def undisturbed(tmp_path_factory: pytest.TempPathFactory) -> np.ndarray:
+    out = tmp_path_factory.mktemp("undisturbed")
+    _lockstep(_scenario(), out)
+    return load_record(out)[0].pose
+
+
+# --- item 1: a finite command that overflows the integrator ------------------------
+
+
+def test_a_huge_command_is_clamped_to_v_max_and_touches_no_other_robot(tmp_path):
+    sc = _scenario(v_max=2.0)
+    k = 50
+
+    def forge(world, evil):
+        cmd = Command(robot=0, step=world.step, t=world.step * sc.dt, v=1e9, w=1e-5, t_sense_wall=0)
+        evil.publish(KEYS.cmd(0), encode(cmd))
+
+    world, _, _ = _lockstep(sc, tmp_path, _once(k, forge))
+    pose = load_record(tmp_path)[0].pose  # (steps, n, 3)
+    assert np.isfinite(pose).all()
+    moved = np.hypot(*(pose[k + 1, 0, :2] - pose[k, 0, :2]))
+    assert 1.9 * sc.dt < moved <= 2.0 * sc.dt + 1e-12  # the forged command, clamped
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    _lockstep(sc, ref)
+    base = load_record(ref)[0].pose
+    # the others never saw robot 0 come near: their own paths are the undisturbed ones
+    assert np.abs(pose[:, 1:] - base[:, 1:]).max() < 1e-9
+    assert np.abs(pose[: k + 1] - base[: k + 1]).max() == 0.0
+    clamped = [e for e in _events(tmp_path) if e["kind"] == "command_clamped"]
+    assert [e["robot"] for e in clamped] == [0]
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    assert lat["commands_clamped"] == world.physics.clamped >= 1
+    assert lat["command_bounds"]["v_max"] == 2.0
+
+
+def test_a_command_of_1e308_without_v_max_stays_within_the_physical_bound(tmp_path):
+    sc = _scenario()
+    k = 40
+
+    def forge(world, evil):
+        cmd = Command(
+            robot=2, step=world.step, t=world.step * sc.dt, v=1e308, w=1e-5, t_sense_wall=0
+        )
+        evil.publish(KEYS.cmd(2), encode(cmd))
+
+    world, _, _ = _lockstep(sc, tmp_path, _once(k, forge))
+    pose = load_record(tmp_path)[0].pose
+    assert np.isfinite(pose).all()
+    moved = np.hypot(*(pose[k + 1, 2, :2] - pose[k, 2, :2]))
+    assert 0.99 * V_BOUND * sc.dt < moved <= V_BOUND * sc.dt + 1e-9
+    assert world.physics.clamped == 1
+
+
+# --- item 2: a step from the future ----------------------------------------------------
+
+
+@pytest.mark.parametrize("what", ["command", "odom", "pose", "leader", "clock"])
+def test_a_message_stamped_max_step_is_dropped_as_future(tmp_path, undisturbed, what):
+    sc = _scenario()
+
+    def forge(world, evil):
+        big = MAX_STEP
+        if what == "command":
+            m = Command(robot=1, step=big, t=1.0, v=0.5, w=0.0, t_sense_wall=0)
+            evil.publish(KEYS.cmd(1), encode(m))
+        elif what == "odom":
+            evil.publish(KEYS.odom(2), encode(Pose(robot=2, step=big, t=1.0, x=9, y=9, theta=0)))
+        elif what == "pose":
+            evil.publish(KEYS.pose(3), encode(Pose(robot=3, step=big, t=1.0, x=9, y=9, theta=0)))
+        elif what == "leader":
+            m = LeaderState(step=big, t=1.0, x=9.0, y=9.0, theta=0.0, v=0.0, w=0.0)
+            evil.publish(KEYS.leader(), encode(m))
+        else:
+            evil.publish(KEYS.clock(), encode(Clock(step=big, t=1.0, running=True)))
+
+    world, agents, leader = _lockstep(sc, tmp_path, _once(30, forge))
+    pose = load_record(tmp_path)[0].pose
+    assert np.array_equal(pose, undisturbed)  # every later real message was used
+    future = {
+        "command": world.drops["future"],
+        "odom": agents[2].drops["future"],
+        "pose": sum(a.drops["future"] for a in agents if a.i != 3),
+        "leader": world.drops["future"] + sum(a.drops["future"] for a in agents),
+        "clock": leader.drops["future"],
+    }
+    want = {"command": 1, "odom": 1, "pose": 3, "leader": 5, "clock": 1}
+    assert future[what] == want[what]
+
+
+def test_a_step_within_the_window_is_accepted(tmp_path):
+    """The window is a bound, not a filter of everything ahead: a step two
+    ahead of the receiver's is taken (and then overtaken by the real ones)."""
+    sc = _scenario()
+
+    def forge(world, evil):
+        m = LeaderState(step=world.step + 2, t=1.0, x=0.5, y=0.0, theta=0.0, v=0.0, w=0.0)
+        evil.publish(KEYS.leader(), encode(m))
+
+    world, agents, _ = _lockstep(sc, tmp_path, _once(30, forge))
+    assert world.drops["future"] == 0 and all(a.drops["future"] == 0 for a in agents)
+
+
+# --- item 3: strings where numbers belong, and an open stop ----------------------------
+
+
+def test_a_start_with_a_string_wall0_kills_no_one(tmp_path, undisturbed):
+    sc = _scenario()
+
+    def forge(world, evil):
+        m = Control(command="start", params={"wall0": "x", "run_token": TOKEN})
+        evil.publish(KEYS.control(), encode(m))
+
+    _, agents, leader = _lockstep(sc, tmp_path, _once(20, forge))
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
+    assert leader.drops["bad_start"] == 1
+    assert [a.drops["bad_start"] for a in agents] == [1, 1, 1, 1]
+
+
+def test_a_stop_without_the_run_token_halts_no_agent(tmp_path, undisturbed):
+    sc = _scenario()
+    forge = _once(20, lambda w, evil: evil.publish(KEYS.control(), encode(Control(command="stop"))))
+    world, agents, leader = _lockstep(sc, tmp_path, forge)
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
+    assert [a.drops["token"] for a in agents] == [1, 1, 1, 1]
+    assert leader.drops["token"] == 1
+    assert world.step_timeouts == 0  # no agent stopped answering
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    assert all(a["drops"].get("token") == 1 for a in lat["agents"].values())
+
+
+def test_without_a_token_the_same_stop_halts_the_agents(tmp_path, undisturbed):
+    """The check above can fail: with no run token, the open stop is obeyed."""
+    sc = _scenario()
+    forge = _once(20, lambda w, evil: evil.publish(KEYS.control(), encode(Control(command="stop"))))
+    quick = RunSettings(mode="lockstep", step_timeout=0.005)  # fake seconds: a short run
+    world, agents, _ = _lockstep(sc, tmp_path, forge, token=None, settings=quick)
+    assert all(a.stopped and a.stats.computes <= 21 for a in agents)
+    assert world.step_timeouts > 0
+
+
+# --- item 4: floods -------------------------------------------------------------------
+
+
+def test_a_flood_of_clock_garbage_is_counted_by_the_leader(tmp_path, undisturbed):
+    sc = _scenario()
+    flood = 10_000
+
+    def forge(world, evil):
+        for n in range(flood):
+            evil.publish(KEYS.clock(), b"\xc1" + n.to_bytes(4, "little"))
+
+    _, _, leader = _lockstep(sc, tmp_path, _once(25, forge))
+    assert leader.drops["malformed"] == flood
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
+
+
+def test_a_flood_overflowing_the_realtime_rings_is_counted(tmp_path):
+    sc = _scenario()
+    flood = 10_000
+    seen: dict[str, Any] = {}
+
+    def hook(now, world, agents, leader):
+        if "done" not in seen and world.phase == "running" and world.step >= 30:
+            seen["done"] = True
+            evil = world.bus.client()
+            for n in range(flood):
+                evil.publish(KEYS.pose(3), b"\xc1" + n.to_bytes(4, "little"))
+        seen["agents"] = agents
+
+    world = run_inproc(sc, RunSettings(mode="realtime"), tmp_path, namespace=NS, hook=hook)
+    assert world.done and world.recorder.samples == sc.n_steps
+    assert np.isfinite(load_record(tmp_path)[0].pose).all()
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    for i, a in enumerate(seen["agents"]):
+        if i == 3:
+            continue  # its own pose key: it does not decode what it sent
+        malformed = a.drops["malformed"]
+        summary = lat["agents"][str(i)]
+        # each sample of the flood was either decoded (malformed) or pushed out
+        # of the ring (counted); what was pushed out beyond it were real poses
+        assert malformed + a.bus.ring_overflow >= flood
+        assert 0 < malformed < flood
+        assert summary["drops"]["malformed"] == malformed
+
+
+# --- item 5 (issue 11 item 2): counted loss matches injected loss ------------------------
+
+
+def test_counted_pose_loss_matches_the_injected_loss(tmp_path):
+    raw = small_raw(n=4, duration=3.0)
+    raw["network"] = {"kinds": {"neighbour_pose": {"loss": 0.2}}}
+    sc = parse_scenario(raw)
+    world, agents, _ = _lockstep(sc, tmp_path)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    sent = sc.n_steps * (sc.n_robots - 1)  # poses each agent was sent, one per step
+    for a in agents:
+        counted = a.gaps.per_kind()["pose"]
+        # the gaps miss only the losses after a link's last delivered pose
+        assert a.net.lost - 3 * 10 <= counted <= a.net.lost
+        p, sd = 0.2, math.sqrt(0.2 * 0.8 / sent)
+        assert abs(counted / sent - p) < 5 * sd
+        assert lat["agents"][str(a.i)]["lost"]["pose"] == counted
+        links = {k: v for k, v in lat["agents"][str(a.i)]["lost"].items() if "_from_" in k}
+        assert sum(links.values()) == counted and len(links) == 3
+        assert a.gaps.per_kind()["odom"] == 0 and a.gaps.per_kind()["leader"] == 0
+    assert lat["lost_total"] == sum(a.gaps.total() for a in agents) + world.gaps.total()
+    assert world.metrics["lost_messages"] == lat["lost_total"]
+
+
+def test_a_perfect_network_counts_no_loss(tmp_path):
+    world, agents, _ = _lockstep(_scenario(), tmp_path)
+    assert world.gaps.total() == 0 and all(a.gaps.total() == 0 for a in agents)
+    assert world.gaps.per_kind() == {"command": 0, "leader": 0}
+
+
+# --- real Zenoh runs (items 1 and 3) ------------------------------------------------------
+
+
+def _zenoh_scenario(tmp_path: Path) -> Path:
+    import tomli_w
+
+    raw = small_raw(n=3, duration=6.0, dt=0.02, v_max=2.0)
+    path = tmp_path / "sc.toml"
+    path.write_bytes(tomli_w.dumps(raw).encode())
+    return path
+
+
+@pytest.mark.zenoh
+def test_hostile_messages_on_a_real_run(tmp_path):
+    """A 1e308 command, a string wall0, a string status t and an open stop, all
+    from a plain Zenoh client on the run's router: the run finishes, counts them."""
+    from zenform.transport.zenoh_bus import free_tcp_port, make_config, open_bus
+
+    sc_path = _zenoh_scenario(tmp_path)
+    port = free_tcp_port()
+    ns = "zenform/hostile-real"
+    keys = Keys(ns)
+    out = tmp_path / "out"
+    args = [str(sc_path), "--out", str(out), "--namespace", ns, "--run-mode", "lockstep"]
+    args += ["--listen", f"tcp/127.0.0.1:{port}", "--no-rerun", "--no-report", "--quiet"]
+    proc = launch_run(args)
+    try:
+        conf = make_config("client", connect=[f"tcp/127.0.0.1:{port}"], multicast=False)
+        bus = None
+        deadline = time.monotonic() + 60
+        while bus is None and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                bus = open_bus(conf, connect_timeout=2.0)
+            except Exception:
+                time.sleep(0.2)
+        assert bus is not None, "could not reach the run's router"
+        heard: list[int] = []
+        sub = bus.subscribe(keys.clock(), lambda k, p: heard.append(1))
+        deadline = time.monotonic() + 60
+        while len(heard) < 20 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert heard, "the run never started"
+        bus.publish(keys.control(), encode(Control(command="start", params={"wall0": "x"})))
+        bus.publish(keys.status(), encode(Control(command="status", params={"t": "x"})))
+        bus.publish(keys.control(), encode(Control(command="stop")))
+        for _ in range(5):  # the latest command of step k wins: keep forging
+            cmd = Command(robot=0, step=len(heard), t=0.0, v=1e308, w=1e-5, t_sense_wall=0)
+            bus.publish(keys.cmd(0), encode(cmd))
+            time.sleep(0.05)
+        sub.close()
+        bus.close()
+    finally:
+        rc, text = finish_run(proc, timeout=180)
+    assert rc == 0, text[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    lat = json.loads((out / "latency.json").read_text())
+    assert "error" not in metrics
+    pose = load_record(out)[0].pose
+    assert pose.shape[0] == 300 and np.isfinite(pose).all()
+    assert np.hypot(*np.diff(pose[:, 0, :2], axis=0).T).max() <= 2.0 * 0.02 + 1e-9
+    assert lat["commands_clamped"] >= 1
+    for a in lat["agents"].values():
+        assert a["summary_received"] and a["drops"].get("token") == 2  # the start and the stop
+    assert re.search(r"results in", text)
