@@ -57,7 +57,7 @@ from typing import Any
 
 import pytest
 from cryptography import x509
-from cryptography.x509.oid import NameOID
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from launch import secure as secure_cli
 from tests.conftest import finish_run, launch_run, small_raw
@@ -194,9 +194,16 @@ def test_layout_files(layout: S.SecureLayout) -> None:
         assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
         assert cert.issuer == ca.subject
         cert.verify_directly_issued_by(ca)  # raises if not signed by the run's CA
-        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        assert san.get_values_for_type(x509.IPAddress) == [ipaddress.ip_address("127.0.0.1")]
-        assert san.get_values_for_type(x509.DNSName) == ["localhost"]
+        eku = list(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+        if name == "router":  # the only one that may serve, under the hosts' names
+            san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            assert san.get_values_for_type(x509.IPAddress) == [ipaddress.ip_address("127.0.0.1")]
+            assert san.get_values_for_type(x509.DNSName) == ["localhost"]
+            assert eku == [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+        else:  # client-only: no host names, no server rights
+            with pytest.raises(x509.ExtensionNotFound):
+                cert.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+            assert eku == [ExtendedKeyUsageOID.CLIENT_AUTH]
     assert len(set(users.values())) == len(names)  # all passwords differ
     m = json.loads(layout.manifest.read_text())
     assert m["format"] == S.FORMAT and m["namespace"] == NS and m["n_robots"] == N
@@ -385,6 +392,24 @@ def test_foreign_certificates_are_refused(
         assert refused(misnamed_ep, good)
     finally:
         misnamed.close()
+
+
+@pytest.mark.zenoh
+def test_an_agent_key_cannot_serve_as_the_router(layout: S.SecureLayout, router: str) -> None:
+    """A router opened with agent-3's certificate and key is refused by every client."""
+    agent = layout.identity("agent-3")
+    over = S.secure_overrides(layout, "router", "router")
+    over[f"{TLS}/listen_certificate"] = str(agent.cert)
+    over[f"{TLS}/listen_private_key"] = str(agent.key)
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    rogue = start_router([ep], extra=over)
+    try:
+        for who in ("worldsim", "leader", "agent-0"):
+            assert refused(ep, S.secure_overrides(layout, who, "client")), who
+    finally:
+        rogue.close()
+    # the same clients do reach the real router: the refusal is the certificate's
+    assert not refused(router, S.secure_overrides(layout, "agent-0", "client"))
 
 
 @pytest.mark.zenoh

@@ -9,7 +9,9 @@ overrides are plain config-path -> JSON-value maps for
     DIR/                      (chmod 700)
       manifest.json           what is where (paths relative to DIR)
       ca/ca.crt  ca/ca.key    the run's own certificate authority
-      certs/<id>.crt <id>.key one TLS identity per process, CN = <id>
+      certs/<id>.crt <id>.key one TLS identity per process, CN = <id>; only the
+                              router's may serve (serverAuth, the hosts as
+                              names), the others are client-only (clientAuth)
       auth/credentials.txt    the router's usrpwd dictionary, "user:password" lines
       auth/<id>.password      each identity's own password
       access_control.json     the router's `access_control` config section
@@ -386,10 +388,15 @@ def make_ca(common_name: str, days: int = CERT_DAYS) -> tuple[Any, Any]:
 
 
 def make_leaf(
-    ca_key: Any, ca_cert: Any, common_name: str, hosts: Iterable[str], days: int = CERT_DAYS
+    ca_key: Any, ca_cert: Any, common_name: str, hosts: Iterable[str] = (), days: int = CERT_DAYS
 ) -> tuple[Any, Any]:
-    """(private key, certificate) for common_name signed by the CA, usable as
-    TLS server and client, with the hosts as subjectAltNames."""
+    """(private key, certificate) for common_name signed by the CA.
+
+    With hosts: a server certificate (the router's), extendedKeyUsage
+    serverAuth and clientAuth, the hosts as subjectAltNames. Without: a
+    client-only certificate, clientAuth and no subjectAltName, so its key
+    cannot serve as the router (clients check serverAuth and the name).
+    """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -402,20 +409,17 @@ def make_leaf(
             sans.append(x509.IPAddress(ipaddress.ip_address(h)))
         except ValueError:
             sans.append(x509.DNSName(h))
-    cert = (
-        _cert_builder(common_name, ca_cert.subject, key, days, ca=False)
-        .add_extension(
-            x509.ExtendedKeyUsage(
-                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-            ),
-            critical=False,
-        )
-        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-        .add_extension(
-            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False
-        )
-        .sign(ca_key, hashes.SHA256())
+    usages = [ExtendedKeyUsageOID.CLIENT_AUTH]
+    if sans:
+        usages.insert(0, ExtendedKeyUsageOID.SERVER_AUTH)
+    builder = _cert_builder(common_name, ca_cert.subject, key, days, ca=False).add_extension(
+        x509.ExtendedKeyUsage(usages), critical=False
     )
+    if sans:
+        builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
+    cert = builder.add_extension(
+        x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False
+    ).sign(ca_key, hashes.SHA256())
     return key, cert
 
 
@@ -445,8 +449,9 @@ def init_secure_dir(
 ) -> SecureLayout:
     """Create the CA, per-identity TLS keys, passwords and the router's ACL in dir.
 
-    hosts go into every certificate's subjectAltName (the router's name as the
-    clients connect to it, e.g. tls/127.0.0.1:PORT). Refuses a dir that has a
+    hosts go into the router's certificate only, as its subjectAltNames (its
+    name as the clients connect to it, e.g. tls/127.0.0.1:PORT); every other
+    identity gets a client-only certificate (see make_leaf). Refuses a dir that has a
     manifest already unless overwrite=True (every key and password is new).
     """
     _check_robots(n_robots)
@@ -471,7 +476,7 @@ def init_secure_dir(
     idents: dict[str, dict[str, Any]] = {}
     lines = []
     for name in names:
-        key, cert = make_leaf(ca_key, ca_cert, name, hosts, days)
+        key, cert = make_leaf(ca_key, ca_cert, name, hosts if name == ROUTER else (), days)
         rel_key, rel_cert = f"certs/{name}.key", f"certs/{name}.crt"
         write_key_pair(key, cert, root / rel_key, root / rel_cert)
         password = secrets.token_urlsafe(24)  # [A-Za-z0-9_-]: no ':' nor newline
