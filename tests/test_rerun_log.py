@@ -63,8 +63,12 @@ class Rrd:
 
     def column(self, path: str, name: str) -> list[Any]:
         """A temporal column of an entity, rows in sim_time order."""
-        table = pa.Table.from_batches(self.batches[path]).sort_by(TIMELINE)
-        return table.column(name).to_pylist()
+        return self.table(path).sort_by(TIMELINE).column(name).to_pylist()
+
+    def table(self, path: str) -> pa.Table:
+        """An entity's temporal rows; a component missing from a chunk is null there."""
+        tables = [pa.Table.from_batches([b]) for b in self.batches[path]]
+        return pa.concat_tables(tables, promote_options="default")
 
     def static(self, path: str, name: str) -> Any:
         """The latest static value of a component (None if never logged)."""
@@ -73,8 +77,7 @@ class Rrd:
 
     def times(self, path: str) -> np.ndarray:
         """sim_time of an entity's rows, seconds, sorted."""
-        table = pa.Table.from_batches(self.batches[path])
-        ns = table.column(TIMELINE).cast(pa.int64()).to_numpy()
+        ns = self.table(path).column(TIMELINE).cast(pa.int64()).to_numpy()
         return np.sort(ns) * 1e-9
 
 
@@ -107,18 +110,31 @@ def test_log_trajectory_reads_back(tmp_path: Path, tiny: tuple[Scenario, Traject
     k = tr.t.size  # 200 samples
     g = np.arange(0, k, 10)
     for i in range(sc.n_robots):
-        for part in ("body", "range", "heading", "desired", "trail"):
+        for part in ("body", "range", "heading", "desired", "trail/0"):
             assert rrd.rows(f"/world/robots/{i}/{part}") > 0, (i, part)
-        assert rrd.rows(f"/world/robots/{i}/body") == g.size
-        pos = np.array(rrd.column(f"/world/robots/{i}/body", "Points2D:positions"))
+        pos = rrd.column(f"/world/robots/{i}/body", "Points2D:positions")
+        moved = [p is not None for p in pos]
+        assert sum(moved) == g.size
+        # plus a row of colours wherever the freeze flag changes (and at the start)
+        fz = tr.frozen[g, i]
+        changes = 1 + int(np.count_nonzero(fz[1:] != fz[:-1]))
+        assert rrd.rows(f"/world/robots/{i}/body") == g.size + changes
+        colors = [c[0] for c in rrd.column(f"/world/robots/{i}/body", "Points2D:colors") if c]
+        assert [c == FROZEN_COLOR for c in colors] == [
+            bool(fz[0]),
+            *[bool(f) for f in fz[1:][fz[1:] != fz[:-1]]],
+        ]
+        pos = np.array([p for p in pos if p is not None])
         np.testing.assert_allclose(pos[:, 0], tr.pose[g, i, :2], atol=1e-5)
-        np.testing.assert_allclose(rrd.times(f"/world/robots/{i}/body"), tr.t[g], atol=1e-9)
+        times = rrd.times(f"/world/robots/{i}/body")
+        np.testing.assert_allclose(np.unique(times), tr.t[g], atol=1e-9)
         for name in TRAJECTORY_SERIES:
             entity = f"/robots/{i}/series/{name}"
             assert rrd.rows(entity) == g.size, entity
         v = np.array(rrd.column(f"/robots/{i}/series/v", "Scalars:scalars"))[:, 0]
         np.testing.assert_allclose(v, tr.v[g, i])
     assert rrd.rows("/world/leader/body") == g.size
+    assert tr.frozen[g].any()  # robot 2 freezes, so its colour rows above are checked
 
     # styling and the world are static
     assert rrd.static("/world/robots/1/body", "Points2D:radii") == [pytest.approx(sc.radius[1])]
@@ -142,14 +158,14 @@ def test_full_rate_series(tmp_path: Path, tiny: tuple[Scenario, Trajectory]) -> 
     rrd = Rrd(path)
     assert not rrd.blueprints
     assert rrd.rows("/robots/2/series/min_distance") == tr.t.size
-    assert rrd.rows("/world/robots/2/body") == 4
+    assert rrd.rows("/world/robots/0/heading") == 4
 
 
 def test_live_calls_read_back(tmp_path: Path) -> None:
     sc = tiny_scenario()
     rid = new_recording_id()
     path = tmp_path / "live.rrd"
-    log = RerunLogger(rid, save_path=path, trail_len=3)
+    log = RerunLogger(rid, save_path=path, trail_len=3, trail_piece=2)
     log.log_static_world(sc)
     ids = np.array([4, 7])
     for k in range(5):
@@ -173,17 +189,25 @@ def test_live_calls_read_back(tmp_path: Path) -> None:
     assert rrd.rows("/robots/7/series/pose_age") == 5
     assert rrd.column("/robots/7/series/frozen", "Scalars:scalars")[-1] == [1.0]
     np.testing.assert_allclose(rrd.times("/world/robots/4/body"), 0.1 * np.arange(5))
-    # frozen robot 7 switches colour from k = 3 on; robot 4 keeps its own
-    frozen_rgba = FROZEN_COLOR
-    c7 = [row[0] for row in rrd.column("/world/robots/7/body", "Points2D:colors")]
-    c4 = [row[0] for row in rrd.column("/world/robots/4/body", "Points2D:colors")]
-    assert [c == frozen_rgba for c in c7] == [False, False, False, True, True]
-    assert frozen_rgba not in c4
-    # the trail is bounded to trail_len points and starts once it has two
-    trail = rrd.column("/world/robots/4/trail", "LineStrips2D:strips")
-    assert [len(s[0]) for s in trail] == [2, 3, 3, 3]
-    np.testing.assert_allclose(trail[-1][0], [[2, 0], [3, 0], [4, 0]])
-    assert rrd.rows("/world/leader/trail") == 4
+    # frozen robot 7 switches colour from k = 3 on; robot 4 keeps its own. A colour
+    # is logged only when it changes (rerun shows the latest one)
+    c7 = rrd.column("/world/robots/7/body", "Points2D:colors")
+    c4 = rrd.column("/world/robots/4/body", "Points2D:colors")
+    assert [None if c is None else c[0] == FROZEN_COLOR for c in c7] == [
+        False, None, None, True, None
+    ]  # fmt: skip
+    assert [c is None for c in c4] == [False, True, True, True, True]
+    # the trail: one piece per segment here (trail_piece = 2), a piece cleared once
+    # the pieces after it hold trail_len points (2 kept: 1 whole, 1 growing)
+    for c in range(4):
+        strips = rrd.column(f"/world/robots/4/trail/{c}", "LineStrips2D:strips")
+        np.testing.assert_allclose(strips[0][0], [[c, 0], [c + 1, 0]])
+    cleared = rrd.column("/world/robots/4/trail/0", "Clear:is_recursive")
+    assert cleared == [None, [False]]  # cleared at t = 0.3, when piece 2 began
+    np.testing.assert_allclose(rrd.times("/world/robots/4/trail/0"), [0.1, 0.3])
+    np.testing.assert_allclose(rrd.times("/world/robots/4/trail/1"), [0.2, 0.4])
+    assert rrd.rows("/world/robots/4/trail/2") == 1  # still on screen, with piece 3
+    assert rrd.rows("/world/leader/trail/3") == 1
     heading = rrd.column("/world/robots/7/heading", "Arrows2D:vectors")[-1]
     np.testing.assert_allclose(heading, [[0.0, 0.6]], atol=1e-6)  # θ = π/2, 2 r long
     assert rrd.column("/events", "TextLog:text") == [["collision 4-7"]]
@@ -256,6 +280,10 @@ def test_bad_arguments() -> None:
         RerunLogger("x", spawn=True, connect_url="rerun+http://127.0.0.1:1/proxy")
     with pytest.raises(ValueError, match="trail_len"):
         RerunLogger("x", trail_len=1)
+    with pytest.raises(ValueError, match="trail_piece"):
+        RerunLogger("x", trail_piece=1)
+    with pytest.raises(ValueError, match="chunk_seconds"):
+        RerunLogger("x", chunk_seconds=0.0)
 
 
 def test_connect_url_tees_to_file(tmp_path: Path) -> None:
@@ -281,11 +309,23 @@ def test_connect_url_tees_to_file(tmp_path: Path) -> None:
         host.disconnect()
 
 
-def test_trail_ring_buffer_keeps_last_points() -> None:
+def test_trail_pieces_show_last_points() -> None:
+    """Replaying _Trail's pieces and clears: the visible trail holds the last
+    trail_len to trail_len + 2 piece points, contiguous, ending at the newest."""
     from zenform.outputs.rerun_log import _Trail
 
-    trail = _Trail(4)
-    for k in range(23):  # wraps the 8-slot buffer several times
-        strip = trail.push(np.array([k, -k]))
-        want = np.arange(max(0, k - 3), k + 1)
-        np.testing.assert_array_equal(strip, np.column_stack([want, -want]))
+    size, piece = 10, 4
+    trail = _Trail(size, piece)
+    shown: dict[int, np.ndarray] = {}
+    for k in range(60):
+        c, strip, clear = trail.push(np.array([k, -k]))
+        if clear is not None:
+            del shown[clear]
+        if strip is not None:
+            assert strip.shape[0] <= piece
+            shown[c] = strip
+        if k == 0:
+            continue
+        xs = np.unique(np.concatenate([s[:, 0] for s in shown.values()]))
+        assert xs[-1] == k and np.all(np.diff(xs) == 1)
+        assert min(size, k + 1) <= xs.size <= size + 2 * piece, (k, xs.size)

@@ -14,19 +14,33 @@ Entity layout (SI units throughout: m, s, rad, m/s, rad/s):
     world/robots/{i}/range     Ellipses2D, outline R around [x, y]
     world/robots/{i}/heading   Arrows2D from [x, y] along θ
     world/robots/{i}/desired   Points2D, the reference point being tracked
-    world/robots/{i}/trail     LineStrips2D, the last `trail_len` trail points
-    world/leader/...           body, heading, trail of the virtual leader
-    robots/{i}/series/{name}   Scalars (errors, v, ω, frozen, min distance, ...)
+    world/robots/{i}/trail/{c} LineStrips2D, piece c of the trail (see below)
+    world/leader/...           body, heading, trail/{c} of the virtual leader
+    robots/{i}/series/{name}   Scalars: TRAJECTORY_SERIES in every recording,
+                               RUNTIME_SERIES in distributed runs only
     events, robots/{i}/events  TextLog (faults, collisions)
 
 Frozen robots (the paper's reference freeze) are drawn in FROZEN_COLOR.
-Written against rerun-sdk 0.41 (`set_time(..., duration=)`, `rr.Scalars`,
-`rr.TimeColumn`, `Archetype.columns`, `rr.Ellipses2D`); reading back is
-`rerun.chunk.RrdReader` (the former `rerun.dataframe` module is gone).
+
+Size (≤ 10 kB per robot-second, tests/test_outputs.py): a trail is cut into
+pieces of `trail_piece` points, each its own entity; a new point re-logs only
+the growing piece (the finished ones stay on screen by rerun's latest-at
+rule) and a piece is cleared once the pieces after it hold `trail_len`
+points, so the viewer shows between trail_len and trail_len + 2 trail_piece
+points at any time, scrubbing included. Colours are logged only when they
+change (latest-at again), series are buffered and sent with `send_columns`,
+and the stream is cut into chunks every `chunk_seconds` of simulation time
+rather than rerun's 0.2 s of wall time (each chunk carries its own Arrow
+schema: small chunks were most of the file).
+
+Written against rerun-sdk 0.46 (`set_time(..., duration=)`, `rr.Scalars`,
+`rr.TimeColumn`, `Archetype.columns`, `rr.Ellipses2D`, `rr.ChunkBatcherConfig`,
+`flush(timeout_sec=0)` non-blocking); reading back is `rerun.chunk.RrdReader`.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
@@ -41,7 +55,6 @@ import rerun.blueprint as rrb
 from zenform.config.scenario import Scenario
 from zenform.law.kinematics import FloatArray, wrap_angle
 from zenform.law.simulate import Trajectory
-from zenform.outputs.metrics import position_error
 from zenform.outputs.palette import robot_rgb
 
 APPLICATION_ID = "zenform"
@@ -60,6 +73,17 @@ TRAJECTORY_SERIES = (
     "frozen",  # 0 / 1
     "min_distance",  # m, centre distance to the nearest other robot or obstacle
 )
+# Series only a distributed run has (worldsim logs them from the agents' telemetry).
+RUNTIME_SERIES = (
+    "E_x",  # m, the agent's corrected robot-frame error (eq 17)
+    "E_y",  # m
+    # ms, the agent's oldest neighbour pose: its wall clock minus the sender's
+    # stamp, raw across hosts (clocks are not synchronised)
+    "pose_age_ms",
+)
+
+# tab titles that need more than the series name
+SERIES_TITLES = {"pose_age_ms": "pose_age_ms (raw: unsynchronised clocks across hosts)"}
 
 # colours are packed 0xRRGGBBAA ints (rerun's Rgba32)
 FROZEN_COLOR = 0xE61E1EFF
@@ -94,7 +118,7 @@ def default_blueprint(
         rrb.TimeSeriesView(
             origin="/robots",
             contents=[f"/robots/{i}/series/{name}" for i in ids],
-            name=name,
+            name=SERIES_TITLES.get(name, name),
         )
         for name in series
     ]
@@ -135,21 +159,44 @@ def min_distances(pose: FloatArray, obstacles: FloatArray, block: int = 2048) ->
     return out
 
 
+def trail_pieces_kept(trail_len: int, piece: int) -> int:
+    """Pieces of `piece` points on screen so that at least `trail_len` points show:
+    the growing one (≥ 1 segment) and enough whole ones for the other trail_len − 2."""
+    return math.ceil((trail_len - 2) / (piece - 1)) + 1
+
+
+def trail_piece_of(j: int, piece: int) -> tuple[int, int]:
+    """(piece index, first point) of trail point j >= 1; pieces share their end points."""
+    c = (j - 1) // (piece - 1)
+    return c, c * (piece - 1)
+
+
 class _Trail:
-    """The last `size` points (m) of a path, as a zero-copy (P, 2) view."""
+    """A path's trail cut into pieces (see the module docstring).
 
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self.buf = np.empty((2 * size, 2))
-        self.end = 0
+    push(xy) returns (piece index, its points so far (P, 2) or None while the
+    trail has one point, the piece to clear now or None).
+    """
 
-    def push(self, xy: FloatArray) -> FloatArray:
-        if self.end == self.buf.shape[0]:
-            self.buf[: self.size - 1] = self.buf[self.end - self.size + 1 : self.end]
-            self.end = self.size - 1
-        self.buf[self.end] = xy
-        self.end += 1
-        return self.buf[max(0, self.end - self.size) : self.end]
+    def __init__(self, size: int, piece: int) -> None:
+        self.piece = piece
+        self.keep = trail_pieces_kept(size, piece)
+        self.count = 0
+        self.points: list[FloatArray] = []
+
+    def push(self, xy: FloatArray) -> tuple[int, FloatArray | None, int | None]:
+        j = self.count
+        self.count += 1
+        if j == 0:
+            self.points = [np.array(xy, dtype=np.float64)]
+            return 0, None, None
+        c, start = trail_piece_of(j, self.piece)
+        clear = None
+        if j - 1 == start:  # a new piece begins at the last point of the one before
+            self.points = self.points[-1:]
+            clear = c - self.keep if c >= self.keep else None
+        self.points.append(np.array(xy, dtype=np.float64))
+        return c, np.array(self.points), clear
 
 
 class RerunLogger:
@@ -162,9 +209,14 @@ class RerunLogger:
         connect_url: stream to a running viewer or gRPC server, e.g.
             "rerun+http://127.0.0.1:9876/proxy" (exclusive with `spawn`).
             rerun blocks here ~5 s if nothing listens at that url.
-        trail_len: trail points kept per robot (and the leader).
-        trail_every: add a trail point (and re-log the trail) on every
-            `trail_every`-th `log_robots` / `log_leader` call per robot.
+        trail_len: trail points kept per robot (and the leader), at least.
+        trail_every: add a trail point on every `trail_every`-th
+            `log_robots` / `log_leader` call per robot.
+        trail_piece: points per trail piece (entity trail/{c}); a new point
+            re-logs at most this many.
+        chunk_seconds: cut the stream into chunks (and send the buffered
+            series) every this many seconds of simulation time; default 20 s
+            to a file alone, 0.25 s when a viewer watches live.
         wall_clock: also stamp rows on rerun's `log_time` timeline.
 
     With no sink at all the logger is disabled and every call is a no-op (a
@@ -184,31 +236,48 @@ class RerunLogger:
         port: int = DEFAULT_PORT,
         trail_len: int = 2000,
         trail_every: int = 1,
+        trail_piece: int = 32,
+        chunk_seconds: float | None = None,
         wall_clock: bool = False,
         application_id: str = APPLICATION_ID,
     ) -> None:
         if spawn and connect_url is not None:
             raise ValueError("RerunLogger: expected spawn=True or connect_url, not both")
-        if trail_len < 2 or trail_every < 1:
+        if trail_len < 2 or trail_every < 1 or trail_piece < 2:
             raise ValueError(
-                f"RerunLogger: trail_len = {trail_len}, trail_every = {trail_every}: "
-                "expected trail_len >= 2 and trail_every >= 1"
+                f"RerunLogger: trail_len = {trail_len}, trail_every = {trail_every}, "
+                f"trail_piece = {trail_piece}: expected trail_len >= 2, trail_every >= 1 "
+                "and trail_piece >= 2"
             )
+        live = spawn or connect_url is not None
+        if chunk_seconds is None:
+            chunk_seconds = 0.25 if live else 20.0
+        if not (math.isfinite(chunk_seconds) and chunk_seconds > 0):
+            raise ValueError(f"RerunLogger: chunk_seconds = {chunk_seconds}: expected > 0")
         self.recording_id = str(recording_id)
         self._n = 10  # robots of the run, for their colours (set by the scenario's logs)
         self.application_id = application_id
         self.save_path = Path(save_path) if save_path is not None else None
         self.trail_len = trail_len
         self.trail_every = trail_every
+        self.trail_piece = trail_piece
+        self.chunk_seconds = float(chunk_seconds)
         self._lock = threading.Lock()
         self._trails: dict[str, _Trail] = {}
         self._calls: dict[str, int] = {}
         self._styled: dict[str, tuple[float, ...]] = {}
+        self._colors: dict[str, int] = {}  # last colour logged per entity
+        self._series: dict[str, tuple[list[float], list[float]]] = {}  # path → (t, values)
+        self._chunk_end = self.chunk_seconds
         self.enabled = bool(save_path is not None or spawn or connect_url)
         self.rec: rr.RecordingStream | None = None
         if not self.enabled:
             return
-        rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
+        # chunks are cut on simulation time (_set_time); the tick is only a backstop
+        batcher = rr.ChunkBatcherConfig(flush_tick=max(60.0, 10 * self.chunk_seconds))
+        rec = rr.RecordingStream(
+            application_id, recording_id=self.recording_id, batcher_config=batcher
+        )
         rec.set_log_time_enabled(wall_clock)
         sinks: list[Any] = []
         if self.save_path is not None:
@@ -240,8 +309,27 @@ class RerunLogger:
     def _set_time(self, t: float) -> rr.RecordingStream | None:
         rec = self.rec
         if rec is not None:
+            if t >= self._chunk_end:
+                self._send_series()
+                rec.flush(timeout_sec=0.0)  # starts the chunks, never waits for a sink
+                with self._lock:
+                    self._chunk_end = (math.floor(t / self.chunk_seconds) + 1) * self.chunk_seconds
             rec.set_time(TIMELINE, duration=float(t))
         return rec
+
+    def _send_series(self) -> None:
+        """Send the buffered series samples, one columnar chunk per series."""
+        rec = self.rec
+        with self._lock:
+            pending, self._series = self._series, {}
+        if rec is None:
+            return
+        for path, (ts, values) in pending.items():
+            rec.send_columns(
+                path,
+                indexes=_time(np.asarray(ts)),
+                columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
+            )
 
     def send_blueprint(self, blueprint: rrb.Blueprint) -> None:
         """Send `blueprint` (e.g. `default_blueprint(...)`) as the active and default layout."""
@@ -259,6 +347,8 @@ class RerunLogger:
         The sinks are closed even when the flush fails (an unreachable viewer
         raises RuntimeError here after rerun's ~5 s connect timeout).
         """
+        if self.rec is not None:
+            self._send_series()
         rec, self.rec = self.rec, None
         self.enabled = False
         if rec is not None:
@@ -267,16 +357,30 @@ class RerunLogger:
             finally:
                 rec.disconnect()
 
-    def _trail(self, key: str, xy: FloatArray) -> FloatArray | None:
-        """Feed one point into trail `key`; the strip (P, 2) to log, or None this call."""
+    def _trail(self, key: str, xy: FloatArray, color: int) -> None:
+        """Feed one point into trail `key` (an entity base path) and log its piece."""
         with self._lock:
             k = self._calls.get(key, 0)
             self._calls[key] = k + 1
             if k % self.trail_every:
-                return None
-            tr = self._trails.setdefault(key, _Trail(self.trail_len))
-            strip = tr.push(xy)
-            return strip.copy() if strip.shape[0] >= 2 else None
+                return
+            tr = self._trails.setdefault(key, _Trail(self.trail_len, self.trail_piece))
+            c, strip, clear = tr.push(xy)
+        rec = self.rec
+        if rec is None:
+            return
+        if clear is not None:
+            rec.log(f"{key}/trail/{clear}", rr.Clear(recursive=False))
+        if strip is not None:
+            rec.log(f"{key}/trail/{c}", rr.LineStrips2D([strip], colors=color, radii=LINE_WIDTH))
+
+    def _color_changed(self, path: str, color: int) -> bool:
+        """True when `path` was last logged in another colour (latest-at keeps the last one)."""
+        with self._lock:
+            if self._colors.get(path) == color:
+                return False
+            self._colors[path] = color
+            return True
 
     def _style_robot(self, i: int, r: float, big_r: float) -> None:
         """Static per-robot components (once, again only if r or R change)."""
@@ -304,11 +408,6 @@ class RerunLogger:
             rr.Points2D.from_fields(radii=[DESIRED_RADIUS], colors=[robot_color(i, 200, self._n)]),
             static=True,
         )
-        rec.log(
-            f"{base}/trail",
-            rr.LineStrips2D.from_fields(colors=[robot_color(i, 180, self._n)], radii=[LINE_WIDTH]),
-            static=True,
-        )
 
     def _style_leader(self) -> None:
         rec = self.rec
@@ -323,14 +422,11 @@ class RerunLogger:
             ),
             static=True,
         )
-        for part in ("heading", "trail"):
-            arch = rr.Arrows2D if part == "heading" else rr.LineStrips2D
-            width = ARROW_WIDTH if part == "heading" else LINE_WIDTH
-            rec.log(
-                f"world/leader/{part}",
-                arch.from_fields(colors=[LEADER_COLOR], radii=[width]),
-                static=True,
-            )
+        rec.log(
+            "world/leader/heading",
+            rr.Arrows2D.from_fields(colors=[LEADER_COLOR], radii=[ARROW_WIDTH]),
+            static=True,
+        )
 
     # --- world ----------------------------------------------------------
 
@@ -403,16 +499,11 @@ class RerunLogger:
             self._style_robot(i, float(radius[k]), float(range_[k]))
             xy = pose[k : k + 1, :2]
             is_frozen = frozen is not None and bool(frozen[k])
-            rec.log(
-                f"{base}/body",
-                rr.Points2D(xy, colors=FROZEN_COLOR if is_frozen else robot_color(i, 255, self._n)),
-            )
-            rec.log(
-                f"{base}/range",
-                rr.Ellipses2D(
-                    centers=xy, colors=FROZEN_COLOR if is_frozen else robot_color(i, 160, self._n)
-                ),
-            )
+            body_c = FROZEN_COLOR if is_frozen else robot_color(i, 255, self._n)
+            range_c = FROZEN_COLOR if is_frozen else robot_color(i, 160, self._n)
+            new_c = self._color_changed(f"{base}/body", body_c)
+            rec.log(f"{base}/body", rr.Points2D(xy, colors=body_c if new_c else None))
+            rec.log(f"{base}/range", rr.Ellipses2D(centers=xy, colors=range_c if new_c else None))
             length = HEADING_SCALE * radius[k]
             th = pose[k, 2]
             rec.log(
@@ -421,9 +512,7 @@ class RerunLogger:
             )
             if desired is not None:
                 rec.log(f"{base}/desired", rr.Points2D(np.asarray(desired)[k : k + 1, :2]))
-            strip = self._trail(base, xy[0])
-            if strip is not None:
-                rec.log(f"{base}/trail", rr.LineStrips2D([strip]))
+            self._trail(base, xy[0], robot_color(i, 180, self._n))
 
     def log_leader(self, t: float, pose: FloatArray) -> None:
         """The virtual leader at sim time `t` (s): pose (3,) [x, y, θ] (m, m, rad)."""
@@ -436,9 +525,7 @@ class RerunLogger:
         rec.log("world/leader/body", rr.Points2D(xy))
         vec = [[LEADER_ARROW * np.cos(pose[2]), LEADER_ARROW * np.sin(pose[2])]]
         rec.log("world/leader/heading", rr.Arrows2D(origins=xy, vectors=vec))
-        strip = self._trail("world/leader", pose[:2])
-        if strip is not None:
-            rec.log("world/leader/trail", rr.LineStrips2D([strip]))
+        self._trail("world/leader", pose[:2], LEADER_COLOR)
 
     def log_scalars(self, t: float, robot_id: int, values: Mapping[str, float]) -> None:
         """One sample at sim time `t` (s) of each series robots/{robot_id}/series/{name}.
@@ -446,11 +533,13 @@ class RerunLogger:
         values maps a series name to a float in SI units (m, rad, m/s, rad/s,
         s for ages, 0/1 for flags); NaN leaves a gap.
         """
-        rec = self._set_time(t)
-        if rec is None:
+        if self._set_time(t) is None:
             return
-        for name, value in values.items():
-            rec.log(f"robots/{int(robot_id)}/series/{name}", rr.Scalars(float(value)))
+        with self._lock:
+            for name, value in values.items():
+                ts, vs = self._series.setdefault(f"robots/{int(robot_id)}/series/{name}", ([], []))
+                ts.append(float(t))
+                vs.append(float(value))
 
     def log_event(
         self, t: float, text: str, level: str = "INFO", robot_id: int | None = None
@@ -515,15 +604,22 @@ class RerunLogger:
             self._style_robot(i, float(sc.radius[i]), float(sc.range[i]))
             xy = np.ascontiguousarray(pose[:, i, :2])
             fz = frozen[:, i]
-            body_c = np.where(fz, FROZEN_COLOR, robot_color(i, 255, self._n)).astype(np.uint32)
-            range_c = np.where(fz, FROZEN_COLOR, robot_color(i, 160, self._n)).astype(np.uint32)
+            rec.send_columns(f"{base}/body", indexes=tg, columns=rr.Points2D.columns(positions=xy))
+            rec.send_columns(f"{base}/range", indexes=tg, columns=rr.Ellipses2D.columns(centers=xy))
+            # colours only where the freeze flag changes: latest-at holds them in between
+            ch = np.flatnonzero(np.r_[True, fz[1:] != fz[:-1]]) if fz.size else np.zeros(0, int)
+            tc = _time(tr.t[g][ch])
+            body_c = np.where(fz[ch], FROZEN_COLOR, robot_color(i, 255, self._n))
+            range_c = np.where(fz[ch], FROZEN_COLOR, robot_color(i, 160, self._n))
             rec.send_columns(
-                f"{base}/body", indexes=tg, columns=rr.Points2D.columns(positions=xy, colors=body_c)
+                f"{base}/body",
+                indexes=tc,
+                columns=rr.Points2D.columns(colors=body_c.astype(np.uint32)),
             )
             rec.send_columns(
                 f"{base}/range",
-                indexes=tg,
-                columns=rr.Ellipses2D.columns(centers=xy, colors=range_c),
+                indexes=tc,
+                columns=rr.Ellipses2D.columns(colors=range_c.astype(np.uint32)),
             )
             length = HEADING_SCALE * sc.radius[i]
             th = pose[:, i, 2]
@@ -539,7 +635,7 @@ class RerunLogger:
                 indexes=tg,
                 columns=rr.Points2D.columns(positions=np.ascontiguousarray(tr.desired[g, i, :2])),
             )
-            self._send_trail(f"{base}/trail", tr.t[g], xy, trail_every)
+            self._send_trail(base, tr.t[g], xy, trail_every, robot_color(i, 180, self._n))
 
         self._style_leader()
         lead = tr.leader[g]
@@ -553,7 +649,7 @@ class RerunLogger:
             indexes=tg,
             columns=rr.Arrows2D.columns(origins=lxy, vectors=vec),
         )
-        self._send_trail("world/leader/trail", tr.t[g], lxy, trail_every)
+        self._send_trail("world/leader", tr.t[g], lxy, trail_every, LEADER_COLOR)
 
         s = np.arange(0, k_all, series_every)
         series = trajectory_series(tr, sc, s)
@@ -566,30 +662,72 @@ class RerunLogger:
                     columns=rr.Scalars.columns(scalars=values[:, i]),
                 )
 
-    def _send_trail(self, path: str, tg: FloatArray, xy: FloatArray, trail_every: int) -> None:
-        """Trail rows at every `trail_every`-th geometry sample: the last trail_len such points."""
-        assert self.rec is not None
+    def _send_trail(
+        self, base: str, tg: FloatArray, xy: FloatArray, trail_every: int, color: int
+    ) -> None:
+        """The trail pieces of `base` (as `_Trail` cuts them live), a point every
+        `trail_every`-th geometry sample."""
+        rec = self.rec
+        assert rec is not None
         rows = np.arange(0, tg.size, trail_every)
-        pts = xy[rows]
-        strips = [pts[max(0, j + 1 - self.trail_len) : j + 1] for j in range(1, rows.size)]
-        if strips:
-            self.rec.send_columns(
-                path, indexes=_time(tg[rows[1:]]), columns=rr.LineStrips2D.columns(strips=strips)
+        pts, tt = xy[rows], tg[rows]
+        step = self.trail_piece - 1
+        keep = trail_pieces_kept(self.trail_len, self.trail_piece)
+        for c in range((pts.shape[0] - 2) // step + 1 if pts.shape[0] > 1 else 0):
+            start = c * step
+            js = np.arange(start + 1, min(start + step, pts.shape[0] - 1) + 1)
+            strips = [pts[start : j + 1] for j in js]
+            rec.send_columns(
+                f"{base}/trail/{c}",
+                indexes=_time(tt[js]),
+                columns=rr.LineStrips2D.columns(
+                    strips=strips,
+                    colors=np.full(js.size, color, dtype=np.uint32),
+                    radii=np.full(js.size, LINE_WIDTH, dtype=np.float32),
+                ),
             )
+            j_clear = (c + keep) * step + 1  # the first point of piece c + keep
+            if j_clear < pts.shape[0]:
+                rec.set_time(TIMELINE, duration=float(tt[j_clear]))
+                rec.log(f"{base}/trail/{c}", rr.Clear(recursive=False))
 
 
 def trajectory_series(tr: Trajectory, sc: Scenario, samples: np.ndarray) -> dict[str, FloatArray]:
     """TRAJECTORY_SERIES of the given sample indices: name → (S, N) float64."""
-    pose = tr.pose[samples]
-    e = tr.desired[samples] - pose
+    return series_values(
+        tr.pose[samples],
+        tr.desired[samples],
+        tr.v[samples],
+        tr.w[samples],
+        tr.frozen[samples],
+        tr.leader[samples],
+        sc,
+    )
+
+
+def series_values(
+    pose: FloatArray,
+    desired: FloatArray,
+    v: FloatArray,
+    w: FloatArray,
+    frozen: np.ndarray,
+    leader: FloatArray,
+    sc: Scenario,
+) -> dict[str, FloatArray]:
+    """TRAJECTORY_SERIES of S samples: pose, desired (S, N, 3), v, w, frozen (S, N),
+    leader (S, 3) → name → (S, N) float64. The live view and `log_trajectory` both
+    use it, so a distributed run and `simulate --rrd` plot the same quantities."""
+    e = desired - pose
+    live = leader[:, None, :2] + sc.displacements[None]
+    d = live - pose[..., :2]
     return {
         "e_x": e[..., 0],
         "e_y": e[..., 1],
         "e_theta": wrap_angle(e[..., 2]),
-        "position_error": position_error(tr, sc)[samples],
-        "v": tr.v[samples].astype(np.float64),
-        "w": tr.w[samples].astype(np.float64),
-        "frozen": tr.frozen[samples].astype(np.float64),
+        "position_error": np.hypot(d[..., 0], d[..., 1]),
+        "v": np.asarray(v, dtype=np.float64),
+        "w": np.asarray(w, dtype=np.float64),
+        "frozen": np.asarray(frozen, dtype=np.float64),
         "min_distance": min_distances(pose, sc.obstacles),
     }
 

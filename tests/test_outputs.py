@@ -1,0 +1,84 @@
+"""The result files' size and content: run.rrd bytes per robot-second, the
+distributed view against `zenform simulate --rrd`, latency distributions,
+damaged recordings."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import small_raw
+from zenform.config.scenario import Scenario, parse_scenario
+from zenform.law.simulate import simulate
+from zenform.nodes.world.view import LiveView
+
+rr_chunk = pytest.importorskip("rerun.chunk")
+from zenform.outputs.rerun_log import (  # noqa: E402
+    RUNTIME_SERIES,
+    TRAJECTORY_SERIES,
+    RerunLogger,
+    new_recording_id,
+)
+
+
+def _scenario(n: int, duration: float) -> Scenario:
+    return parse_scenario(small_raw(n=n, duration=duration, dt=0.01, obstacles=[[-2.0, 0.5]]))
+
+
+def _live_run(sc: Scenario, path: Path) -> None:
+    """What worldsim logs of a run: its LiveView at the real 0.1 s period, fed the
+    reference simulator's samples and the telemetry an agent would send."""
+    tr = simulate(sc)
+    view = LiveView(RerunLogger(new_recording_id(), save_path=path), sc)
+    view.start()
+    for k in range(tr.t.size):
+        tel = [
+            {"E_x": 0.1 * i, "E_y": -0.1, "e_theta": 0.0, "pose_age_ms": 5.0 + k % 7}
+            for i in range(sc.n_robots)
+        ]
+        cmd = np.column_stack([tr.v[k], tr.w[k]])
+        view.frame(k, tr.pose[k], tr.desired[k], tr.frozen[k], cmd, tr.leader[k], tel)
+    view.close()
+
+
+def _entities(path: Path) -> set[str]:
+    """Entity paths with data in an .rrd, trail pieces folded into trail/#."""
+    reader = rr_chunk.RrdReader(path)
+    store = reader.recordings()[0]
+    return {re.sub(r"/trail/\d+$", "/trail/#", c.entity_path) for c in reader.stream(store=store)}
+
+
+def test_live_view_rrd_at_most_10_kb_per_robot_second(tmp_path: Path) -> None:
+    n, duration = 4, 20.0
+    sc = _scenario(n, duration)
+    path = tmp_path / "worldsim.rrd"
+    _live_run(sc, path)
+    per_robot_second = path.stat().st_size / (n * duration)
+    print(f"run.rrd: {path.stat().st_size} B, {per_robot_second:.0f} B per robot-second")
+    assert per_robot_second <= 10_000
+    # and it holds what a viewer shows: every robot's geometry, trail and series
+    entities = _entities(path)
+    for i in range(n):
+        for part in ("body", "range", "heading", "desired", "trail/#"):
+            assert f"/world/robots/{i}/{part}" in entities
+        for name in (*TRAJECTORY_SERIES, *RUNTIME_SERIES):
+            assert f"/robots/{i}/series/{name}" in entities
+
+
+def test_distributed_view_and_simulate_rrd_share_entity_paths(tmp_path: Path) -> None:
+    sc = _scenario(3, 3.0)
+    live = tmp_path / "live.rrd"
+    _live_run(sc, live)
+    offline = tmp_path / "simulate.rrd"
+    with RerunLogger(new_recording_id(), save_path=offline) as log:
+        log.log_trajectory(simulate(sc), sc)
+    runtime = {f"/robots/{i}/series/{name}" for i in range(3) for name in RUNTIME_SERIES}
+    live_paths, offline_paths = _entities(live), _entities(offline)
+    assert offline_paths == live_paths - runtime
+    assert runtime <= live_paths
+    # both carry a blueprint: the distributed one adds the runtime series' tabs
+    for path in (live, offline):
+        assert len(rr_chunk.RrdReader(path).blueprints()) == 1
