@@ -66,6 +66,6 @@ def report(ns: argparse.Namespace) -> int:
             f"run_dir {fmt(str(ns.run_dir))}: no scenario.toml; expected a folder written by "
             "zenform simulate or zenform run"
         )
-    metrics = rebuild(ns.run_dir, report=not ns.no_report)
+    metrics = rebuild(ns.run_dir, report=not ns.no_report, warn=lambda w: warn_all([w]))
     console.print(metrics_table(metrics, str(ns.run_dir)))
     return 0

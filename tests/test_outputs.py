@@ -82,3 +82,38 @@ def test_distributed_view_and_simulate_rrd_share_entity_paths(tmp_path: Path) ->
     # both carry a blueprint: the distributed one adds the runtime series' tabs
     for path in (live, offline):
         assert len(rr_chunk.RrdReader(path).blueprints()) == 1
+
+
+def test_report_names_a_damaged_chunk_and_marks_its_gap(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from zenform.config.settings import RunSettings
+    from zenform.nodes.inproc import run_inproc
+
+    sc = _scenario(3, 6.0)
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    chunks = sorted((tmp_path / "record").glob("chunk-*.npz"))
+    assert len(chunks) >= 3  # a damaged chunk with readable ones on both sides
+    with np.load(chunks[1]) as z:
+        lost = z["t"].copy()
+    chunks[1].write_bytes(chunks[1].read_bytes()[:100])  # cut short: unreadable
+    (tmp_path / "trajectory.npz").unlink()  # as when worldsim died: report stitches record/
+    before = json.loads((tmp_path / "metrics.json").read_text())
+    assert "record_gaps" not in before
+
+    p = subprocess.run(
+        [sys.executable, "-m", "launch.cli", "report", str(tmp_path), "--no-report"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    said = " ".join((p.stdout + p.stderr).split())
+    assert f"{chunks[1].name} unreadable: {lost.size} samples missing" in said
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["record_damaged_chunks"] == [chunks[1].name]
+    assert metrics["record_missing_samples"] == lost.size
+    np.testing.assert_allclose(metrics["record_gaps"], [[lost[0], lost[-1]]], atol=1e-9)
+    assert metrics["samples"] == sc.n_steps - lost.size

@@ -83,3 +83,24 @@ def test_corrupt_chunk_is_counted_not_fatal(tmp_path):
     assert bad == 1 and tr.t.size == 2
     assert [e["kind"] for e in read_events(tmp_path)] == ["x"]
     json.dumps(read_events(tmp_path))
+
+
+def test_gaps_of_damaged_chunks_first_middle_and_last(tmp_path):
+    from zenform.outputs.recording import read_record
+
+    rec = Recorder(tmp_path, n=1, chunk=2)
+    for k in range(10):  # t = 0, 0.1, … 0.9 in 5 chunks
+        rec.append(**_row(1, k))
+    rec.close()
+    for seq in (0, 2, 3, 4):  # chunk 1 stays: 2 and 3 form one gap, 4 ends the record
+        (tmp_path / "record" / f"chunk-00000{seq}.npz").write_bytes(b"PK\x03\x04 cut")
+    tr, gaps = read_record(tmp_path)
+    assert np.allclose(tr.t, [0.2, 0.3])
+    assert [g.chunks for g in gaps] == [
+        ("chunk-000000.npz",),
+        ("chunk-000002.npz", "chunk-000003.npz", "chunk-000004.npz"),
+    ]
+    assert [g.samples for g in gaps] == [2, 6]  # the last: whole chunks, as readable ones hold
+    assert np.allclose([[g.t0, g.t1] for g in gaps], [[0.0, 0.1], [0.4, 0.9]])
+    assert "6 samples missing" in gaps[1].describe()
+    assert load_record(tmp_path)[1] == 4

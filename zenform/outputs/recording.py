@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import os
 import time
+import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -91,20 +93,84 @@ class Recorder:
         self._events.close()
 
 
-def load_record(out: str | Path) -> tuple[Trajectory, int]:
-    """Stitch the chunks of DIR/record into a Trajectory; returns it and the number
-    of unreadable chunks skipped (0 for a clean run)."""
-    parts: list[dict[str, np.ndarray]] = []
-    bad = 0
+@dataclass(frozen=True)
+class RecordGap:
+    """Samples lost to unreadable chunks (consecutive ones form one gap).
+
+    chunks: the damaged file names; t0, t1 (s): sim times of the first and
+    last missing sample, samples: how many; estimated from the chunk size
+    for a gap at the end of the record (nothing after it to measure by),
+    None where even that is unknown (no readable chunk).
+    """
+
+    chunks: tuple[str, ...]
+    t0: float | None
+    t1: float | None
+    samples: int | None
+
+    def describe(self) -> str:
+        n = "an unknown number of" if self.samples is None else str(self.samples)
+        span = "" if self.t0 is None else f" (t = {self.t0:.6g} … {self.t1:.6g} s)"
+        return f"record: {', '.join(self.chunks)} unreadable: {n} samples missing{span}"
+
+
+def read_record(out: str | Path) -> tuple[Trajectory, list[RecordGap]]:
+    """Stitch the chunks of DIR/record into a Trajectory; returns it and the gaps
+    the unreadable chunks leave (none for a clean run)."""
+    items: list[tuple[str, dict[str, np.ndarray] | None]] = []
     for f in sorted((Path(out) / "record").glob(CHUNK_GLOB)):
         try:
             with np.load(f) as z:
-                parts.append({k: z[k] for k in Trajectory.FIELDS})
-        except (OSError, ValueError, KeyError, EOFError):
-            bad += 1
+                part = {k: z[k] for k in Trajectory.FIELDS}
+            if part["t"].ndim != 1 or part["t"].size == 0:
+                raise ValueError("no samples")
+            items.append((f.name, part))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            items.append((f.name, None))  # e.g. cut short: a truncated zip
+    parts = [p for _, p in items if p is not None]
     if not parts:
-        raise FileNotFoundError(f"{out}: no recorded chunks in record/")
-    return Trajectory(**{k: np.concatenate([p[k] for p in parts]) for k in Trajectory.FIELDS}), bad
+        raise FileNotFoundError(f"{out}: no readable recorded chunks in record/")
+    tr = Trajectory(**{k: np.concatenate([p[k] for p in parts]) for k in Trajectory.FIELDS})
+    return tr, _gaps(items)
+
+
+def _gaps(items: list[tuple[str, dict[str, np.ndarray] | None]]) -> list[RecordGap]:
+    steps = np.concatenate([np.diff(p["t"]) for _, p in items if p is not None])
+    dt = float(np.median(steps)) if steps.size and np.median(steps) > 0 else None
+    size = max(p["t"].size for _, p in items if p is not None)  # a whole chunk's samples
+    gaps: list[RecordGap] = []
+    j = 0
+    while j < len(items):
+        if items[j][1] is not None:
+            j += 1
+            continue
+        end = j
+        while end < len(items) and items[end][1] is None:
+            end += 1
+        names = tuple(name for name, _ in items[j:end])
+        before = items[j - 1][1] if j > 0 else None
+        after = items[end][1] if end < len(items) else None
+        t_before = float(before["t"][-1]) if before is not None else None
+        if dt is None:
+            gaps.append(RecordGap(names, None, None, None))
+        elif after is not None:
+            t_after = float(after["t"][0])
+            first = t_before + dt if t_before is not None else 0.0
+            n = round((t_after - first) / dt)
+            gaps.append(RecordGap(names, first, t_after - dt, n))
+        else:  # the end of the record: as many samples as whole chunks hold
+            assert t_before is not None  # some chunk is readable, and it comes before
+            n = size * len(names)
+            gaps.append(RecordGap(names, t_before + dt, t_before + n * dt, n))
+        j = end
+    return gaps
+
+
+def load_record(out: str | Path) -> tuple[Trajectory, int]:
+    """Stitch the chunks of DIR/record into a Trajectory; returns it and the number
+    of unreadable chunks skipped (0 for a clean run). `read_record` says where."""
+    tr, gaps = read_record(out)
+    return tr, sum(len(g.chunks) for g in gaps)
 
 
 def read_events(out: str | Path) -> list[dict[str, Any]]:

@@ -10,14 +10,17 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import Scenario, dump_scenario, load_scenario
 from zenform.law.simulate import Trajectory
 from zenform.outputs.metrics import compute_metrics
+
+if TYPE_CHECKING:
+    from zenform.outputs.recording import RecordGap
 
 # The log a supervisor (launch/sweep.py) keeps inside the folder it hands a run:
 # the run neither counts it as an earlier result nor clears it.
@@ -102,16 +105,27 @@ def write_results(
     return metrics
 
 
-def rebuild(out: str | Path, *, report: bool = True) -> dict[str, Any]:
-    """Recompute metrics.json (and report.png) from a folder's recorded data."""
+def rebuild(
+    out: str | Path, *, report: bool = True, warn: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Recompute metrics.json (and report.png) from a folder's recorded data.
+
+    Stitched from record/ (no trajectory.npz), each unreadable chunk is told to
+    `warn` (names, samples missing, sim times) and metrics.json gets
+    record_gaps [[t0, t1], ...] (s, first and last missing sample),
+    record_missing_samples and record_damaged_chunks.
+    """
     out = Path(out)
     sc = load_scenario(out / "scenario.toml")
+    gaps: list[RecordGap] | None = None
     if (out / "trajectory.npz").exists():
         tr = Trajectory.load(out / "trajectory.npz")
     else:  # worldsim died before writing it: stitch what it recorded
-        from zenform.outputs.recording import load_record
+        from zenform.outputs.recording import read_record
 
-        tr, _ = load_record(out)
+        tr, gaps = read_record(out)
+        for g in gaps:
+            warn(g.describe())
         tr.save(out / "trajectory.npz")
 
     old: dict[str, Any] = {}
@@ -122,6 +136,10 @@ def rebuild(out: str | Path, *, report: bool = True) -> dict[str, Any]:
             old = {}
     metrics = compute_metrics(tr, sc)
     # keep figures only the runtime could measure (latency, drops, ...)
+    if gaps is not None:  # this record's gaps, never an earlier rebuild's
+        metrics["record_gaps"] = [[g.t0, g.t1] for g in gaps]
+        metrics["record_missing_samples"] = sum(g.samples or 0 for g in gaps)
+        metrics["record_damaged_chunks"] = [c for g in gaps for c in g.chunks]
     for k, v in old.items():
         metrics.setdefault(k, v)
     write_json(out / "metrics.json", metrics)
