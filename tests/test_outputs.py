@@ -117,3 +117,55 @@ def test_report_names_a_damaged_chunk_and_marks_its_gap(tmp_path: Path) -> None:
     assert metrics["record_missing_samples"] == lost.size
     np.testing.assert_allclose(metrics["record_gaps"], [[lost[0], lost[-1]]], atol=1e-9)
     assert metrics["samples"] == sc.n_steps - lost.size
+
+
+def test_histogram_bins_round_trip_and_reject_bad_input() -> None:
+    from zenform.outputs.histogram import Histogram, bin_edges
+
+    h = Histogram()
+    samples = np.array([0.0, 2e-3, 2e-3, 5e-3, 0.1, 0.1, 0.1])  # s
+    for x in samples:
+        h.add(float(x))
+    bins = h.bins()
+    assert sum(bins["count"]) == samples.size and len(bins["index"]) == 4  # non-empty only
+    lower, upper, count = bin_edges(bins)
+    for x in samples * 1e3:  # every sample lies in a bin holding it, in ms
+        k = np.flatnonzero((lower <= x) & (x <= upper))
+        assert k.size == 1 and count[k[0]] == np.count_nonzero(samples * 1e3 == x)
+    assert np.all(upper / np.where(lower > 0, lower, upper / 1.01) <= 1.01 + 1e-12)
+    with pytest.raises(ValueError, match="expected lo"):
+        bin_edges({"lo": 1e-3, "ratio": 1.01, "index": [1, 2], "count": [1]})
+    with pytest.raises(ValueError, match="expected lo"):
+        bin_edges({"index": "x"})
+
+
+def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) -> None:
+    import json
+
+    from zenform.config.settings import RunSettings
+    from zenform.nodes.inproc import run_inproc
+    from zenform.outputs.histogram import bin_edges
+    from zenform.outputs.report import LATENCY_TITLES, build_figure
+    from zenform.outputs.results import read_latency
+
+    raw = small_raw(n=3, duration=3.0, dt=0.02)
+    sc = parse_scenario(raw)
+    run_inproc(sc, RunSettings(mode="realtime", speed=4.0), tmp_path)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    dist = lat["distributions"]
+    _, upper, count = bin_edges(dist["sense_act_ms"])
+    assert count.sum() == lat["sense_act_ms"]["count"] > 0
+    assert upper[-1] >= lat["sense_act_ms"]["max"]  # the largest sample is binned
+    per_robot = [bin_edges(a["sense_act_ms_bins"])[2].sum() for a in lat["agents"].values()]
+    assert sum(per_robot) == count.sum()
+    ages = bin_edges(dist["pose_age_ms"])[2]
+    assert ages.sum() > 0 and "raw" in dist["pose_age_ms"]["clock"]
+
+    fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
+    titles = [ax.get_title(loc="left") for ax in fig.axes]
+    assert list(LATENCY_TITLES) == titles[12:14]
+    sense_act = fig.axes[12]
+    assert sense_act.get_xscale() == "log" and sense_act.patches  # the histogram's stairs
+    assert "raw" in fig.axes[13].get_xlabel()
+    assert "not synchronised" in fig.axes[14].texts[0].get_text()
+    assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid

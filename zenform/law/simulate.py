@@ -7,6 +7,9 @@ sample recorded for step k is the state at t and the command applied from t.
 
 from __future__ import annotations
 
+import io
+import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +43,25 @@ class Trajectory:
     FIELDS = ("t", "pose", "desired", "v", "w", "frozen", "leader")
 
     def save(self, path: str | Path) -> None:
-        np.savez_compressed(path, **{f: getattr(self, f) for f in self.FIELDS})
+        """An .npz (np.load reads it) whose arrays are deflated only where that pays.
+
+        Poses and commands are noisy float64 that zlib shrinks by 10-25 % at
+        several times the cost of writing them; times, references, flags and
+        the leader shrink 2 to 100 fold. A 64 kB probe of each array decides.
+        """
+        with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
+            for f in self.FIELDS:
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.asarray(getattr(self, f)), allow_pickle=False)
+                data = buf.getbuffer()
+                probe = bytes(data[:65536])
+                pays = len(zlib.compress(probe, 1)) < 0.7 * len(probe)
+                zf.writestr(
+                    f"{f}.npy",
+                    data,
+                    compress_type=zipfile.ZIP_DEFLATED if pays else zipfile.ZIP_STORED,
+                    compresslevel=1 if pays else None,
+                )
 
     @staticmethod
     def load(path: str | Path) -> Trajectory:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -74,3 +76,39 @@ class Histogram:
             "max": self.max * scale if self.count else None,
             "count": self.count,
         }
+
+    def bins(self, scale: float = 1e3, unit: str = "ms") -> dict[str, Any]:
+        """The non-empty bins, compactly: {"unit", "lo", "ratio", "index", "count"}.
+
+        Bin 0 holds [0, lo], bin b >= 1 holds [lo·ratio^(b−1), lo·ratio^b) (the
+        last one also everything above HI); lo = LO·scale in `unit`.
+        `bin_edges` turns it back into edges and counts.
+        """
+        self._flush()
+        idx = np.flatnonzero(self.counts)
+        return {
+            "unit": unit,
+            "lo": self.LO * scale,
+            "ratio": self.RATIO,
+            "index": idx.tolist(),
+            "count": self.counts[idx].tolist(),
+        }
+
+
+def bin_edges(bins: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lower, upper, count) arrays of the bins `Histogram.bins` wrote, in its unit.
+
+    A malformed entry raises ValueError naming what was expected.
+    """
+    try:
+        lo, ratio = float(bins["lo"]), float(bins["ratio"])
+        idx = np.asarray(bins["index"], dtype=np.int64)
+        count = np.asarray(bins["count"], dtype=np.int64)
+    except (KeyError, TypeError, ValueError) as exc:
+        what = str(bins)[:80]
+        raise ValueError(f"histogram bins {what}: expected lo, ratio, index, count") from exc
+    if idx.shape != count.shape or idx.ndim != 1 or (idx < 0).any() or not lo > 0 or not ratio > 1:
+        raise ValueError(f"histogram bins {str(bins)[:80]}: expected lo > 0, ratio > 1, index >= 0")
+    upper = lo * ratio ** idx.astype(np.float64)
+    lower = np.where(idx == 0, 0.0, upper / ratio)
+    return lower, upper, count

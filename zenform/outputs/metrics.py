@@ -27,14 +27,24 @@ def position_error(tr: Trajectory, sc: Scenario) -> FloatArray:
 def robot_distances(pose: FloatArray) -> FloatArray:
     """(K, N(N−1)/2) centre distances (m) of every robot pair, i < j."""
     iu, ju = np.triu_indices(pose.shape[1], 1)
-    d = pose[:, iu, :2] - pose[:, ju, :2]
-    return np.hypot(d[..., 0], d[..., 1])
+    x, y = np.ascontiguousarray(pose[..., 0]), np.ascontiguousarray(pose[..., 1])
+    dx, dy = x[:, iu] - x[:, ju], y[:, iu] - y[:, ju]
+    return _norm(dx, dy)
+
+
+def _norm(dx: FloatArray, dy: FloatArray) -> FloatArray:
+    """sqrt(dx² + dy²) in place of dx (hypot's overflow care is not needed for metres)."""
+    dx *= dx
+    dy *= dy
+    dx += dy
+    return np.sqrt(dx, out=dx)
 
 
 def obstacle_distances(pose: FloatArray, obstacles: FloatArray) -> FloatArray:
     """(K, N, M) centre distances (m) of every robot to every obstacle."""
-    d = pose[:, :, None, :2] - obstacles[None, None]
-    return np.hypot(d[..., 0], d[..., 1])
+    dx = pose[:, :, None, 0] - obstacles[None, None, :, 0]
+    dy = pose[:, :, None, 1] - obstacles[None, None, :, 1]
+    return _norm(dx, dy)
 
 
 def _entries(inside: np.ndarray) -> int:

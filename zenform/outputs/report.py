@@ -5,7 +5,9 @@ through pyplot's global state, so a report can be written from any process or
 thread (a launcher, a test worker) without a display.
 
 Layout (4 rows × 3 columns, row-major as in the paper): a b c / d e f /
-g h i / j k and a text cell with the scenario and the run's metrics.
+g h i / j k and a text cell with the scenario and the run's metrics. A
+distributed run (its latency.json given) adds a fifth row: l) sense→act
+latency, m) pose ages (raw cross-host clocks) and their figures.
 """
 
 from __future__ import annotations
@@ -30,7 +32,13 @@ from zenform.outputs.palette import robot_rgb
 
 FIGSIZE = (18.0, 20.0)  # inches
 DPI = 90  # → 1620 × 1800 pixels
-MAX_POINTS = 3000  # plotted points per line at most
+# Plotted points per line at most: a panel is ~470 pixels wide, and a min–max
+# envelope of 500 buckets (one per pixel column or so) draws the same picture as
+# every sample while costing a fraction of the drawing time.
+MAX_POINTS = 1000
+# Fixed margins (fractions of the figure): matplotlib's constrained layout
+# measured every tick label twice, most of the report's time.
+GRID = {"left": 0.045, "right": 0.985, "top": 0.935, "bottom": 0.03, "wspace": 0.2, "hspace": 0.28}
 
 PANEL_TITLES = (
     "a) Locations of robots in XY-plane",
@@ -46,7 +54,14 @@ PANEL_TITLES = (
     "k) Distances between robots",
 )
 
+LATENCY_TITLES = (
+    "l) Sense→act latency (worldsim's clock)",
+    "m) Pose age of the oldest neighbour (raw cross-host clocks)",
+)
+
 INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
+LATENCY_INFO_LABEL = "latency info"
+DIST_BINS = 60  # bars drawn per latency distribution at most
 
 _LW = 0.8  # data line width (points)
 _LW_REF = 0.6  # desired-signal line width
@@ -320,6 +335,65 @@ def _panel_info(ax: Axes, sc: Scenario, tr: Trajectory, metrics: Mapping[str, An
             bbox={"boxstyle": "round", "fc": "0.96", "ec": "0.7"})  # fmt: skip
 
 
+def _panel_distribution(ax: Axes, title: str, bins: Any, xlabel: str) -> None:
+    """A latency histogram (Histogram.bins) as a density over log-spaced bins."""
+    from zenform.outputs.histogram import bin_edges
+
+    ax.set_title(title, loc="left", fontsize=11)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("share of samples")
+    ax.grid(True, lw=0.4, alpha=0.5)
+    try:
+        _, upper, count = bin_edges(bins) if bins else (None, None, None)
+    except ValueError:
+        upper = count = None
+    if count is None or not count.sum():
+        ax.text(0.5, 0.5, "no samples", ha="center", va="center", transform=ax.transAxes,
+                fontsize=12, color="0.4")  # fmt: skip
+        return
+    ratio = float(bins["ratio"])
+    cum = np.cumsum(count) / count.sum()
+    at = [min(int(np.searchsorted(cum, q)), upper.size - 1) for q in (0.5, 0.99)]
+    quantiles = [float(upper[k]) for k in at]
+    # on screen, ~DIST_BINS wider bins over the samples' range: the 1 % ones are
+    # finer than the panel's pixels (bin 0, [0, lo], drawn one bin below the next)
+    first = np.log(upper[0]) / np.log(ratio)
+    pos = np.round(np.log(upper) / np.log(ratio) - first).astype(np.int64)
+    width = max(1, math.ceil((int(pos[-1]) + 1) / DIST_BINS))
+    dense = np.bincount(pos // width, weights=count)
+    edges = upper[0] / ratio * ratio ** (width * np.arange(dense.size + 1, dtype=np.float64))
+    ax.stairs(dense / count.sum(), edges, fill=True, alpha=0.4, color="tab:blue")
+    ax.set_xscale("log")
+    for q, x, ls in zip((50, 99), quantiles, ("--", ":"), strict=True):
+        ax.axvline(x, color="crimson", ls=ls, lw=1.0, label=f"p{q} ≤ {x:.3g}")
+    ax.plot([], [], " ", label=f"{int(count.sum())} samples, max < {float(upper[-1]):.3g}")
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
+
+
+def _panel_latency_info(ax: Axes, lat: Mapping[str, Any]) -> None:
+    ax.set_label(LATENCY_INFO_LABEL)
+    ax.axis("off")
+    lines = [f"mode: {lat.get('mode')}, speed: {_fmt(lat.get('speed'))}", ""]
+    for key, name in (("sense_act_ms", "sense→act [ms]"),):
+        q = lat.get(key) or {}
+        lines.append(f"{name}: p50 {_fmt(q.get('p50'))}, p99 {_fmt(q.get('p99'))}, "
+                     f"max {_fmt(q.get('max'))}")  # fmt: skip
+    lines += [
+        f"pose age p99, max over agents [ms]: {_fmt(lat.get('pose_age_ms_p99_max_over_agents'))}",
+        f"missed deadlines: {_fmt(lat.get('missed_deadlines_total'))}",
+        f"step timeouts: {_fmt(lat.get('step_timeouts'))}",
+        f"in range, unheard: {_fmt(lat.get('in_range_unheard_total'))}",
+        "",
+        "Pose ages are raw: an agent's wall clock minus the",
+        "sender's stamp. Hosts' clocks are not synchronised,",
+        "so across hosts an age includes their offset.",
+    ]
+    # at the bottom of its cell: a long metrics list above may reach into the row
+    ax.text(0.0, 0.0, "\n".join(lines), va="bottom", ha="left", family="monospace", fontsize=9,
+            transform=ax.transAxes,
+            bbox={"boxstyle": "round", "fc": "0.96", "ec": "0.7"})  # fmt: skip
+
+
 def _suptitle(fig: Figure, sc: Scenario, n: int, metrics: Mapping[str, Any] | None) -> None:
     m = sc.n_obstacles
     text = (
@@ -330,7 +404,12 @@ def _suptitle(fig: Figure, sc: Scenario, n: int, metrics: Mapping[str, Any] | No
     fig.suptitle(text, fontsize=14)
 
 
-def build_figure(tr: Trajectory, sc: Scenario, metrics: Mapping[str, Any] | None = None) -> Figure:
+def build_figure(
+    tr: Trajectory,
+    sc: Scenario,
+    metrics: Mapping[str, Any] | None = None,
+    latency: Mapping[str, Any] | None = None,
+) -> Figure:
     """Fig. 9 (a)–(k) of the paper for one run, on an Agg canvas.
 
     tr: K samples of N robots — t (K,) s; pose, desired (K, N, 3) [x m, y m,
@@ -342,9 +421,11 @@ def build_figure(tr: Trajectory, sc: Scenario, metrics: Mapping[str, Any] | None
     Errors (e)–(g) are desired − actual w.r.t. the recorded `desired`, the
     reference actually tracked (held while frozen); (g) is wrapped to (−π, π].
     Time series are min–max decimated to ≤ MAX_POINTS points per line. With
-    K = 0 the figure only says "no samples".
+    K = 0 the figure only says "no samples". latency: a run's latency.json,
+    drawn as a fifth row of distributions (the figure grows by a quarter).
     """
-    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    rows = 5 if latency else 4
+    fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
     FigureCanvasAgg(fig)
     k, n = tr.pose.shape[0], tr.pose.shape[1]
     _suptitle(fig, sc, n, metrics)
@@ -355,7 +436,9 @@ def build_figure(tr: Trajectory, sc: Scenario, metrics: Mapping[str, Any] | None
                 transform=ax.transAxes)  # fmt: skip
         return fig
 
-    axes = fig.subplots(4, 3).ravel()
+    grid = dict(GRID)
+    grid["top"] = 1.0 - (1.0 - GRID["top"]) * 4 / rows  # the suptitle keeps its height
+    axes = fig.subplots(rows, 3, gridspec_kw=grid).ravel()
     colors = robot_colors(n)
     t = tr.t
     mk = "o" if k == 1 else None  # a single sample is a point, not a line
@@ -404,6 +487,13 @@ def build_figure(tr: Trajectory, sc: Scenario, metrics: Mapping[str, Any] | None
     _panel_freeze(axes[9], tr, colors)
     _panel_distances(axes[10], tr, sc)
     _panel_info(axes[11], sc, tr, metrics)
+    if latency:
+        dist = latency.get("distributions") or {}
+        _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
+        _panel_distribution(
+            axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), "ms (raw, unsynchronised clocks)"
+        )
+        _panel_latency_info(axes[14], latency)
     return fig
 
 
@@ -412,13 +502,15 @@ def write_report(
     sc: Scenario,
     path: str | Path,
     metrics: Mapping[str, Any] | None = None,
+    latency: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Render `build_figure(tr, sc, metrics)` to a PNG at `path` (parents created); returns it.
+    """Render `build_figure(tr, sc, metrics, latency)` to a PNG at `path` (parents
+    created); returns it.
 
-    The image is FIGSIZE × DPI = 1620 × 1800 pixels.
+    The image is FIGSIZE × DPI = 1620 × 1800 pixels (× 2250 with latency).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig = build_figure(tr, sc, metrics)
+    fig = build_figure(tr, sc, metrics, latency)
     fig.savefig(path, dpi=DPI, format="png")
     return path

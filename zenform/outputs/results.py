@@ -87,8 +87,10 @@ def write_results(
     extra_metrics: Mapping[str, Any] | None = None,
     report: bool = True,
     save_trajectory: bool = True,
+    warn: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Write the result folder; returns the metrics written."""
+    """Write the result folder; returns the metrics written. A latency.json
+    already there (a distributed run) adds its panels to report.png."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(dump_scenario(sc))
@@ -101,8 +103,24 @@ def write_results(
     if report:
         from zenform.outputs.report import write_report  # matplotlib only when drawing
 
-        write_report(tr, sc, out / "report.png", metrics)
+        write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
     return metrics
+
+
+def read_latency(out: Path, warn: Callable[[str], None] = print) -> dict[str, Any] | None:
+    """A folder's latency.json, or None (none there; a broken one is said and skipped)."""
+    path = out / "latency.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        warn(f"{path}: unreadable ({exc}); report.png without latency panels")
+        return None
+    if not isinstance(data, dict):
+        warn(f"{path}: expected a JSON object; report.png without latency panels")
+        return None
+    return data
 
 
 def rebuild(
@@ -146,5 +164,5 @@ def rebuild(
     if report:
         from zenform.outputs.report import write_report
 
-        write_report(tr, sc, out / "report.png", metrics)
+        write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
     return metrics

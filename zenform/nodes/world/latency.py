@@ -3,7 +3,12 @@
 Measured on worldsim's own clock: from the wall time it published the
 odometry a command was computed from to the wall time the command arrived
 and was latched (a robot base applies a command on receipt). The agents'
-own figures (pose ages, missed deadlines) come in their summaries.
+own figures (pose ages, missed deadlines) come in their summaries; the
+pose-age distribution is built here from the ages their telemetry carries.
+
+Pose ages are raw: an agent's wall clock minus the sender's stamp, on
+different hosts' unsynchronised clocks, so across hosts they include the
+clocks' offset (and can be negative, counted as 0).
 """
 
 from __future__ import annotations
@@ -20,10 +25,18 @@ class Latency:
         self.n = n
         self.sense_act = Histogram()
         self.sense_act_robot = [Histogram() for _ in range(n)]
+        # the oldest neighbour pose of each telemetry sample (20 Hz of sim time)
+        self.pose_age = Histogram()
 
     def add(self, robot: int, seconds: float) -> None:
         self.sense_act.add(seconds)
         self.sense_act_robot[robot].add(seconds)
+
+    def telemetry(self, values: dict[str, Any]) -> None:
+        """An agent's telemetry values: its oldest neighbour's pose age (ms, raw)."""
+        age = values.get("pose_age_ms")
+        if isinstance(age, int | float) and not isinstance(age, bool):
+            self.pose_age.add(1e-3 * float(age))
 
     def report(
         self,
@@ -42,6 +55,7 @@ class Latency:
             s = summaries.get(i, {})
             agents[str(i)] = {
                 "sense_act_ms": self.sense_act_robot[i].summary(),
+                "sense_act_ms_bins": self.sense_act_robot[i].bins(),
                 "pose_age_ms": {q: s.get(f"pose_age_ms_{q}") for q in ("p50", "p99", "max")},
                 "pose_age_sim_ms": {
                     q: s.get(f"pose_age_sim_ms_{q}") for q in ("p50", "p99", "max")
@@ -61,6 +75,15 @@ class Latency:
             "speed": speed,
             "settings": settings,
             "sense_act_ms": self.sense_act.summary(),
+            # non-empty histogram bins (zenform.outputs.histogram.bin_edges reads them)
+            "distributions": {
+                "sense_act_ms": self.sense_act.bins(),
+                "pose_age_ms": {
+                    **self.pose_age.bins(),
+                    "clock": "raw: agent wall clock minus the sender's stamp, hosts unsynchronised",
+                    "sampled": "the oldest neighbour pose of each telemetry message",
+                },
+            },
             "pose_age_ms_p99_max_over_agents": max(age_p99) if age_p99 else None,
             "missed_deadlines_total": sum(a["missed_deadlines"] or 0 for a in agents.values()),
             # robots within R that an agent had not heard (spatial interest; 0 is exact)

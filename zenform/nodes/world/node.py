@@ -256,6 +256,7 @@ class WorldNode:
             if msg.step >= self.tel_step[i]:
                 self.tel_step[i] = msg.step
                 self.tel_values[i] = vals
+                self.latencies.telemetry(vals)
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is not None and msg.step >= self.leader_step:
