@@ -114,11 +114,17 @@ def simulate(
     bodies[n:] = sc.obstacles
     state = FreezeState.initial(n)
     report_every = max(1, k_total // 200)
+    block = 1024  # live desired poses are computed a block of steps at a time
+    lives = np.empty((block, n, 3))
     for k in range(k_total):
         t = float(t_all[k])
+        if k % block == 0:  # the same sums as live_desired, vectorised over steps
+            b = lead_pose[k : k + block]
+            lives[: b.shape[0], :, :2] = b[:, None, :2] + sc.displacements[None]
+            lives[: b.shape[0], :, 2] = b[:, None, 2]
         bodies[:n] = pose[:, :2]
         grad, inside, _ = repulsion(pose[:, :2], bodies, finder.pairs(bodies[:n]))
-        live = live_desired(lead_pose[k], sc.displacements)
+        live = lives[k % block]
         out, state = control_step(
             pose, live, float(lead_v[k]), float(lead_w[k]), grad, inside, state, t, sc.control
         )

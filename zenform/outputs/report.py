@@ -512,5 +512,6 @@ def write_report(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig = build_figure(tr, sc, metrics, latency)
-    fig.savefig(path, dpi=DPI, format="png")
+    # zlib level 1: a third of the encoding time for a ~20 % larger file
+    fig.savefig(path, dpi=DPI, format="png", pil_kwargs={"compress_level": 1})
     return path
