@@ -10,14 +10,17 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import Scenario, dump_scenario, load_scenario
 from zenform.law.simulate import Trajectory
 from zenform.outputs.metrics import compute_metrics
+
+if TYPE_CHECKING:
+    from zenform.outputs.recording import RecordGap
 
 # The log a supervisor (launch/sweep.py) keeps inside the folder it hands a run:
 # the run neither counts it as an earlier result nor clears it.
@@ -84,8 +87,10 @@ def write_results(
     extra_metrics: Mapping[str, Any] | None = None,
     report: bool = True,
     save_trajectory: bool = True,
+    warn: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Write the result folder; returns the metrics written."""
+    """Write the result folder; returns the metrics written. A latency.json
+    already there (a distributed run) adds its panels to report.png."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(dump_scenario(sc))
@@ -98,20 +103,47 @@ def write_results(
     if report:
         from zenform.outputs.report import write_report  # matplotlib only when drawing
 
-        write_report(tr, sc, out / "report.png", metrics)
+        write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
     return metrics
 
 
-def rebuild(out: str | Path, *, report: bool = True) -> dict[str, Any]:
-    """Recompute metrics.json (and report.png) from a folder's recorded data."""
+def read_latency(out: Path, warn: Callable[[str], None] = print) -> dict[str, Any] | None:
+    """A folder's latency.json, or None (none there; a broken one is said and skipped)."""
+    path = out / "latency.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        warn(f"{path}: unreadable ({exc}); report.png without latency panels")
+        return None
+    if not isinstance(data, dict):
+        warn(f"{path}: expected a JSON object; report.png without latency panels")
+        return None
+    return data
+
+
+def rebuild(
+    out: str | Path, *, report: bool = True, warn: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Recompute metrics.json (and report.png) from a folder's recorded data.
+
+    Stitched from record/ (no trajectory.npz), each unreadable chunk is told to
+    `warn` (names, samples missing, sim times) and metrics.json gets
+    record_gaps [[t0, t1], ...] (s, first and last missing sample),
+    record_missing_samples and record_damaged_chunks.
+    """
     out = Path(out)
     sc = load_scenario(out / "scenario.toml")
+    gaps: list[RecordGap] | None = None
     if (out / "trajectory.npz").exists():
         tr = Trajectory.load(out / "trajectory.npz")
     else:  # worldsim died before writing it: stitch what it recorded
-        from zenform.outputs.recording import load_record
+        from zenform.outputs.recording import read_record
 
-        tr, _ = load_record(out)
+        tr, gaps = read_record(out)
+        for g in gaps:
+            warn(g.describe())
         tr.save(out / "trajectory.npz")
 
     old: dict[str, Any] = {}
@@ -122,11 +154,15 @@ def rebuild(out: str | Path, *, report: bool = True) -> dict[str, Any]:
             old = {}
     metrics = compute_metrics(tr, sc)
     # keep figures only the runtime could measure (latency, drops, ...)
+    if gaps is not None:  # this record's gaps, never an earlier rebuild's
+        metrics["record_gaps"] = [[g.t0, g.t1] for g in gaps]
+        metrics["record_missing_samples"] = sum(g.samples or 0 for g in gaps)
+        metrics["record_damaged_chunks"] = [c for g in gaps for c in g.chunks]
     for k, v in old.items():
         metrics.setdefault(k, v)
     write_json(out / "metrics.json", metrics)
     if report:
         from zenform.outputs.report import write_report
 
-        write_report(tr, sc, out / "report.png", metrics)
+        write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
     return metrics

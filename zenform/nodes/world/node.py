@@ -298,6 +298,7 @@ class WorldNode:
             if msg.step >= self.tel_step[i]:
                 self.tel_step[i] = msg.step
                 self.tel_values[i] = vals
+                self.latencies.telemetry(vals)
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is None or from_future(msg.step, self.step, self._window(), self.drops):

@@ -1,0 +1,171 @@
+"""The result files' size and content: run.rrd bytes per robot-second, the
+distributed view against `zenform simulate --rrd`, latency distributions,
+damaged recordings."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import small_raw
+from zenform.config.scenario import Scenario, parse_scenario
+from zenform.law.simulate import simulate
+from zenform.nodes.world.view import LiveView
+
+rr_chunk = pytest.importorskip("rerun.chunk")
+from zenform.outputs.rerun_log import (  # noqa: E402
+    RUNTIME_SERIES,
+    TRAJECTORY_SERIES,
+    RerunLogger,
+    new_recording_id,
+)
+
+
+def _scenario(n: int, duration: float) -> Scenario:
+    return parse_scenario(small_raw(n=n, duration=duration, dt=0.01, obstacles=[[-2.0, 0.5]]))
+
+
+def _live_run(sc: Scenario, path: Path) -> None:
+    """What worldsim logs of a run: its LiveView at the real 0.1 s period, fed the
+    reference simulator's samples and the telemetry an agent would send."""
+    tr = simulate(sc)
+    view = LiveView(RerunLogger(new_recording_id(), save_path=path), sc)
+    view.start()
+    for k in range(tr.t.size):
+        tel = [
+            {"E_x": 0.1 * i, "E_y": -0.1, "e_theta": 0.0, "pose_age_ms": 5.0 + k % 7}
+            for i in range(sc.n_robots)
+        ]
+        cmd = np.column_stack([tr.v[k], tr.w[k]])
+        view.frame(k, tr.pose[k], tr.desired[k], tr.frozen[k], cmd, tr.leader[k], tel)
+    view.close()
+
+
+def _entities(path: Path) -> set[str]:
+    """Entity paths with data in an .rrd, trail pieces folded into trail/#."""
+    reader = rr_chunk.RrdReader(path)
+    store = reader.recordings()[0]
+    return {re.sub(r"/trail/\d+$", "/trail/#", c.entity_path) for c in reader.stream(store=store)}
+
+
+def test_live_view_rrd_at_most_10_kb_per_robot_second(tmp_path: Path) -> None:
+    n, duration = 4, 20.0
+    sc = _scenario(n, duration)
+    path = tmp_path / "worldsim.rrd"
+    _live_run(sc, path)
+    per_robot_second = path.stat().st_size / (n * duration)
+    print(f"run.rrd: {path.stat().st_size} B, {per_robot_second:.0f} B per robot-second")
+    assert per_robot_second <= 10_000
+    # and it holds what a viewer shows: every robot's geometry, trail and series
+    entities = _entities(path)
+    for i in range(n):
+        for part in ("body", "range", "heading", "desired", "trail/#"):
+            assert f"/world/robots/{i}/{part}" in entities
+        for name in (*TRAJECTORY_SERIES, *RUNTIME_SERIES):
+            assert f"/robots/{i}/series/{name}" in entities
+
+
+def test_distributed_view_and_simulate_rrd_share_entity_paths(tmp_path: Path) -> None:
+    sc = _scenario(3, 3.0)
+    live = tmp_path / "live.rrd"
+    _live_run(sc, live)
+    offline = tmp_path / "simulate.rrd"
+    with RerunLogger(new_recording_id(), save_path=offline) as log:
+        log.log_trajectory(simulate(sc), sc)
+    runtime = {f"/robots/{i}/series/{name}" for i in range(3) for name in RUNTIME_SERIES}
+    live_paths, offline_paths = _entities(live), _entities(offline)
+    assert offline_paths == live_paths - runtime
+    assert runtime <= live_paths
+    # both carry a blueprint: the distributed one adds the runtime series' tabs
+    for path in (live, offline):
+        assert len(rr_chunk.RrdReader(path).blueprints()) == 1
+
+
+def test_report_names_a_damaged_chunk_and_marks_its_gap(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from zenform.config.settings import RunSettings
+    from zenform.nodes.inproc import run_inproc
+
+    sc = _scenario(3, 6.0)
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    chunks = sorted((tmp_path / "record").glob("chunk-*.npz"))
+    assert len(chunks) >= 3  # a damaged chunk with readable ones on both sides
+    with np.load(chunks[1]) as z:
+        lost = z["t"].copy()
+    chunks[1].write_bytes(chunks[1].read_bytes()[:100])  # cut short: unreadable
+    (tmp_path / "trajectory.npz").unlink()  # as when worldsim died: report stitches record/
+    before = json.loads((tmp_path / "metrics.json").read_text())
+    assert "record_gaps" not in before
+
+    p = subprocess.run(
+        [sys.executable, "-m", "launch.cli", "report", str(tmp_path), "--no-report"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    said = " ".join((p.stdout + p.stderr).split())
+    assert f"{chunks[1].name} unreadable: {lost.size} samples missing" in said
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["record_damaged_chunks"] == [chunks[1].name]
+    assert metrics["record_missing_samples"] == lost.size
+    np.testing.assert_allclose(metrics["record_gaps"], [[lost[0], lost[-1]]], atol=1e-9)
+    assert metrics["samples"] == sc.n_steps - lost.size
+
+
+def test_histogram_bins_round_trip_and_reject_bad_input() -> None:
+    from zenform.outputs.histogram import Histogram, bin_edges
+
+    h = Histogram()
+    samples = np.array([0.0, 2e-3, 2e-3, 5e-3, 0.1, 0.1, 0.1])  # s
+    for x in samples:
+        h.add(float(x))
+    bins = h.bins()
+    assert sum(bins["count"]) == samples.size and len(bins["index"]) == 4  # non-empty only
+    lower, upper, count = bin_edges(bins)
+    for x in samples * 1e3:  # every sample lies in a bin holding it, in ms
+        k = np.flatnonzero((lower <= x) & (x <= upper))
+        assert k.size == 1 and count[k[0]] == np.count_nonzero(samples * 1e3 == x)
+    assert np.all(upper / np.where(lower > 0, lower, upper / 1.01) <= 1.01 + 1e-12)
+    with pytest.raises(ValueError, match="expected lo"):
+        bin_edges({"lo": 1e-3, "ratio": 1.01, "index": [1, 2], "count": [1]})
+    with pytest.raises(ValueError, match="expected lo"):
+        bin_edges({"index": "x"})
+
+
+def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) -> None:
+    import json
+
+    from zenform.config.settings import RunSettings
+    from zenform.nodes.inproc import run_inproc
+    from zenform.outputs.histogram import bin_edges
+    from zenform.outputs.report import LATENCY_TITLES, build_figure
+    from zenform.outputs.results import read_latency
+
+    raw = small_raw(n=3, duration=3.0, dt=0.02)
+    sc = parse_scenario(raw)
+    run_inproc(sc, RunSettings(mode="realtime", speed=4.0), tmp_path)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    dist = lat["distributions"]
+    _, upper, count = bin_edges(dist["sense_act_ms"])
+    assert count.sum() == lat["sense_act_ms"]["count"] > 0
+    assert upper[-1] >= lat["sense_act_ms"]["max"]  # the largest sample is binned
+    per_robot = [bin_edges(a["sense_act_ms_bins"])[2].sum() for a in lat["agents"].values()]
+    assert sum(per_robot) == count.sum()
+    ages = bin_edges(dist["pose_age_ms"])[2]
+    assert ages.sum() > 0 and "raw" in dist["pose_age_ms"]["clock"]
+
+    fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
+    titles = [ax.get_title(loc="left") for ax in fig.axes]
+    assert list(LATENCY_TITLES) == titles[12:14]
+    sense_act = fig.axes[12]
+    assert sense_act.get_xscale() == "log" and sense_act.patches  # the histogram's stairs
+    assert "raw" in fig.axes[13].get_xlabel()
+    assert "not synchronised" in fig.axes[14].texts[0].get_text()
+    assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid
