@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -319,7 +320,8 @@ def merge_rrd(parts: list[Path], out: Path) -> bool:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from zenform.transport.wire import Control, Keys, safe_decode
+    from zenform.experiments.faults import fault_report
+    from zenform.transport.wire import Control, Keys, encode, safe_decode, with_token
     from zenform.transport.zenoh_bus import free_tcp_port, make_config, parse_cfg
 
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
@@ -439,7 +441,15 @@ def run(ns: argparse.Namespace) -> int:
         with open(out / "pids.json", "w") as f:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
-        faults = FaultRunner(sc.faults, children, argvs, logs, out / "pids.json")
+
+        def report_fault(index: int, edge: str) -> None:
+            msg = fault_report(index, edge)
+            params = with_token(msg.params, run_token)
+            router.publish(keys.control(), encode(Control(command=msg.command, params=params)))
+
+        faults = FaultRunner(
+            sc.faults, children, argvs, logs, out / "pids.json", report=report_fault
+        )
         deaths = DeathWatch(children, faults.killed)
         interrupted = _watch(
             world,
@@ -585,9 +595,13 @@ class FaultRunner:
         argvs: dict[str, list[str]],
         logs: Path,
         pids_file: Path,
+        report: Callable[[int, str], None] = lambda index, edge: None,
     ) -> None:
-        self.todo = [f for f in faults if f.kind in PROCESS_KINDS]
-        self.resume: list[tuple[float, Child]] = []  # (sim time, stopped child) to SIGCONT
+        # (index in the scenario's faults, fault): worldsim records a process fault
+        # only when told it was carried out (report(index, "begin" | "end"))
+        self.todo = [(k, f) for k, f in enumerate(faults) if f.kind in PROCESS_KINDS]
+        self.report = report
+        self.resume: list[tuple[float, Child, int]] = []  # (sim time, stopped child, index)
         self.killed: set[int] = set()  # pids this runner killed: no failure to report
         self.children, self.argvs, self.logs, self.pids_file = children, argvs, logs, pids_file
 
@@ -606,11 +620,12 @@ class FaultRunner:
             json.dump({c.name: c.pid for c in self.children if c.alive()}, f)
 
     def tick(self, t: float) -> None:
-        for when, child in [r for r in self.resume if r[0] <= t]:
+        for when, child, index in [r for r in self.resume if r[0] <= t]:
             child.signal(signal.SIGCONT)
-            self.resume.remove((when, child))
-        while self.todo and self.todo[0].at <= t:
-            f = self.todo.pop(0)
+            self.resume.remove((when, child, index))
+            self.report(index, "end")
+        while self.todo and self.todo[0][1].at <= t:
+            index, f = self.todo.pop(0)
             name = "leader" if "leader" in f.kind else f"agent-{f.robot}"
             child = self._child(name)
             if f.kind in ("kill_agent", "kill_leader") and child is not None:
@@ -618,9 +633,12 @@ class FaultRunner:
                 child.signal(signal.SIGKILL)
             elif f.kind == "stop_agent" and child is not None:
                 child.signal(signal.SIGSTOP)
-                self.resume.append((f.at + f.duration, child))
+                self.resume.append((f.at + f.duration, child, index))
             elif f.kind in ("restart_agent", "restart_leader"):
                 self._restart(name)
+            else:
+                continue  # nothing to act on (the process was already gone): nothing to record
+            self.report(index, "begin")
 
 
 def _watch(

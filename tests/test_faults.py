@@ -147,7 +147,7 @@ def test_process_faults_for_real(tmp_path: Path) -> None:
     assert "run_finished" in kinds
     # worldsim records a process fault only when the launcher reports having
     # carried it out (zenform.experiments.faults.fault_report): never more than ran
-    assert kinds.count("fault") <= 5 and "leader_lost" in kinds
+    assert kinds.count("fault") == 5 and "leader_lost" in kinds
     # killed agent: the watchdog stopped its robot, which stays put
     stopped = [e for e in events if e["kind"] == "watchdog_stop" and e["robot"] == 1]
     assert stopped and 4.0 <= stopped[0]["t"] <= 5.0

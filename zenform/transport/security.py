@@ -112,7 +112,7 @@ def grants(namespace: str, n_robots: int) -> dict[str, Grants]:
         ROUTER: Grants(),  # the router's own session is not a transport face
         WORLDSIM: Grants(
             put=(k.all_odom(), k.clock(), k.control(), k.status()),
-            subscribe=(k.all_cmds(), k.all_telemetry(), k.leader()),
+            subscribe=(k.all_cmds(), k.all_telemetry(), k.leader(), k.control()),
             queryable=(k.obstacles(), k.slots()),
             token=(k.world_alive(),),
             watch=(k.all_alive(), k.leader_alive()),

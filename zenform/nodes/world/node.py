@@ -249,7 +249,11 @@ class WorldNode:
     def _latch(self, msg: Command, now: float) -> None:
         if self.settings.mode == "lockstep":
             self.gaps.see("command", msg.robot, msg.step)
-        if not self.physics.latch(msg, now):
+        # realtime: the command takes over at the simulation time it arrived
+        at = None
+        if self.settings.mode == "realtime" and self.phase == RUNNING:
+            at = max(0.0, (now - self.wall0) * self.settings.speed)
+        if not self.physics.latch(msg, now, at):
             self.drops.count("stale")
             return
         # one event per robot per burst of clamped commands; physics counts each
@@ -403,7 +407,8 @@ class WorldNode:
                 encode(Pose(robot=i, step=self.step, t=t, x=x, y=y, theta=th, t_wall=now)),
             )
         self.bus.publish(self.keys.clock(), encode(Clock(step=self.step, t=t, running=True)))
-        self._advance(now)
+        # step k is integrated at the next tick, once the commands answering this
+        # odometry have had the step to arrive in (Physics: each from its arrival)
 
     def _watchdog(self, now: float) -> None:
         """The base's watchdog: a robot whose held command is stale stops."""
@@ -421,10 +426,9 @@ class WorldNode:
         for at, kind, what in fault_edges(self.faults, k, self.sc.dt):
             self._event(at, kind, what=what)
         self.view.frame(k, ph.pose, ph.desired, ph.frozen, ph.cmd, self.leader, self.tel_values)
-        self.recorder.append(
-            t, ph.pose, ph.desired, ph.cmd[:, 0], ph.cmd[:, 1], ph.frozen, self.leader
-        )
-        ph.integrate()
+        cmd = ph.step_cmd(t if self.settings.mode == "realtime" else None)
+        self.recorder.append(t, ph.pose, ph.desired, cmd[:, 0], cmd[:, 1], ph.frozen, self.leader)
+        ph.integrate(t if self.settings.mode == "realtime" else None)
         self.step = k + 1
         if self.status.due(now):
             self._publish_status()
