@@ -196,8 +196,8 @@ def test_realtime_first_row_is_not_nan_and_no_leader_lost_at_the_end(tmp_path):
     world = run_inproc(sc, RunSettings(mode="realtime"), tmp_path)
     tr = np.load(tmp_path / "trajectory.npz")
     assert not np.isnan(tr["leader"]).any() and not np.isnan(tr["desired"]).any()
-    # row 0 holds the first value heard
-    assert np.array_equal(tr["leader"][0], tr["leader"][1])
+    # row 0 holds what was heard by the first step: the leader a step's travel behind row 1
+    assert np.allclose(tr["leader"][0], tr["leader"][1], atol=0.2 * 0.02 + 1e-9)
     kinds = [e["kind"] for e in read_events(tmp_path)]
     assert "leader_lost" not in kinds and "agent_lost" not in kinds
     assert world.metrics["deterministic"] is False  # realtime never is

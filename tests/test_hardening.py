@@ -229,11 +229,13 @@ def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None
         assert all(_alive(pid) for pid in pids.values())
         os.kill(p.pid, signal.SIGKILL)  # the launcher only: no chance to stop its children
         p.communicate(timeout=10)
-        deadline = time.monotonic() + 15.0
+        # the parent-death SIGTERM starts each child's orderly wind-down: worldsim
+        # may take its stop grace (20 s, zenform.nodes.runloop.serve) to write results
+        deadline = time.monotonic() + 40.0
         while any(_alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
             time.sleep(0.1)
         alive = {name: pid for name, pid in pids.items() if _alive(pid)}
-        assert not alive, f"children outlived their launcher by 15 s: {alive}"
+        assert not alive, f"children outlived their launcher by 40 s: {alive}"
     finally:
         _kill_pids(pids)
         with contextlib.suppress(ProcessLookupError):

@@ -265,7 +265,11 @@ def test_a_flood_of_clock_garbage_is_counted_by_the_leader(tmp_path, undisturbed
 
 
 def test_a_flood_overflowing_the_realtime_rings_is_counted(tmp_path):
-    sc = _scenario()
+    # agents on their own timer read their poses from rings (odometry-triggered
+    # ones take them by callback, each decoded and counted as it comes)
+    raw = small_raw(n=4, duration=1.5)
+    raw["runtime"] = {"trigger": "timer"}
+    sc = parse_scenario(raw)
     flood = 10_000
     seen: dict[str, Any] = {}
 

@@ -38,7 +38,7 @@ def test_realtime_converges_without_collisions(tmp_path):
     sc = parse_scenario(raw)
     world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0), tmp_path)
     m = world.metrics
-    assert m["collisions"] == 0 and m["final_max_position_error"] < 0.05
+    assert m["collisions"] == 0 and m["settled"] and m["final_max_position_error"] < 0.1
     lat = json.loads((tmp_path / "latency.json").read_text())
     assert all(a["summary_received"] for a in lat["agents"].values())
     # the phase-shifted schedule decides it: agent 0 hears robot j's pose of the

@@ -6,12 +6,14 @@ it in time, and kills the group if anything is left.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -197,34 +199,52 @@ def test_two_namespaces_never_cross(tmp_path: Path) -> None:
 PAPER_REALTIME_V_MAX = 2.0
 
 
+@contextlib.contextmanager
+def one_core_busy() -> Iterator[subprocess.Popen[bytes]]:
+    """A process spinning on one core for as long as the block runs (CI machines
+    are shared: a realtime run must keep up with a busy neighbour)."""
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+    try:
+        yield spin
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(spin.pid, signal.SIGKILL)
+        spin.wait(timeout=10)
+
+
 @pytest.mark.slow
 def test_realtime_shortened_paper_scenario_converges_without_collisions(tmp_path: Path) -> None:
+    """The paper's 90 s at speed 1, 15 agents at 100 Hz, while one core is busy."""
     out = tmp_path / "run"
-    p = _launch(
-        [
-            str(SCENARIOS / "paper.toml"),
-            "--set",
-            "scenario.duration=90",
-            "--set",
-            f"control.v_max={PAPER_REALTIME_V_MAX}",
-            "--out",
-            str(out),
-            "--run-mode",
-            "realtime",
-            "--speed",
-            "1",
-            "--quiet",
-            "--no-rerun",
-            "--no-report",
-        ]
-    )
-    code, log = _finish(p, 240)
+    with one_core_busy() as spin:
+        p = _launch(
+            [
+                str(SCENARIOS / "paper.toml"),
+                "--set",
+                "scenario.duration=90",
+                "--set",
+                f"control.v_max={PAPER_REALTIME_V_MAX}",
+                "--out",
+                str(out),
+                "--run-mode",
+                "realtime",
+                "--speed",
+                "1",
+                "--quiet",
+                "--no-rerun",
+                "--no-report",
+            ]
+        )
+        code, log = _finish(p, 240)
+        assert spin.poll() is None  # the neighbour kept spinning the whole run
     assert code == 0, log
     sc = load_scenario(out / "scenario.toml")
     tr = Trajectory.load(out / "trajectory.npz")
     m = compute_metrics(tr, sc)
     assert m["collisions"] == 0, m
     assert m["settled"] and m["final_max_position_error"] < 0.1, m
+    lat = json.loads((out / "latency.json").read_text())
+    assert lat["in_range_unheard_total"] == 0  # spatial interest heard every robot in range
 
 
 def test_killing_worldsim_mid_run_leaves_a_prefix_that_report_rebuilds(tmp_path: Path) -> None:
