@@ -132,7 +132,7 @@ class Case:
     rate: float | None  # Hz (realtime); None in lockstep
     dt: float
     duration: float  # s of simulation
-    trigger: str = "odom"  # realtime agents: on their odometry, or on their own timer
+    trigger: str = "timer"  # realtime agents: on their own timer, or on their odometry
     interest: bool = True
 
     @property
@@ -714,7 +714,7 @@ def main() -> int:
     if args.json:
         dump = {
             "cpus": os.cpu_count(),
-            "loadavg_before": os.getloadavg(),
+            "loadavg_before": load,
             "args": {k: str(v) for k, v in vars(args).items()},
             "rows": [
                 {

@@ -49,7 +49,8 @@ class RuntimeConfig:
     interest: bool = True
     interest_margin: float = 2.0
     interest_cell: float | None = None
-    trigger: str = "odom"
+    # timer: measured cheaper on a saturated 2-core machine than odom (README, "Performance")
+    trigger: str = "timer"
 
     def clock(self, robot: int) -> AgentClock:
         """Robot `robot`'s own clock (its control rate: config.settings.agent_control_rate)."""
@@ -116,7 +117,7 @@ def parse_runtime(raw: Any, n_robots: int) -> RuntimeConfig:
         cell = _number(cell, "runtime.interest_cell")
         if cell <= 0:
             raise fail("runtime.interest_cell", cell, "a cell side > 0 (m)")
-    trigger = raw.get("trigger", "odom")
+    trigger = raw.get("trigger", "timer")
     if trigger not in TRIGGERS:
         raise fail("runtime.trigger", trigger, 'one of "odom", "timer"')
     return RuntimeConfig(rate, agents, interest, margin, cell, trigger)
