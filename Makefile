@@ -4,9 +4,9 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
-# the robots' bases limited to 2 m/s, as real ones are (README, "Performance");
-# `make demo DEMO_SET=` runs the paper's unlimited law
-DEMO_SET ?= control.v_max=2.0
+# the paper's law as printed (unlimited bases); `make demo DEMO_SET=control.v_max=2.0`
+# limits the bases to 2 m/s as real ones are (README, "Performance")
+DEMO_SET ?=
 
 .PHONY: help venv demo simulate test lint format bench clean
 

@@ -510,16 +510,17 @@ class AgentNode:
         return [j for j, (x, y) in pts.items() if (x - me[0]) ** 2 + (y - me[1]) ** 2 < w2]
 
     def _first_heard(self, msg: Pose, old: _Heard | None) -> None:
-        """Count a neighbour heard for the first time (or again after a gap of
-        more than two control periods) that is already within R of us."""
-        if self.grid is None or self.odom is None:
-            return
-        gap = 2.0 / self.rate()
-        if old is not None and msg.t - old.msg.t <= gap:
+        """Count a neighbour heard for the first time (never before, or after this
+        agent forgot it as gone) that is already within R of us: a robot in
+        range whose pose the agent had not heard. A late pose of a neighbour it
+        knows is staleness, which the pose ages measure, not this."""
+        if self.grid is None or self.odom is None or old is not None:
             return
         o = self.odom.msg
         r = float(self.sc.range[self.i])
-        if (msg.x - o.x) ** 2 + (msg.y - o.y) ** 2 < r * r and abs(msg.t - o.t) <= gap:
+        if (msg.x - o.x) ** 2 + (msg.y - o.y) ** 2 < r * r and abs(
+            msg.t - o.t
+        ) <= 2.0 / self.rate():
             self.stats.in_range_unheard += 1
 
     def _forget_far(self, t: float) -> None:
