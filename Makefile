@@ -4,9 +4,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
-# the paper's law as printed (unlimited bases); `make demo DEMO_SET=control.v_max=2.0`
-# limits the bases to 2 m/s as real ones are (README, "Performance")
-DEMO_SET ?=
+# the robots' bases limited to 2 m/s, as real ones are: the unlimited law does not
+# always survive the recording's extra load (README, "Performance");
+# `make demo DEMO_SET=` runs the paper's unlimited law
+DEMO_SET ?= control.v_max=2.0
 
 .PHONY: help venv demo simulate test lint format bench clean
 
