@@ -298,13 +298,10 @@ def role_agent(a: argparse.Namespace) -> None:
         ticks = neighbour_poses = all_poses = odoms = 0
         odom_k, t_sense_wall = -1, 0.0
         acted, missed_odom = -1, 0
-        while a.odom_trigger:
-            woken.wait(0.05)
-            woken.clear()
-            now = time.time()
-            if now >= stop + TAIL:
-                break
-            counted = now < stop
+
+        def drain(odom_k: int, t_sense: float) -> tuple[int, int, int, int, float]:
+            """Decode what arrived: (neighbour poses, all poses, odometries, newest
+            odometry step held, its t_wall)."""
             n_nb = n_all = n_odom = 0
             while inbox:
                 msg = msgpack.unpackb(inbox.popleft())
@@ -313,8 +310,18 @@ def role_agent(a: argparse.Namespace) -> None:
                     n_nb += msg[2] != i
                 elif msg[1] == KIND_ODOM:
                     n_odom += 1
-                    if msg[3] > odom_k:
-                        odom_k, t_sense_wall = msg[3], msg[5]
+                    if msg[3] > odom_k:  # the latest odometry held
+                        odom_k, t_sense = msg[3], msg[5]
+            return n_nb, n_all, n_odom, odom_k, t_sense
+
+        while a.odom_trigger:
+            woken.wait(0.05)
+            woken.clear()
+            now = time.time()
+            if now >= stop + TAIL:
+                break
+            counted = now < stop
+            n_nb, n_all, n_odom, odom_k, t_sense_wall = drain(odom_k, t_sense_wall)
             if counted:
                 neighbour_poses += n_nb
                 all_poses += n_all
@@ -336,16 +343,7 @@ def role_agent(a: argparse.Namespace) -> None:
             if tick_start >= stop + TAIL:
                 break
             counted = tick_start < stop
-            n_nb = n_all = n_odom = 0
-            while inbox:
-                msg = msgpack.unpackb(inbox.popleft())
-                if msg[1] == KIND_POSE:
-                    n_all += 1
-                    n_nb += msg[2] != i
-                elif msg[1] == KIND_ODOM:
-                    n_odom += 1
-                    if msg[3] > odom_k:  # the latest odometry held
-                        odom_k, t_sense_wall = msg[3], msg[5]
+            n_nb, n_all, n_odom, odom_k, t_sense_wall = drain(odom_k, t_sense_wall)
             k = sched.k
             t = k * period
             pose_pub.put(msgpack.packb([1, KIND_POSE, i, k, t, time.time(), x, y, th]))
