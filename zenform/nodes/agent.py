@@ -145,6 +145,8 @@ class AgentNode:
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
         self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
+        # lockstep: the robots alive as worldsim's start said (None: it did not say)
+        self._present: frozenset[int] | None = None
 
     # --- set-up -------------------------------------------------------------
 
@@ -356,6 +358,10 @@ class AgentNode:
                 return
             (self.settings, self.wall0), self.started = start, True
             self.start_step = max(self.start_step, msg.step)
+            # the robots alive at the start (or now, for one joining late): a robot
+            # that was not there is never waited for (it would cost every step a step
+            # timeout); one that leaves later is in self.dead
+            self._present = robots_of_mask(msg.params.get("alive"))
             self.net.mode = self.settings.mode
             # an impaired network delays from the true arrival: keep its stamps
             realtime = self.settings.mode == "realtime"
@@ -437,11 +443,6 @@ class AgentNode:
 
     # --- control ----------------------------------------------------------------
 
-    # lockstep: the robots alive when worldsim started the run (its start message,
-    # asked for once); None: not asked yet, or a worldsim that does not say
-    _present: frozenset[int] | None = None
-    _present_asked: bool = False
-
     def _lockstep_ready(self, now: float) -> None:
         if self.arrived_odom < self.next_step:
             self.wait_since = None
@@ -478,17 +479,6 @@ class AgentNode:
         heard at step k − 1 within `wait` of this robot's step k − 1 pose (at
         step 0: the scenario's start poses). Decided only from what was heard,
         so the same in every run of a seed (docs/interest.md)."""
-        if not self._present_asked:
-            # the start message we acted on, again from worldsim's run state: a robot
-            # that was not there at the start is never waited for (it would cost
-            # every step a step timeout); one that left is in self.dead
-            self._present_asked = True
-            for data in self.bus.query(self.keys.run_state(), timeout=1.0):
-                msg = safe_decode(data, Control, None, self.drops)
-                alive = robots_of_mask(msg.params.get("alive")) if msg is not None else None
-                if alive is not None:
-                    self._present = alive
-                    break
         present = self._present
         others = [
             j

@@ -252,7 +252,7 @@ def program_main(
     parser = argparse.ArgumentParser(prog=prog)
     add_args(parser)
     ns = parser.parse_args(argv)
-    return run_main(main, ns, identity)
+    return run_main(main, ns, identity, prog)
 
 
 def _log_to_stderr() -> None:
@@ -266,14 +266,17 @@ def _log_to_stderr() -> None:
 
 
 def run_main(
-    main: Main, ns: argparse.Namespace, identity: Callable[[argparse.Namespace], str]
+    main: Main,
+    ns: argparse.Namespace,
+    identity: Callable[[argparse.Namespace], str],
+    prog: str = "zenform",
 ) -> int:
     """main(conf, ns) with ordinary mistakes printed as one line, not a traceback."""
     _log_to_stderr()
     try:
         return main(node_config(ns, identity(ns)), ns)
     except (ScenarioError, OSError, ValueError) as exc:
-        print(f"{ns.prog if hasattr(ns, 'prog') else 'zenform'}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
