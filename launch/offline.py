@@ -28,6 +28,9 @@ def add_simulate_args(p: argparse.ArgumentParser) -> None:
 
 
 def simulate(ns: argparse.Namespace) -> int:
+    import numpy as np
+
+    from zenform.law.simulate import reference_sensing
     from zenform.law.simulate import simulate as run
     from zenform.outputs.results import prepare_out, write_results
 
@@ -40,8 +43,16 @@ def simulate(ns: argparse.Namespace) -> int:
         def tick(k: int, total: int) -> None:
             bar.update(task, completed=k, info=f"t={k * sc.dt:.1f} s")
 
-        tr = run(sc, log_every=ns.log_every, pair_finder=ns.pairs, progress=tick)
-    metrics = write_results(ns.out, tr, sc, report=not ns.no_report)
+        sensing, unmodelled = reference_sensing(sc)
+        warn_all([f"simulate: {note}" for note in unmodelled])
+        tr = run(sc, log_every=ns.log_every, pair_finder=ns.pairs, progress=tick, sensing=sensing)
+    series = None
+    if sensing is not None:  # the poses the robots sent, for the pose rates
+        series = [
+            (np.asarray(s, dtype=float) * sc.dt, np.arange(1, len(s) + 1))
+            for s in sensing.sent_steps
+        ]
+    metrics = write_results(ns.out, tr, sc, report=not ns.no_report, pose_series=series)
     if ns.rrd:
         from zenform.outputs.rerun_log import RerunLogger, new_recording_id
 

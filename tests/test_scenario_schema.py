@@ -68,6 +68,7 @@ def _full() -> dict[str, Any]:
         "interest_margin": 2.0,
         "interest_cell": 1.5,
     }
+    raw["agent"] = {"predict": "dead_reckoning", "publish_delta": 0.02, "heartbeat": 0.5}
     return raw
 
 
@@ -131,6 +132,10 @@ BROKEN = {
     "zero interest margin": lambda r: _set(r, "runtime.interest_margin", 0.0),
     "clock drift of one": lambda r: _set(r, "runtime.agents", {"1": {"clock_drift": 1.0}}),
     "unknown runtime key": lambda r: _set(r, "runtime.threads", 4),
+    "unknown predictor": lambda r: _set(r, "agent.predict", "kalman"),
+    "negative publish_delta": lambda r: _set(r, "agent.publish_delta", -0.01),
+    "zero heartbeat": lambda r: _set(r, "agent.heartbeat", 0.0),
+    "unknown agent key": lambda r: _set(r, "agent.horizon", 1.0),
 }
 
 

@@ -176,7 +176,20 @@ def test_round_trip(msg: wire._Message) -> None:
 
 def test_pose_layout_is_a_compact_array() -> None:
     p = SAMPLES[0]
-    assert msgpack.unpackb(encode(p)) == [1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5]
+    assert msgpack.unpackb(encode(p)) == [1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5, 0.0, 0.0]
+
+
+def test_a_pose_without_velocities_still_decodes_and_one_short_of_them_does_not() -> None:
+    # senders written before v, w joined the pose send 3 body fields (docs/wire.md)
+    old = msgpack.packb([1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5])
+    p = decode(old, Pose)
+    assert (p.x, p.y, p.theta, p.v, p.w) == (1.0, -2.0, 0.5, 0.0, 0.0)
+    full = decode(msgpack.packb([1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5, 0.8, -0.1]), Pose)
+    assert (full.v, full.w) == (0.8, -0.1)
+    for body in ([1.0, -2.0], [1.0, -2.0, 0.5, 0.8], [1.0, -2.0, 0.5, 0.8, 0.1, 0.2]):
+        with pytest.raises(WireError) as e:
+            decode(msgpack.packb([1, 1, 3, 7, 0.07, 1.7e9, *body]), Pose)
+        assert e.value.reason == "shape"
 
 
 def test_encode_stamps_wall_time() -> None:

@@ -25,6 +25,7 @@ from zenform.config.faults import Fault, parse_faults
 from zenform.config.network import NetworkConfig, parse_network
 from zenform.config.runtime import RuntimeConfig, parse_runtime
 from zenform.config.seeding import rng_for
+from zenform.config.sensing import SensingConfig, parse_sensing
 from zenform.law.control import ControlParams
 from zenform.law.kinematics import FloatArray, wrap_angle
 from zenform.law.leader import LeaderPlan, Segment
@@ -55,7 +56,8 @@ class Scenario:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     faults: tuple[Fault, ...] = ()
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
-    # the [network], [[faults]] and [runtime] tables as written, kept only so
+    agent: SensingConfig = field(default_factory=SensingConfig)
+    # the [network], [[faults]], [runtime] and [agent] tables as written, kept only so
     # the resolved scenario.toml round-trips them; nodes read the typed fields
     sections: Mapping[str, Any] = field(default_factory=dict)
     # what is valid but surely unintended (an obstacle on a start pose); the
@@ -97,8 +99,8 @@ _SECTIONS = {
     "obstacles": {"position", "radius", "range"},
 }
 # Sections parsed by their own modules (zenform.config.network, .faults,
-# .runtime) into typed fields of Scenario.
-_EXTRA_SECTIONS = {"network", "faults", "runtime"}
+# .runtime, .sensing) into typed fields of Scenario.
+_EXTRA_SECTIONS = {"network", "faults", "runtime", "agent"}
 
 
 def _num(
@@ -374,6 +376,7 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
     network = parse_network(raw.get("network"), n_robots=n)
     faults = parse_faults(raw.get("faults"), n)
     runtime = parse_runtime(raw.get("runtime"), n)
+    agent = parse_sensing(raw.get("agent"))
     arrays = (radius, rng_, disp, poses, obs, orad, orng)
 
     for a in arrays:
@@ -395,6 +398,7 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
         network=network,
         faults=faults,
         runtime=runtime,
+        agent=agent,
         sections={k: copy.deepcopy(raw[k]) for k in _EXTRA_SECTIONS if k in raw},
         warnings=tuple(start_overlaps(poses, radius, obs, orad)),
     )

@@ -58,6 +58,10 @@ _FROM_METRICS = (
     "rms_error_after_settle",
     "freeze_share",
     "max_abs_v",
+    # poses sent per robot per second (docs/reckoning.md); a simulate run counts
+    # them only when it models the hearing ([agent] options or a pose delay)
+    "pose_rate_hz_before_settle",
+    "pose_rate_hz_after_settle",
 )
 METRICS: tuple[str, ...] = (
     *_FROM_METRICS,

@@ -7,7 +7,9 @@ sample recorded for step k is the state at t and the command applied from t.
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import math
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -16,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from zenform.config.network import KINDS, LINK_KIND, LOCKSTEP_EPS, PERFECT, LinkParams
 from zenform.config.scenario import Scenario
 from zenform.law.control import FreezeState, control_step, repulsion
 from zenform.law.kinematics import FloatArray, integrate_unicycle
+from zenform.law.reckoning import ReferenceSensing
 
 Progress = Callable[[int, int], None]
 
@@ -77,6 +81,41 @@ def live_desired(leader_pose: FloatArray, displacements: FloatArray) -> FloatArr
     return out
 
 
+def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]:
+    """How the reference simulator hears neighbours: None (as the paper, every
+    pose current) unless the scenario delays neighbour poses or sets [agent]
+    options; plus what of [network] it does not model (said, never ignored
+    silently). It models one uniform, fixed neighbour-pose delay, rounded up
+    to whole steps as lockstep runs do (docs/reckoning.md)."""
+    net, notes = sc.network, []
+    pose = net.params(LINK_KIND, None, None)
+    if net.robots or net.robot_kinds or net.links:
+        notes.append("per-robot and per-link [network] layers are not modelled")
+    if replace_delay(pose) != PERFECT:
+        notes.append(f"[network] {LINK_KIND}: only its fixed delay is modelled (no jitter, loss)")
+    for kind in KINDS:
+        if kind != LINK_KIND and not net.params(kind, None, None).is_perfect:
+            notes.append(f"[network] {kind} impairment is not modelled (only {LINK_KIND} delay)")
+    delay = max(0, math.ceil(pose.delay / sc.dt - LOCKSTEP_EPS))
+    a = sc.agent
+    if delay == 0 and a.is_paper:
+        return None, notes
+    sensing = ReferenceSensing(
+        sc.n_robots,
+        sc.dt,
+        delay,
+        predict=a.dead_reckoning,
+        publish_delta=a.publish_delta,
+        heartbeat=a.heartbeat,
+    )
+    return sensing, notes
+
+
+def replace_delay(p: LinkParams) -> LinkParams:
+    """p without its delay: what is left is what the reference does not model."""
+    return dataclasses.replace(p, delay=0.0)
+
+
 def simulate(
     sc: Scenario,
     *,
@@ -84,10 +123,13 @@ def simulate(
     pair_finder: str = "auto",
     progress: Progress | None = None,
     steps: int | None = None,
+    sensing: ReferenceSensing | None = None,
 ) -> Trajectory:
     """Run the scenario centrally; returns every `log_every`-th sample.
 
     `steps` overrides the scenario's number of steps (for benchmarks).
+    `sensing` (from `reference_sensing`) models late and sent-on-delta
+    neighbour poses; its `sent_steps` then say which poses were sent.
     """
     if log_every < 1:
         raise ValueError(f"log_every = {log_every}: expected an integer >= 1")
@@ -95,6 +137,10 @@ def simulate(
 
     n, m = sc.n_robots, sc.n_obstacles
     k_total = sc.n_steps if steps is None else steps
+    if sensing is not None and not sensing.exact:
+        # believed positions are not where the robots are: a neighbour list built
+        # from them cannot bound the true distances, every pair is looked at
+        pair_finder = "dense"
     finder = make_pair_finder(pair_finder, n, sc.obstacles, sc.body_radius(), sc.body_range())
     t_all = np.arange(k_total) * sc.dt
     lead_pose, lead_v, lead_w = sc.leader.states(t_all)
@@ -122,7 +168,11 @@ def simulate(
             b = lead_pose[k : k + block]
             lives[: b.shape[0], :, :2] = b[:, None, :2] + sc.displacements[None]
             lives[: b.shape[0], :, 2] = b[:, None, 2]
-        bodies[:n] = pose[:, :2]
+        if sensing is None:
+            bodies[:n] = pose[:, :2]
+        else:  # where the others believe each robot is (zenform.law.reckoning)
+            sensing.publish(k, pose)
+            bodies[:n] = sensing.bodies(k)
         grad, inside, _ = repulsion(pose[:, :2], bodies, finder.pairs(bodies[:n]))
         live = lives[k % block]
         out, state = control_step(
@@ -136,6 +186,8 @@ def simulate(
             tr.w[s] = out.w
             tr.frozen[s] = state.frozen
         pose = integrate_unicycle(pose, out.v, out.w, sc.dt)
+        if sensing is not None:
+            sensing.drove(out.v, out.w)
         if progress is not None and (k % report_every == 0 or k == k_total - 1):
             progress(k + 1, k_total)
     return tr

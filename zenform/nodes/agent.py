@@ -25,6 +25,7 @@ from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.law.control import FreezeState, PairSet, control_step, repulsion
 from zenform.law.kinematics import FloatArray
+from zenform.law.reckoning import Sample, estimate, should_send
 from zenform.law.simulate import live_desired
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.interest import Cell, interest_of
@@ -78,6 +79,7 @@ class AgentStats:
     # this robot: the spatial interest heard it too late (docs/interest.md)
     in_range_unheard: int = 0
     redeclares: int = 0  # cell subscriptions changed as the robot moved
+    poses_sent: int = 0  # own poses published (send-on-delta sends fewer)
     liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
 
 
@@ -136,6 +138,12 @@ class AgentNode:
         self._inputs: dict[str, Any] = {}  # the input subscriptions by kind
         self._inputs_deferred = False
         self.grid = interest_of(sc)  # None: hear every robot
+        # [agent]: dead reckoning and send-on-delta (docs/reckoning.md)
+        self.sense = sc.agent
+        self._published: Sample | None = None  # the last pose this agent sent
+        # lockstep, send-on-delta: each neighbour's pose before its newest, for a
+        # step whose own poses may or may not be in yet (zenform.law.reckoning.usable)
+        self._prev: dict[int, Pose] = {}
         # realtime: compute on each new odometry (as robot controllers do) or on
         # the agent's own timer; the freeze/refresh clock is the agent's either way
         self.on_odom = sc.runtime.trigger == "odom"
@@ -273,14 +281,26 @@ class AgentNode:
                 else tuple(float(c) for c in self.sc.poses[self.i])
             )
             t = step * self.sc.dt
-            out = Pose(robot=self.i, step=step, t=t, x=x, y=y, theta=th, t_wall=now)
-
-            key = (
-                self.keys.pose(self.i)
-                if self.grid is None
-                else self.keys.cell_pose(self.i, self.grid.cell_of(x, y))
-            )
-            self.bus.publish(key, encode(out))
+            sense = self.sense
+            if should_send(
+                self._published,
+                x,
+                y,
+                t,
+                delta=sense.publish_delta,
+                heartbeat=sense.heartbeat,
+                predict=sense.dead_reckoning,
+            ):
+                v, w = self.last_cmd  # what the robot is driving: for dead reckoning
+                out = Pose(robot=self.i, step=step, t=t, x=x, y=y, theta=th, v=v, w=w, t_wall=now)
+                self._published = Sample(x, y, th, t, v, w)
+                self.stats.poses_sent += 1
+                key = (
+                    self.keys.pose(self.i)
+                    if self.grid is None
+                    else self.keys.cell_pose(self.i, self.grid.cell_of(x, y))
+                )
+                self.bus.publish(key, encode(out))
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
         elif self.on_odom and self.started and not self.stopped:
@@ -374,7 +394,9 @@ class AgentNode:
         """Take in messages the (impaired) network has delivered; never step back."""
         lockstep = self.settings.mode == "lockstep"
         for kind, msg in items:
-            if lockstep:  # one message per step and sender: a gap is a loss
+            # one message per step and sender: a gap is a loss (send-on-delta
+            # poses skip steps by design)
+            if lockstep and not (kind == "pose" and self.sense.on_delta):
                 self.gaps.see(kind, NO_ROBOT if kind != "pose" else msg.robot, msg.step)
             if kind == "odom":
                 if self.odom is None or msg.step >= self.odom.msg.step:
@@ -385,6 +407,8 @@ class AgentNode:
                 if old is None or msg.step >= old.msg.step:
                     self._first_heard(msg, old)
                     self.neighbours[msg.robot] = _Heard(msg, now)
+                    if old is not None and old.msg.step < msg.step:
+                        self._prev[msg.robot] = old.msg
                 if self.grid is not None and self.settings.mode == "lockstep":
                     h = self._hist.setdefault(msg.robot, {})
                     h[msg.step] = (msg.x, msg.y)
@@ -479,6 +503,8 @@ class AgentNode:
         heard at step k − 1 within `wait` of this robot's step k − 1 pose (at
         step 0: the scenario's start poses). Decided only from what was heard,
         so the same in every run of a seed (docs/interest.md)."""
+        if self.sense.on_delta:
+            return []  # a pose may never come this step: nobody waits for one
         present = self._present
         others = [
             j
@@ -584,6 +610,8 @@ class AgentNode:
         """The live neighbours whose pose of the current step an odometry-triggered
         agent waits for: those heard within the wait radius (R + margin/2)."""
         assert self.odom is not None
+        if self.sense.on_delta:
+            return []  # a pose may never come this step: nobody waits for one
         o = self.odom.msg
         w = self.grid.wait if self.grid is not None else float(self.sc.range.max()) + 1.0
         w2 = w * w
@@ -620,16 +648,42 @@ class AgentNode:
             self._pairs_cache = (ids, PairSet.build(np.zeros(m, np.intp), np.arange(m), r, R))
         return self._pairs_cache[1]
 
+    def neighbours_now(self) -> dict[int, Pose]:
+        """The newest pose heard of each neighbour."""
+        return {j: h.msg for j, h in self.neighbours.items()}
+
+    def _usable(self, step: int) -> dict[int, Pose]:
+        """Lockstep with send-on-delta: each neighbour's newest pose sent before
+        `step` (one of `step` itself may or may not be in: never used, so every
+        run of a seed uses the same; zenform.law.reckoning.usable)."""
+        out: dict[int, Pose] = {}
+        for j, h in self.neighbours.items():
+            p = h.msg if h.msg.step < step else self._prev.get(j)
+            if p is not None and p.step < step:
+                out[j] = p
+        return out
+
+    def _neighbour_xy(self, j: int, p: Pose, t_run: float) -> tuple[float, float]:
+        """Where neighbour j is believed to be at the run's time t_run: its pose
+        as heard, or dead-reckoned from it ([agent] predict, docs/reckoning.md)."""
+        if not self.sense.dead_reckoning:
+            return p.x, p.y
+        s = Sample(p.x, p.y, p.theta, p.t, p.v, p.w)
+        return estimate(s, t_run, True, self.sense.heartbeat)
+
     def compute(self, step: int, t: float, now: float) -> Command:
         """Run the control law on what is known now and send the command."""
         assert self.odom is not None and self.leader is not None and self.obstacles is not None
         o, ld = self.odom.msg, self.leader.msg
-        ids = tuple(sorted(self.neighbours))
+        lockstep = self.settings.mode == "lockstep"
+        t_run = step * self.sc.dt if lockstep else self._run_time(now)
+        heard = self._usable(step) if lockstep and self.sense.on_delta else self.neighbours_now()
+        ids = tuple(sorted(heard))
         bodies = np.empty((len(ids) + self.obstacles.shape[0], 2))
         oldest = 0.0
         for n, j in enumerate(ids):
-            p = self.neighbours[j].msg
-            bodies[n] = (p.x, p.y)
+            p = heard[j]
+            bodies[n] = self._neighbour_xy(j, p, t_run)
             self.stats.pose_age_sim.add(t - p.t)
             if p.t_wall is not None:
                 self.stats.pose_age_wall.add(now - p.t_wall)
@@ -676,6 +730,7 @@ class AgentNode:
                     "e_theta": float(out.e_theta[0]),
                     "neighbours": len(ids),
                     "pose_age_ms": 1e3 * oldest,
+                    "poses_sent": self.stats.poses_sent,
                 },
             )
             self.bus.publish(self.keys.telemetry(self.i), encode(tel))
@@ -700,6 +755,7 @@ class AgentNode:
             "in_range_unheard": self.stats.in_range_unheard,
             "redeclares": self.stats.redeclares,
             "interest": self.grid is not None,
+            "poses_sent": self.stats.poses_sent,
         }
         for name, h in (("pose_age_ms", age), ("pose_age_sim_ms", age_sim)):
             for q in ("p50", "p99", "max"):

@@ -56,11 +56,13 @@ class InterestGrid:
 def interest_of(sc: Scenario) -> InterestGrid | None:
     """The scenario's interest grid, or None: every agent hears every robot.
 
-    None when [runtime].interest is off, and when neighbour poses are impaired
+    None when [runtime].interest is off, when neighbour poses are impaired
     ([network]): a delayed pose is judged by where the robot was, which the
-    margin does not bound."""
+    margin does not bound, and with send-on-delta ([agent] publish_delta)."""
     rt = sc.runtime
-    if not rt.interest or not sc.network.is_perfect:
+    # send-on-delta: a robot in a cell newly subscribed to may not speak for a
+    # heartbeat, so it would go unheard (docs/reckoning.md)
+    if not rt.interest or not sc.network.is_perfect or sc.agent.on_delta:
         return None
     big_r = float(sc.range.max())
     reach = big_r + rt.interest_margin

@@ -6,6 +6,7 @@ rebuild them for any run, centralized or distributed, complete or cut short.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -118,3 +119,32 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
     if after.any() and err.size:
         out["rms_error_after_settle"] = float(np.sqrt(np.mean(err[after] ** 2)))
     return out
+
+
+PoseSeries = Sequence[tuple[FloatArray, FloatArray]]
+"""Per robot: (sim times s, poses sent by then), ascending."""
+
+
+def pose_rates(series: PoseSeries, settle_time: float, duration: float) -> dict[str, Any]:
+    """Poses each robot sent per second, the mean over robots: over the run,
+    before the formation settled and after (None where that span is empty).
+
+    The counts at settle_time are read from the series' last point before it
+    (agents report theirs at 20 Hz of sim time: 0.05 s resolution)."""
+    total = before = 0.0
+    n = 0
+    for t, cum in series:
+        if cum.size == 0:
+            continue
+        n += 1
+        total += float(cum[-1])
+        idx = int(np.searchsorted(t, settle_time, side="left"))
+        before += float(cum[idx - 1]) if idx > 0 else 0.0
+    if n == 0 or duration <= 0:
+        return {}
+    after_span = duration - settle_time
+    return {
+        "pose_rate_hz": total / n / duration,
+        "pose_rate_hz_before_settle": before / n / settle_time if settle_time > 0 else None,
+        "pose_rate_hz_after_settle": (total - before) / n / after_span if after_span > 0 else None,
+    }

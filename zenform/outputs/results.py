@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import Scenario, dump_scenario, load_scenario
 from zenform.law.simulate import Trajectory
-from zenform.outputs.metrics import compute_metrics
+from zenform.outputs.metrics import PoseSeries, compute_metrics, pose_rates
 
 if TYPE_CHECKING:
     from zenform.outputs.recording import RecordGap
@@ -88,9 +88,12 @@ def write_results(
     report: bool = True,
     save_trajectory: bool = True,
     warn: Callable[[str], None] = print,
+    pose_series: PoseSeries | None = None,
 ) -> dict[str, Any]:
     """Write the result folder; returns the metrics written. A latency.json
-    already there (a distributed run) adds its panels to report.png."""
+    already there (a distributed run) adds its panels to report.png.
+    `pose_series` (per robot: times, poses sent by then) adds the pose rates
+    before and after the formation settled (metrics.pose_rates)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(dump_scenario(sc))
@@ -99,6 +102,8 @@ def write_results(
     metrics = compute_metrics(tr, sc)
     if extra_metrics:
         metrics.update(extra_metrics)
+    if pose_series is not None:
+        metrics.update(pose_rates(pose_series, metrics["settle_time_s"], metrics["duration_s"]))
     write_json(out / "metrics.json", metrics)
     if report:
         from zenform.outputs.report import write_report  # matplotlib only when drawing

@@ -35,7 +35,7 @@ on the wire)::
     t_wall   float  sender's wall clock at send, time.time() (s), finite
 
     kind  class        body
-    1     Pose         x, y, theta                 (m, m, rad)
+    1     Pose         x, y, theta[, v, w]         (m, m, rad[, m/s, rad/s])
     2     Command      v, w, t_sense_wall,         (m/s, rad/s, s wall)
                        ref_x, ref_y, ref_theta, frozen   (tracked reference, Assumption 2)
     3     LeaderState  x, y, theta, v, w
@@ -501,6 +501,9 @@ class _Message:
     KIND: ClassVar[int] = 0
     ROBOT_ONLY: ClassVar[bool] = False  # robot must be >= 0
     BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = ()
+    # how many trailing BODY fields a sender may leave out (they take their
+    # defaults): fields added to a kind later, so older senders still speak it
+    OPTIONAL: ClassVar[int] = 0
 
     robot: int
     step: int
@@ -510,15 +513,29 @@ class _Message:
 
 @dataclass(frozen=True, kw_only=True)
 class Pose(_Message):
-    """A robot pose: on robot/<i>/pose (agent) and robot/<i>/odom (worldsim)."""
+    """A robot pose: on robot/<i>/pose (agent) and robot/<i>/odom (worldsim).
+
+    v, w: the velocities the robot was driving at t (the agent's last command),
+    so receivers can dead-reckon it (docs/reckoning.md); worldsim's odometry
+    leaves them 0. Optional on the wire: a 3-field body means 0, 0.
+    """
 
     KIND: ClassVar[int] = 1
     ROBOT_ONLY: ClassVar[bool] = True
-    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (("x", _f), ("y", _f), ("theta", _f))
+    BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (
+        ("x", _f),
+        ("y", _f),
+        ("theta", _f),
+        ("v", _f),
+        ("w", _f),
+    )
+    OPTIONAL: ClassVar[int] = 2
 
     x: float
     y: float
     theta: float
+    v: float = 0.0
+    w: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -833,12 +850,15 @@ def _decode_checked(arr: Any, cls: type[M], key: str | None) -> M:
             f"kind = {_kind_name(kind)}: expected {cls.KIND} ({cls.__name__})", KIND, "kind"
         )
     want = _HEADER_LEN + len(cls.BODY)
-    if len(arr) != want:
-        raise _fail(f"{cls.__name__} fields", f"<{len(arr)} fields>", f"{want} fields", SHAPE)
+    least = want - cls.OPTIONAL
+    if len(arr) not in (least, want):  # the optional fields come all or none
+        expected = f"{want} fields" if least == want else f"{least} or {want} fields"
+        raise _fail(f"{cls.__name__} fields", f"<{len(arr)} fields>", expected, SHAPE)
     robot, step, t, t_wall = _header(cls, *arr[2:_HEADER_LEN], False)
     body = {
         name: check(arr[_HEADER_LEN + k], f"{cls.__name__}.{name}", False)
         for k, (name, check) in enumerate(cls.BODY)
+        if _HEADER_LEN + k < len(arr)
     }
     _check_key(cls, robot, key)
     return cls(robot=robot, step=step, t=t, t_wall=t_wall, **body)

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from zenform.outputs.histogram import Histogram
 
 
@@ -27,16 +29,33 @@ class Latency:
         self.sense_act_robot = [Histogram() for _ in range(n)]
         # the oldest neighbour pose of each telemetry sample (20 Hz of sim time)
         self.pose_age = Histogram()
+        # each robot's poses sent so far, as its telemetry said: (sim time s, count)
+        self.poses_sent: list[list[tuple[float, int]]] = [[] for _ in range(n)]
 
     def add(self, robot: int, seconds: float) -> None:
         self.sense_act.add(seconds)
         self.sense_act_robot[robot].add(seconds)
 
-    def telemetry(self, values: dict[str, Any]) -> None:
-        """An agent's telemetry values: its oldest neighbour's pose age (ms, raw)."""
+    def telemetry(self, values: dict[str, Any], robot: int, t: float) -> None:
+        """An agent's telemetry values: its oldest neighbour's pose age (ms, raw)
+        and how many poses it has sent."""
         age = values.get("pose_age_ms")
         if isinstance(age, int | float) and not isinstance(age, bool):
             self.pose_age.add(1e-3 * float(age))
+        sent = values.get("poses_sent")
+        if isinstance(sent, int) and not isinstance(sent, bool) and 0 <= robot < self.n:
+            self.poses_sent[robot].append((t, sent))
+
+    def pose_series(self, summaries: dict[int, dict[str, Any]], t_end: float) -> list[Any]:
+        """Per robot (times s, poses sent by then), the summary's total at t_end."""
+        out = []
+        for i in range(self.n):
+            pts = sorted(self.poses_sent[i])
+            total = summaries.get(i, {}).get("poses_sent")
+            if isinstance(total, int) and not isinstance(total, bool):
+                pts.append((t_end, total))
+            out.append((np.array([p[0] for p in pts]), np.array([p[1] for p in pts])))
+        return out
 
     def report(
         self,
@@ -67,6 +86,7 @@ class Latency:
                 "interest": s.get("interest"),
                 "in_range_unheard": s.get("in_range_unheard"),
                 "redeclares": s.get("redeclares"),
+                "poses_sent": s.get("poses_sent"),
                 "summary_received": bool(s),
             }
         age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]

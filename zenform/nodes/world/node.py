@@ -302,7 +302,7 @@ class WorldNode:
             if msg.step >= self.tel_step[i]:
                 self.tel_step[i] = msg.step
                 self.tel_values[i] = vals
-                self.latencies.telemetry(vals)
+                self.latencies.telemetry(vals, i, msg.t)
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is None or from_future(msg.step, self.step, self._window(), self.drops):
@@ -516,7 +516,10 @@ class WorldNode:
             "commands_clamped": lat["commands_clamped"],
         }
         _hold_first_heard(tr.leader, tr.desired)
-        self.metrics = write_results(self.out, tr, self.sc, extra_metrics=extra, report=self.report)
+        series = self.latencies.pose_series(self.summaries, self.step * self.sc.dt)
+        self.metrics = write_results(
+            self.out, tr, self.sc, extra_metrics=extra, report=self.report, pose_series=series
+        )
         self.phase = DONE
 
 

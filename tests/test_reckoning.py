@@ -1,0 +1,193 @@
+"""Dead reckoning and send-on-delta ([agent]; zenform/law/reckoning.py, docs/reckoning.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.conftest import small_raw
+from zenform.config.errors import ScenarioError
+from zenform.config.scenario import parse_scenario
+from zenform.config.settings import RunSettings
+from zenform.law.kinematics import integrate_unicycle
+from zenform.law.reckoning import UNHEARD, Sample, arc, estimate, should_send, usable
+from zenform.law.simulate import Trajectory, reference_sensing, simulate
+from zenform.nodes.inproc import run_inproc
+from zenform.outputs.recording import load_record
+
+finite = st.floats(-10.0, 10.0, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    x=finite,
+    y=finite,
+    th=st.floats(-3.1, 3.1),
+    v=finite,
+    w=st.floats(-5.0, 5.0),
+    tau=st.floats(0.0, 2.0),
+)
+def test_extrapolation_is_the_exact_arc(x, y, th, v, w, tau):
+    # the exact arc, against the unicycle integrated in a thousand small steps
+    ex, ey = arc(x, y, th, v, w, tau)
+    pose = np.array([x, y, th])
+    for _ in range(1000):
+        pose = integrate_unicycle(pose, v, w, tau / 1000)
+    # near the straight-line switch (|ω·τ| just above 1e-9) the closed form keeps
+    # ~1e-16/|ω·τ| of relative precision: 1e-7 of the distance driven
+    assert math.hypot(ex - pose[0], ey - pose[1]) < 2e-7 * (1 + abs(v) * tau)
+
+
+def test_a_neighbour_that_turns_is_followed_round_its_circle():
+    # v = 1 m/s, ω = 1 rad/s: a circle of radius 1 about (0, 1), a quarter in π/2 s
+    s = Sample(0.0, 0.0, 0.0, t=10.0, v=1.0, w=1.0)
+    x, y = estimate(s, 10.0 + math.pi / 2, True, heartbeat=5.0)
+    assert (x, y) == pytest.approx((1.0, 1.0), abs=1e-12)
+    x, y = estimate(s, 10.0 + math.pi, True, heartbeat=5.0)
+    assert (x, y) == pytest.approx((0.0, 2.0), abs=1e-12)
+    # without prediction it stays where it was heard
+    assert estimate(s, 10.0 + math.pi, False, heartbeat=5.0) == (0.0, 0.0)
+
+
+def test_an_estimate_never_runs_past_one_heartbeat():
+    # a neighbour that stopped speaking (or stopped moving and has not said so
+    # yet) is held where one heartbeat took it, however late it is now
+    s = Sample(0.0, 0.0, 0.0, t=0.0, v=2.0, w=0.0)
+    assert estimate(s, 0.25, True, heartbeat=0.5) == pytest.approx((0.5, 0.0))
+    assert estimate(s, 0.5, True, heartbeat=0.5) == pytest.approx((1.0, 0.0))
+    assert estimate(s, 60.0, True, heartbeat=0.5) == pytest.approx((1.0, 0.0))
+    # a pose stamped after "now" (a clock behind) is not run backwards
+    assert estimate(s, -1.0, True, heartbeat=0.5) == (0.0, 0.0)
+
+
+def test_send_on_delta_sends_when_the_estimate_is_off_and_on_the_heartbeat():
+    last = Sample(0.0, 0.0, 0.0, t=0.0, v=1.0, w=0.0)
+    kw = {"delta": 0.02, "heartbeat": 1.0}
+    assert should_send(None, 5.0, 5.0, 0.0, predict=True, **kw)  # the first pose
+    # moving as predicted: nothing to say until the heartbeat
+    assert not should_send(last, 0.5, 0.0, 0.5, predict=True, **kw)
+    assert should_send(last, 1.0, 0.0, 1.0, predict=True, **kw)
+    # stopped at 0.3 m: the receivers' estimate drifts off by > 2 cm at t = 0.33 s
+    assert not should_send(last, 0.3, 0.0, 0.31, predict=True, **kw)
+    assert should_send(last, 0.3, 0.0, 0.33, predict=True, **kw)
+    # receivers that do not predict hold the last pose: any 2 cm of motion is news
+    assert should_send(last, 0.03, 0.0, 0.03, predict=False, **kw)
+    assert not should_send(last, 0.01, 0.0, 0.01, predict=False, **kw)
+    # publish_delta = 0: every tick, the paper's law
+    assert should_send(last, 0.5, 0.0, 0.5, delta=0.0, heartbeat=1.0, predict=True)
+
+
+def test_which_poses_a_lockstep_step_may_use():
+    assert usable(10, 10, 0, on_delta=False)  # the step's own, waited for
+    assert not usable(10, 10, 0, on_delta=True)  # maybe in, maybe not: never used
+    assert usable(9, 10, 0, on_delta=True)
+    assert usable(5, 10, 5, on_delta=True) and not usable(6, 10, 5, on_delta=False)
+
+
+def _raw(agent: dict, delay: float = 0.0, duration: float = 8.0) -> dict:
+    raw = small_raw(n=5, duration=duration, obstacles=[[-2.0, 0.0], [-4.0, 2.0]])
+    if delay:
+        raw["network"] = {"kinds": {"neighbour_pose": {"delay": delay}}}
+    raw["agent"] = agent
+    return raw
+
+
+CASES = {
+    "delay, no prediction": ({}, 0.05),
+    "delay, dead reckoning": ({"predict": "dead_reckoning"}, 0.05),
+    "send-on-delta, dead reckoning": ({"predict": "dead_reckoning", "publish_delta": 0.02}, 0.0),
+    "send-on-delta, held poses": ({"publish_delta": 0.02}, 0.0),
+    "both, delay, short heartbeat": (
+        {"predict": "dead_reckoning", "publish_delta": 0.02, "heartbeat": 0.5},
+        0.1,
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_distributed_lockstep_equals_the_reference_with_the_options_on(tmp_path, name):
+    agent, delay = CASES[name]
+    sc = parse_scenario(_raw(agent, delay))
+    sensing, notes = reference_sensing(sc)
+    assert sensing is not None and notes == []
+    ref = simulate(sc, sensing=sensing)
+    world = run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    tr, bad = load_record(tmp_path)
+    assert bad == 0 and world.step_timeouts == 0
+    for f in Trajectory.FIELDS:
+        assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f
+    # and the options changed the run: it is not the paper's
+    paper = simulate(parse_scenario(_raw({})))
+    assert not np.allclose(ref.pose, paper.pose, atol=1e-6)
+    # the agents sent what the reference says they would
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    sent = [lat["agents"][str(i)]["poses_sent"] for i in range(sc.n_robots)]
+    assert sent == [len(s) for s in sensing.sent_steps]
+    if sc.agent.on_delta:
+        assert sum(sent) < 0.5 * sc.n_robots * sc.n_steps
+        assert lat["lost_total"] == 0  # skipped steps are not losses
+
+
+def test_lockstep_with_both_options_is_deterministic(tmp_path):
+    sc = parse_scenario(_raw({"predict": "dead_reckoning", "publish_delta": 0.02}, 0.05))
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path / "a")
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path / "b")
+    a, _ = load_record(tmp_path / "a")
+    b, _ = load_record(tmp_path / "b")
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.v, b.v)
+
+
+def test_the_reference_hears_nobody_before_the_delay_has_passed():
+    sc = parse_scenario(_raw({}, delay=0.05))
+    sensing, _ = reference_sensing(sc)
+    assert sensing is not None and sensing.delay == 5
+    pose = np.array(sc.poses)
+    for k in range(5):
+        sensing.publish(k, pose + k)
+        assert (sensing.bodies(k) == UNHEARD).all()
+        sensing.drove(np.zeros(5), np.zeros(5))
+    sensing.publish(5, pose + 5)
+    assert np.array_equal(sensing.bodies(5), pose[:, :2])  # step 0's poses, 5 steps on
+
+
+def test_a_dead_reckoned_neighbour_that_goes_silent_is_held_after_one_heartbeat():
+    sc = parse_scenario(_raw({"predict": "dead_reckoning", "heartbeat": 0.2}))
+    sensing, _ = reference_sensing(sc)
+    assert sensing is not None
+    pose = np.zeros((5, 3))
+    sensing.drove(np.full(5, 1.0), np.zeros(5))
+    sensing.publish(0, pose)
+    sensing._sent = [s[:1] for s in sensing._sent]  # nobody speaks again
+    at = [sensing.bodies(k)[0, 0] for k in (10, 20, 100, 1000)]
+    assert at == pytest.approx([0.1, 0.2, 0.2, 0.2])
+
+
+def test_what_the_reference_cannot_model_is_said():
+    raw = _raw({"predict": "dead_reckoning"})
+    raw["network"] = {
+        "kinds": {"neighbour_pose": {"delay": 0.1, "jitter": 0.01}, "leader": {"delay": 0.1}}
+    }
+    _, notes = reference_sensing(parse_scenario(raw))
+    assert any("jitter" in n for n in notes) and any("leader" in n for n in notes)
+    assert reference_sensing(parse_scenario(_raw({})))[0] is None  # the paper's hearing
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("predict", "kalman", 'one of "none", "dead_reckoning"'),
+        ("publish_delta", -1, "a distance >= 0"),
+        ("heartbeat", 0, "a period > 0"),
+        ("publish_delta", "far", "a finite number"),
+    ],
+)
+def test_a_bad_agent_option_is_named_with_its_value(key, value, expected):
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(_raw({key: value}))
+    assert f"agent.{key}" in str(e.value) and expected in str(e.value)
+    assert repr(value) in str(e.value) or str(value) in str(e.value)

@@ -1,0 +1,69 @@
+"""The `[agent]` section: how agents account for the age of what they hear, parsed once.
+
+[agent]
+predict = "dead_reckoning"   # "none" (default, the paper's law) | "dead_reckoning"
+publish_delta = 0.02         # m; 0 (default) = publish the pose every tick
+heartbeat = 1.0              # s; send-on-delta publishes at least this often
+
+What each does, and how the reference simulator models it, is
+docs/reckoning.md; the functions are zenform.law.reckoning.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from zenform.config.errors import check_keys, fail
+
+PREDICTS = ("none", "dead_reckoning")
+_KEYS = {"predict", "publish_delta", "heartbeat"}
+
+
+@dataclass(frozen=True)
+class SensingConfig:
+    """The parsed [agent] section; the defaults are the paper's law exactly."""
+
+    predict: str = "none"
+    publish_delta: float = 0.0  # m
+    heartbeat: float = 1.0  # s; also how far ahead a dead-reckoned estimate may run
+
+    @property
+    def dead_reckoning(self) -> bool:
+        return self.predict == "dead_reckoning"
+
+    @property
+    def on_delta(self) -> bool:
+        """True if poses are sent on delta (not every tick)."""
+        return self.publish_delta > 0.0
+
+    @property
+    def is_paper(self) -> bool:
+        return not self.dead_reckoning and not self.on_delta
+
+
+def _number(v: Any, key: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise fail(key, v, "a finite number")
+    return float(v)
+
+
+def parse_sensing(raw: Any) -> SensingConfig:
+    """Validate a raw [agent] table; every error names the full key."""
+    if raw is None:
+        return SensingConfig()
+    if not isinstance(raw, Mapping):
+        raise fail("agent", raw, "a table")
+    check_keys(raw, "agent", _KEYS)
+    predict = raw.get("predict", "none")
+    if predict not in PREDICTS:
+        raise fail("agent.predict", predict, 'one of "none", "dead_reckoning"')
+    delta = _number(raw.get("publish_delta", 0.0), "agent.publish_delta")
+    if delta < 0:
+        raise fail("agent.publish_delta", delta, "a distance >= 0 (m; 0: every tick)")
+    heartbeat = _number(raw.get("heartbeat", 1.0), "agent.heartbeat")
+    if heartbeat <= 0:
+        raise fail("agent.heartbeat", heartbeat, "a period > 0 (s)")
+    return SensingConfig(predict, delta, heartbeat)
