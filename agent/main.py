@@ -10,6 +10,7 @@ from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
 from zenform.nodes.agent import AgentNode, claim_slot
 from zenform.nodes.program import add_node_args, open_node_bus, open_viz, run_node, stop_on_signals
+from zenform.transport.base import BusClosedError
 from zenform.transport.wire import Keys
 from zenform.transport.zenoh_bus import ZenohConfig
 
@@ -20,7 +21,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
         "--robot",
         type=int,
         default=None,
-        help="robot id 0..N-1 (default: claim a free slot from worldsim)",
+        help="robot id 0..N-1 (default: claim a free slot from worldsim; "
+        "when every slot is taken, exit 0: a surplus replica)",
     )
     p.add_argument(
         "--ready-timeout",
@@ -45,10 +47,15 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     if robot is None:  # an identical replica: ask worldsim which robot to be
         try:
             robot = claim_slot(bus, Keys(ns.namespace), timeout=ns.ready_timeout)
-        except (TimeoutError, RuntimeError) as exc:
+        except (TimeoutError, BusClosedError) as exc:
             print(f"agent: {exc}", file=sys.stderr)
             bus.close()
             return 1
+        except RuntimeError as exc:  # claim_slot's answer "full": a surplus replica
+            # (docker compose --scale agent=20 on 15 robots) has nothing to do: not a failure
+            print(f"agent: {exc}; a surplus agent, exiting", file=sys.stderr, flush=True)
+            bus.close()
+            return 0
         print(f"agent: claimed robot {robot}", file=sys.stderr, flush=True)
     # the run's settings arrive in worldsim's start message; these are placeholders
     node = AgentNode(
