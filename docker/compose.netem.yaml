@@ -1,14 +1,19 @@
-# Override: every agent's egress through tc netem (delay, jitter, loss; over Zenoh's TCP
-# a lost segment is retransmitted: loss shows as delay, not as lost messages).
+# Override: every agent's egress through tc netem (delay, jitter, loss).
 #
-#   docker compose -f docker/compose.yaml -f docker/compose.netem.yaml up --scale agent=15
-#   NETEM_DELAY=100ms NETEM_JITTER=20ms NETEM_LOSS=1% docker compose -f ... up --scale agent=15
+#   docker compose -f docker/compose.yaml -f docker/compose.netem.yaml up
+#   NETEM_DELAY=100ms NETEM_JITTER=20ms NETEM_LOSS=1% docker compose -f ... up
 #
-# The agents use the image target `netem` (iproute2; tc carries the
-# cap_net_admin file capability, so the agent still runs as the non-root user)
-# and need NET_ADMIN in their capability set. netem-entrypoint.sh adds
+# The agents use the image target `netem` (the agent image + iproute2; tc
+# carries the cap_net_admin file capability, so the agent still runs as the
+# non-root user) and need NET_ADMIN in their capability set.
+# netem-entrypoint.sh adds
 #   tc qdisc add dev eth0 root netem delay $NETEM_DELAY $NETEM_JITTER loss $NETEM_LOSS
-# and then execs the usual agent entrypoint.
+# and then execs `zenform <the agent's command>` (slot claiming as without netem).
+#
+# Zenoh runs over TCP here: a segment netem drops is retransmitted by TCP, so
+# NETEM_LOSS shows up as extra delay (a retransmission timeout, and head-of-line
+# blocking of everything sent after it), never as a lost message. To lose
+# messages, use the scenario's [network] impairment instead.
 services:
   agent:
     image: zenform:netem
@@ -16,7 +21,7 @@ services:
       target: netem
     cap_add:
       - NET_ADMIN
-    entrypoint: ["netem-entrypoint.sh", "agent-entrypoint.sh"]
+    entrypoint: ["netem-entrypoint.sh", "zenform"]
     environment:
       NETEM_DEV: ${NETEM_DEV:-eth0}
       NETEM_DELAY: ${NETEM_DELAY:-50ms}
