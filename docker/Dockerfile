@@ -35,13 +35,15 @@ ENV PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore \
     MPLBACKEND=Agg
-# /data: the results (compose mounts the `runs` volume there). A named volume
-# mounted on it for the first time takes its owner, the image's user.
+# /data: the results (compose mounts the `runs` volume there); /secure: one
+# identity's keys (compose.secure.yaml). A named volume mounted on them for the
+# first time takes their owner, the image's user: it can write /data.
 RUN groupadd --gid 10001 zenform \
     && useradd --uid 10001 --gid 10001 --create-home --home-dir /home/zenform \
         --shell /usr/sbin/nologin zenform \
-    && install -d -o zenform -g zenform /data
-COPY --chmod=0755 docker/netem-entrypoint.sh /usr/local/bin/
+    && install -d -o zenform -g zenform /data \
+    && install -d -m 0700 -o zenform -g zenform /secure
+COPY --chmod=0755 docker/netem-entrypoint.sh docker/secure-init.py /usr/local/bin/
 COPY scenarios/ /opt/zenform/scenarios/
 WORKDIR /home/zenform
 ENTRYPOINT ["zenform"]

@@ -4,7 +4,8 @@ The compose files are validated against the Compose Specification schema
 (shared/schemas/compose-spec.json beside the clone); every container's command
 line is run through its entrypoint with a fake `zenform` on PATH and parsed by
 the real CLI parser, and compared with what the launcher gives its own nodes;
-the commands of compose.yaml are run as local processes on loopback, the
+the commands of compose.yaml (and of compose.secure.yaml, with the keys
+docker/secure-init.py makes) are run as local processes on loopback, the
 agents with every package the `agent` image lacks blocked from import; the
 Dockerfile's stages are read for what each image contains.
 """
@@ -16,10 +17,12 @@ import json
 import os
 import re
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable
@@ -43,7 +46,9 @@ DOCKER = ROOT / "docker"
 DOCKERFILE = DOCKER / "Dockerfile"
 COMPOSE = DOCKER / "compose.yaml"
 COMPOSE_NETEM = DOCKER / "compose.netem.yaml"
+COMPOSE_SECURE = DOCKER / "compose.secure.yaml"
 NETEM_ENTRYPOINT = DOCKER / "netem-entrypoint.sh"
+SECURE_INIT = DOCKER / "secure-init.py"
 README = DOCKER / "README.md"
 SCHEMA = ROOT.parent / "shared" / "schemas" / "compose-spec.json"
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -117,9 +122,14 @@ def merged_doc(env: dict[str, str] | None = None) -> dict[str, Any]:
     return interpolate(merge(load_yaml(COMPOSE), load_yaml(COMPOSE_NETEM)), env)
 
 
+def secure_doc(env: dict[str, str] | None = None) -> dict[str, Any]:
+    return interpolate(load_yaml(COMPOSE_SECURE), env)
+
+
 ALL_DOCS: dict[str, Callable[[], dict[str, Any]]] = {
     "compose": base_doc,
     "netem": merged_doc,
+    "secure": secure_doc,
 }
 
 
@@ -169,7 +179,7 @@ class Sandbox:
         self.log = tmp / "argv.log"
         for script in DOCKER.glob("*.sh"):
             self.install(script.name, script.read_text())
-        for fake in ("zenform", "tc"):
+        for fake in ("zenform", "tc", "secure-init.py"):
             self.install(fake, _FAKE.format(python=sys.executable))
 
     def install(self, name: str, text: str) -> None:
@@ -212,12 +222,13 @@ def container_argv(
 
 
 def invocations(doc: dict[str, Any], tmp: Path) -> dict[str, list[str]]:
-    """service → the argv its container hands to `zenform`."""
+    """service → the argv its container hands to `zenform` (or secure-init.py)."""
     out = {}
     for name, service in doc["services"].items():
         sandbox, proc = container_argv(service, tmp / name)
         assert proc.returncode == 0, f"{name}: {proc.stderr}"
-        out[name] = sandbox.program_argv()
+        program = "secure-init.py" if name == "secure-init" else "zenform"
+        out[name] = sandbox.program_argv(program)
     return out
 
 
@@ -232,6 +243,17 @@ def repo_path(image_path: Path | str) -> Path:
     s = str(image_path)
     assert s.startswith(IMAGE_SCENARIOS + "/"), f"{s}: scenarios live in {IMAGE_SCENARIOS}"
     return ROOT / "scenarios" / s[len(IMAGE_SCENARIOS) + 1 :]
+
+
+def secure_init_parser() -> Any:
+    """docker/secure-init.py's own argument parser (the script, loaded as a module)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("secure_init", SECURE_INIT)
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.build_parser()
 
 
 # --- Dockerfile helpers -----------------------------------------------------
@@ -345,6 +367,12 @@ BIND_RESULTS = {"ZENFORM_RESULTS": "/srv/runs", "ZENFORM_UID": "1000", "ZENFORM_
             lambda: interpolate(load_yaml(COMPOSE_NETEM)), id="compose.netem-interpolated"
         ),
         pytest.param(merged_doc, id="merged"),
+        pytest.param(lambda: load_yaml(COMPOSE_SECURE), id="compose.secure.yaml"),
+        pytest.param(secure_doc, id="compose.secure-interpolated"),
+        pytest.param(
+            lambda: secure_doc({"ZENFORM_SECURE_SRC": "/srv/keys", **BIND_RESULTS}),
+            id="compose.secure-host-keys",
+        ),
     ],
 )
 def test_compose_matches_the_compose_spec(validator, doc):
@@ -353,7 +381,11 @@ def test_compose_matches_the_compose_spec(validator, doc):
 
 
 def test_every_compose_file_is_validated():
-    assert {p.name for p in DOCKER.glob("compose*.y*ml")} == {COMPOSE.name, COMPOSE_NETEM.name}
+    assert {p.name for p in DOCKER.glob("compose*.y*ml")} == {
+        COMPOSE.name,
+        COMPOSE_NETEM.name,
+        COMPOSE_SECURE.name,
+    }
 
 
 @pytest.mark.parametrize(
@@ -375,10 +407,19 @@ def test_the_schema_check_can_fail(validator, breakage):
 
 
 def test_compose_shape():
-    for path in (COMPOSE, COMPOSE_NETEM):
+    for path in (COMPOSE, COMPOSE_NETEM, COMPOSE_SECURE):
         assert "version" not in load_yaml(path), f"{path.name}: `version` is obsolete"
     assert base_doc()["name"] == "zenform"
+    assert secure_doc()["name"] == "zenform-secure"  # its own containers and volumes
     assert set(base_doc()["services"]) == {"router", *NODE_SERVICES}
+    n = load_scenario(PAPER).n_robots
+    assert set(secure_doc()["services"]) == {
+        "secure-init",
+        "router",
+        "worldsim",
+        "leader",
+        *(f"agent-{i}" for i in range(n)),
+    }
     agent = base_doc()["services"]["agent"]
     for key in ("container_name", "hostname", "ports"):  # fixed per container: no replicas
         assert key not in agent, f"agent.{key} breaks --scale"
@@ -397,7 +438,9 @@ def test_compose_shape():
         "zenform:agent": "agent",
         "zenform:netem": "netem",
     }
-    assert agent["build"]["target"] == "agent"  # the slim image
+    for doc in (base_doc(), secure_doc()):
+        for name, service in agent_services(doc).items():
+            assert service["build"]["target"] == "agent", name  # the slim image
     merged_agent = merged_doc()["services"]["agent"]
     assert merged_agent["build"]["target"] == "netem"
     assert "NET_ADMIN" in merged_agent["cap_add"]
@@ -432,6 +475,7 @@ def test_agents_default_to_the_scenarios_robot_count():
     # `docker compose up` alone runs every robot of paper.toml
     assert agent["deploy"]["replicas"] == n
     assert agent.get("scale", n) == n
+    assert len(agent_services(secure_doc())) == n
 
 
 def test_no_reverse_dns_anywhere():
@@ -453,6 +497,9 @@ def test_no_reverse_dns_anywhere():
 def test_every_container_command_is_a_valid_cli_invocation(tmp_path, label):
     doc = ALL_DOCS[label]()
     for name, argv in invocations(doc, tmp_path).items():
+        if name == "secure-init":
+            secure_init_parser().parse_args(argv)
+            continue
         ns = parse_cli(argv)
         assert ns.command == re.sub(r"-\d+$", "", name), argv
         if ns.command != "router":
@@ -465,9 +512,10 @@ def test_every_container_command_is_a_valid_cli_invocation(tmp_path, label):
 def test_the_nodes_form_one_run(tmp_path, label):
     doc = ALL_DOCS[label]()
     argvs = invocations(doc, tmp_path)
+    argvs.pop("secure-init", None)
     parsed = {k: parse_cli(v) for k, v in argvs.items()}
     router = parsed.pop("router")
-    proto = "tcp"
+    proto = "tls" if label == "secure" else "tcp"
     ports = {int(e.rsplit(":", 1)[1]) for e in router.listen if e.startswith(f"{proto}/0.0.0.0:")}
     assert ports, f"router must listen on all interfaces: {router.listen}"
     nodes = list(parsed.values())
@@ -540,7 +588,7 @@ print("ARGVS" + json.dumps(seen))
 # scenario (a path in the image), connect (the router service), run_token (the
 # launcher's random token; only these containers are on the compose network),
 # robot (claimed), out (/data), start_timeout/ready_timeout (15 containers start
-# slower than 15 processes)
+# slower than 15 processes), secure/identity (compared in the secure file)
 DIFFERENT = {
     "scenario",
     "connect",
@@ -549,6 +597,8 @@ DIFFERENT = {
     "out",
     "start_timeout",
     "ready_timeout",
+    "secure",
+    "identity",
 }
 
 
@@ -556,7 +606,11 @@ DIFFERENT = {
 @pytest.mark.parametrize("label", list(ALL_DOCS))
 def test_nodes_get_what_the_launcher_gives_its_own_in_realtime(tmp_path, label):
     doc = ALL_DOCS[label]()
-    ours = {k: parse_cli(v) for k, v in invocations(doc, tmp_path / "c").items() if k != "router"}
+    ours = {
+        k: parse_cli(v)
+        for k, v in invocations(doc, tmp_path / "c").items()
+        if k not in ("router", "secure-init")
+    }
     world = ours["worldsim"]
     theirs = _launcher_argvs(tmp_path, world.namespace, world.overrides)
     for name, ns in ours.items():
@@ -567,6 +621,8 @@ def test_nodes_get_what_the_launcher_gives_its_own_in_realtime(tmp_path, label):
         diff = {k: (got.get(k), want.get(k)) for k in keys if got.get(k) != want.get(k)}
         assert not diff, f"{label}:{name} (compose, launcher): {diff}"
         assert ns.batch and ns.congestion == "drop"  # the point of the comparison
+    if label == "secure":
+        assert all(ns.secure == Path("/secure") for ns in ours.values())
 
 
 def test_agents_claim_their_robot(tmp_path):
@@ -574,6 +630,13 @@ def test_agents_claim_their_robot(tmp_path):
         argv = invocations(ALL_DOCS[label](), tmp_path / label)["agent"]
         ns = parse_cli(argv)
         assert ns.robot is None and ns.identity is None, f"{label}: the agent must claim a slot"
+    # secured: one service per robot, since the certificate names the robot
+    doc = secure_doc()
+    argvs = invocations(doc, tmp_path / "secure")
+    for name in agent_services(doc):
+        ns = parse_cli(argvs[name])
+        assert ns.robot == int(name.split("-")[1]), (name, argvs[name])
+        assert ns.identity is None  # agent-<robot>, the certificate's name
 
 
 def test_results_volume_and_uid():
@@ -585,6 +648,210 @@ def test_results_volume_and_uid():
     bound = base_doc(BIND_RESULTS)["services"]["worldsim"]
     assert mounts(bound)["/data"] == ("/srv/runs", False)
     assert bound["user"] == "1000:1000"
+    # only worldsim writes; the secured worldsim must own its key: no other user
+    secured = secure_doc(BIND_RESULTS)["services"]["worldsim"]
+    assert mounts(secured)["/data"] == ("/srv/runs", False)
+    assert "user" not in secured
+    assert "runs" in secure_doc()["volumes"]
+
+
+def _identity(ns: Any) -> str:
+    """The secure identity a parsed `zenform` invocation runs as."""
+    if ns.command == "router":
+        return "router"
+    if ns.identity:
+        return ns.identity
+    return f"agent-{ns.robot}" if ns.command == "agent" else ns.command
+
+
+def test_secure_variant_mounts_each_identity_its_own_keys(tmp_path):
+    doc = secure_doc()
+    services = doc["services"]
+    init = services["secure-init"]
+    argvs = invocations(doc, tmp_path)
+    init_args = secure_init_parser().parse_args(argvs["secure-init"])
+    assert init.get("user") in ("0", "0:0", "root")  # reads any owner's keys, chowns
+    assert init_args.owner == (IMAGE_UID, IMAGE_UID)
+    init_mounts = mounts(init)
+    assert init_mounts[str(init_args.full)] == ("secure", False)
+    assert (
+        secure_doc({"ZENFORM_SECURE_SRC": "/srv/keys"})["services"]["secure-init"]["volumes"][0]
+        == f"/srv/keys:{init_args.full}"
+    )
+    out = {
+        target.rsplit("/", 1)[1]: source
+        for target, (source, _) in init_mounts.items()
+        if target.startswith(f"{init_args.out}/")
+    }
+    identities = {"router", "worldsim", "leader"} | {f"agent-{i}" for i in range(init_args.robots)}
+    assert set(out) == identities
+    assert set(out.values()) | {"secure", "runs"} == set(doc["volumes"])
+    # every other service: its own identity's volume, read-only, at its --secure
+    for name, service in services.items():
+        if name == "secure-init":
+            continue
+        assert service["depends_on"]["secure-init"]["condition"] == (
+            "service_completed_successfully"
+        )
+        ns = parse_cli(argvs[name])
+        ident = _identity(ns)
+        keys = [(t, s) for t, (s, _) in mounts(service).items() if s.startswith("secure")]
+        assert keys == [(str(ns.secure), out[ident])], (name, keys)
+        assert mounts(service)[str(ns.secure)][1], f"{name}: keys mounted read-only"
+        assert "user" not in service  # the image's user, the owner of the copies
+        if ns.command != "router":
+            assert ns.namespace == init_args.namespace
+    world = parse_cli(argvs["worldsim"])
+    assert init_args.robots == load_scenario(repo_path(world.scenario)).n_robots
+    assert init_args.hosts == ["router"]  # the name the clients verify on connect
+
+
+# --- secure-init.py, for real -------------------------------------------------
+
+
+def _fake_volumes(root: Path, names: set[str]) -> tuple[Path, Path]:
+    full, out = root / "full", root / "out"
+    for name in names:
+        (out / name).mkdir(parents=True)
+    return full, out
+
+
+def _secure_init(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(SECURE_INIT), *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_secure_init_splits_the_keys_per_identity(tmp_path):
+    from zenform.transport.security import SecureLayout, secure_overrides
+
+    names = {"router", "worldsim", "leader", "agent-0", "agent-1"}
+    full, out = _fake_volumes(tmp_path, names)
+    owner = (IMAGE_UID, IMAGE_UID) if os.geteuid() == 0 else (os.getuid(), os.getgid())
+    args = [
+        "--full",
+        str(full),
+        "--out",
+        str(out),
+        "--namespace",
+        "zenform/demo",
+        "--robots",
+        "2",
+        "--host",
+        "router",
+        "--owner",
+        f"{owner[0]}:{owner[1]}",
+    ]
+    (out / "agent-1" / "stale.key").write_text("from an earlier run")
+    proc = _secure_init(*args)
+    assert proc.returncode == 0, proc.stderr
+    layout = SecureLayout.load(full)
+    assert layout.namespace == "zenform/demo" and "router" in layout.hosts
+    for name in names:
+        folder = out / name
+        files = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+        mine = {
+            "manifest.json",
+            "ca/ca.crt",
+            f"certs/{name}.crt",
+            f"certs/{name}.key",
+            f"auth/{name}.password",
+        }
+        if name == "router":
+            mine |= {"auth/credentials.txt", "access_control.json"}
+        assert files == mine, name  # no CA key, no other identity's key, nothing stale
+        role = "router" if name == "router" else "client"
+        for key, value in secure_overrides(folder, name, role).items():
+            if isinstance(value, str) and value.startswith("/"):
+                assert Path(value).is_file() and folder in Path(value).parents, (name, key)
+        for p in [folder, *folder.rglob("*")]:
+            st = p.stat()
+            assert (st.st_uid, st.st_gid) == owner, p
+            if p.is_dir():
+                assert st.st_mode & 0o777 == 0o700, p
+            elif p.suffix in (".key", ".password") or p.name == "credentials.txt":
+                assert st.st_mode & 0o777 == 0o600, p
+    # again: the keys are kept, the copies made anew
+    ca = layout.ca_cert.read_bytes()
+    (out / "leader" / "certs" / "leader.key").unlink()
+    proc = _secure_init(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert layout.ca_cert.read_bytes() == ca
+    assert (out / "leader" / "certs" / "leader.key").is_file()
+
+
+def _init_args(full: Path, out: Path, **change: str) -> list[str]:
+    opts = {
+        "full": str(full),
+        "out": str(out),
+        "namespace": "zenform/demo",
+        "robots": "2",
+        "owner": f"{os.getuid()}:{os.getgid()}",
+        **change,
+    }
+    hosts = ["--host", "router", *(["--host", opts.pop("host")] if "host" in opts else [])]
+    return [*(a for k, v in opts.items() for a in (f"--{k}", v)), *hosts]
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"namespace": "zenform/other"}, "namespace zenform/demo, expected zenform/other"),
+        ({"robots": "3"}, "2 robots, expected 3"),
+        ({"host": "elsewhere"}, "does not name elsewhere"),
+    ],
+)
+def test_secure_init_refuses_keys_of_another_run(tmp_path, change, reason):
+    full, out = _fake_volumes(tmp_path, {"router", "worldsim", "leader", "agent-0", "agent-1"})
+    assert _secure_init(*_init_args(full, out)).returncode == 0
+    proc = _secure_init(*_init_args(full, out, **change))
+    assert proc.returncode == 2 and reason in proc.stderr, proc.stderr
+
+
+def test_secure_init_needs_a_volume_per_identity(tmp_path):
+    full, out = _fake_volumes(tmp_path, {"router", "worldsim", "leader", "agent-0"})
+    proc = _secure_init(*_init_args(full, out))
+    assert proc.returncode == 2 and "agent-1" in proc.stderr
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown to the image's uid needs root")
+def test_the_image_user_reads_its_key_and_no_one_else(tmp_path):
+    python = shutil.which("python3", path="/usr/bin:/bin")
+    if python is None:
+        pytest.skip("no system python3 to run as another uid")
+    root = Path(tempfile.mkdtemp(dir="/tmp", prefix="zenform-secure-"))
+    try:
+        root.chmod(0o755)  # traversable by the image's uid
+        full, out = _fake_volumes(root, {"router", "worldsim", "leader", "agent-0"})
+        out.chmod(0o755)
+        proc = _secure_init(
+            "--full",
+            str(full),
+            "--out",
+            str(out),
+            "--namespace",
+            "zenform/d",
+            "--robots",
+            "1",
+            "--host",
+            "router",
+        )
+        assert proc.returncode == 0, proc.stderr
+        key = out / "agent-0" / "certs" / "agent-0.key"
+
+        def read_as(uid: int) -> int:
+            return subprocess.run(
+                [python, "-c", f"open({str(key)!r}).read()"],
+                user=uid,
+                group=uid,
+                capture_output=True,
+                timeout=30,
+            ).returncode
+
+        assert read_as(IMAGE_UID) == 0, "the image's user cannot read its key"
+        assert read_as(IMAGE_UID + 1) != 0, "another uid can read the key"
+    finally:
+        shutil.rmtree(root)
 
 
 # --- the entrypoint scripts ---------------------------------------------------
@@ -593,6 +860,11 @@ def test_results_volume_and_uid():
 def test_netem_entrypoint_is_posix_sh():
     assert NETEM_ENTRYPOINT.read_text().startswith("#!/bin/sh\n")
     subprocess.run(["sh", "-n", str(NETEM_ENTRYPOINT)], check=True, timeout=10)
+
+
+def test_secure_init_is_an_executable_script():
+    assert SECURE_INIT.read_text().startswith("#!/usr/bin/env python3\n")
+    assert os.access(SECURE_INIT, os.X_OK)
 
 
 def test_netem_entrypoint_shapes_then_starts_the_agent(tmp_path):
@@ -656,7 +928,7 @@ def test_dockerfile_image(target):
     assert chain_instr(chain, "WORKDIR")[-1] == "/home/zenform"
     runs = chain_instr(chain, "RUN")
     assert any(re.search(rf"useradd .*--uid {IMAGE_UID}\b.* zenform\b", r) for r in runs), runs
-    for folder in ("/data",):  # owned by the user: a new volume there is too
+    for folder in ("/data", "/secure"):  # owned by the user: a new volume there is too
         assert any(re.search(rf"install -d .*-o zenform -g zenform {folder}\b", r) for r in runs)
     for r in runs:
         assert not BUILD_TOOLS.search(r), f"build tools in the image: {r}"
@@ -1002,6 +1274,62 @@ def test_compose_commands_run_a_run_with_claimed_slots(tmp_path):
     for t in logs.values():
         assert "blocked import" not in t, t[-3000:]
         assert not _modules_line(t) & set(HEAVY)
+    _check_results(data, n)
+
+
+@pytest.mark.zenoh
+def test_secure_compose_commands_run_with_the_per_identity_keys(tmp_path):
+    """compose.secure.yaml's containers as processes, each with --secure at the folder
+    secure-init.py filled for its identity (and only that), over TLS on loopback."""
+    n = 2
+    doc = secure_doc()
+    argvs = invocations(doc, tmp_path / "sandbox")
+    init = secure_init_parser().parse_args(argvs.pop("secure-init"))
+    identities = {"router", "worldsim", "leader"} | {f"agent-{i}" for i in range(n)}
+    full, out = _fake_volumes(tmp_path / "secure", identities)
+    # the router's certificate must also name 127.0.0.1, where the processes connect here
+    proc = _secure_init(
+        "--full",
+        str(full),
+        "--out",
+        str(out),
+        "--namespace",
+        init.namespace,
+        "--robots",
+        str(n),
+        "--host",
+        "router",
+        "--host",
+        "127.0.0.1",
+        "--owner",
+        f"{os.getuid()}:{os.getgid()}",
+    )
+    assert proc.returncode == 0, proc.stderr
+    port, scenario, data = free_tcp_port(), _scenario(tmp_path, n), tmp_path / "data"
+    data.mkdir()
+    run = Processes(tmp_path)
+    blocked = {"ZENFORM_BLOCKED": json.dumps(blocked_modules())}
+    names = ["router", "worldsim", "leader", *(f"agent-{i}" for i in range(n))]
+    local = {}
+    for name in names:
+        ns = parse_cli(argvs[name])
+        ident = f"agent-{ns.robot}" if ns.command == "agent" else ns.command
+        local[name] = _localise(argvs[name], port, scenario, data, out / ident)
+    try:
+        run.start("router", [sys.executable, "-m", "launch.cli", *local["router"]])
+        _wait_port(port)
+        run.start("worldsim", [sys.executable, "-m", "launch.cli", *local["worldsim"]])
+        run.start("leader", [sys.executable, "-m", "launch.cli", *local["leader"]])
+        for i in range(n):
+            run.start(f"agent-{i}", _blocking_argv(local[f"agent-{i}"]), blocked)
+        rcs = {f"agent-{i}": run.wait(f"agent-{i}", 120) for i in range(n)}
+        assert run.wait("worldsim", 60) == 0, run.log("worldsim")[-3000:]
+        assert run.wait("leader", 30) == 0, run.log("leader")[-3000:]
+    finally:
+        run.stop()
+    assert all(rc == 0 for rc in rcs.values()), {a: run.log(a)[-2000:] for a in rcs}
+    for a in rcs:
+        assert "blocked import" not in run.log(a), run.log(a)[-3000:]
     _check_results(data, n)
 
 
