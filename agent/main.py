@@ -8,7 +8,7 @@ import time
 
 from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
-from zenform.nodes.agent import AgentNode, claim_slot
+from zenform.nodes.agent import AgentNode, SlotsFull, claim_slot
 from zenform.nodes.program import add_node_args, open_node_bus, open_viz, run_node, stop_on_signals
 from zenform.transport.base import BusClosedError
 from zenform.transport.wire import Keys
@@ -51,7 +51,7 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
             print(f"agent: {exc}", file=sys.stderr)
             bus.close()
             return 1
-        except RuntimeError as exc:  # claim_slot's answer "full": a surplus replica
+        except SlotsFull as exc:  # a surplus replica
             # (docker compose --scale agent=20 on 15 robots) has nothing to do: not a failure
             print(f"agent: {exc}; a surplus agent, exiting", file=sys.stderr, flush=True)
             bus.close()

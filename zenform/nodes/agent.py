@@ -775,11 +775,15 @@ class AgentNode:
         return Telemetry(robot=self.i, step=step, t=self._sim_time(now), values=values)
 
 
+class SlotsFull(RuntimeError):
+    """worldsim answered a slot claim: every robot slot of the run is taken."""
+
+
 def claim_slot(bus: Bus, keys: Keys, timeout: float = 60.0, retry: float = 1.0) -> int:
     """Ask worldsim for a free robot slot (an agent started without --robot).
 
     Returns the robot id; raises TimeoutError when no worldsim answers, or
-    RuntimeError when every slot is taken.
+    SlotsFull when every slot is taken.
     """
     import time
     import uuid
@@ -793,7 +797,7 @@ def claim_slot(bus: Bus, keys: Keys, timeout: float = 60.0, retry: float = 1.0) 
             if msg is None or msg.params.get("token") != token:
                 continue
             if msg.command == "full":
-                raise RuntimeError("every robot slot of the run is taken")
+                raise SlotsFull("every robot slot of the run is taken")
             robot = msg.params.get("robot")
             if msg.command == "slot" and isinstance(robot, int) and not isinstance(robot, bool):
                 return robot
