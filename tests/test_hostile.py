@@ -22,11 +22,11 @@ import pytest
 from tests.conftest import finish_run, launch_run, small_raw
 from zenform.config.scenario import Scenario, parse_scenario
 from zenform.config.settings import RunSettings
+from zenform.law.kinematics import V_BOUND
 from zenform.nodes.agent import AgentNode
 from zenform.nodes.inproc import run_inproc
 from zenform.nodes.leader import LeaderNode
 from zenform.nodes.world import WorldNode
-from zenform.nodes.world.physics import V_BOUND
 from zenform.outputs.recording import load_record
 from zenform.transport.memory import InMemoryBus
 from zenform.transport.wire import (

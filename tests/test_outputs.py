@@ -159,13 +159,13 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     per_robot = [bin_edges(a["sense_act_ms_bins"])[2].sum() for a in lat["agents"].values()]
     assert sum(per_robot) == count.sum()
     ages = bin_edges(dist["pose_age_ms"])[2]
-    assert ages.sum() > 0 and "raw" in dist["pose_age_ms"]["clock"]
+    assert ages.sum() > 0 and "worldsim's" in dist["pose_age_ms"]["clock"]
 
     fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
     titles = [ax.get_title(loc="left") for ax in fig.axes]
     assert list(LATENCY_TITLES) == titles[12:14]
     sense_act = fig.axes[12]
     assert sense_act.get_xscale() == "log" and sense_act.patches  # the histogram's stairs
-    assert "raw" in fig.axes[13].get_xlabel()
-    assert "not synchronised" in fig.axes[14].texts[0].get_text()
+    assert "worldsim's clock" in fig.axes[13].get_xlabel()
+    assert "agents.<i>.clock" in fig.axes[14].texts[0].get_text()
     assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid

@@ -65,6 +65,10 @@ def test_lockstep_run_equals_the_reference_simulator(tmp_path: Path, tiny: Path)
     assert np.array_equal(tr.frozen, ref.frozen) and np.allclose(tr.desired, ref.desired, atol=1e-9)
     lat = json.loads((out / "latency.json").read_text())
     assert lat["step_timeouts"] == 0 and lat["sense_act_ms"]["count"] == 4 * 300
+    # each agent measured its clock against worldsim's over Zenoh: one host, so
+    # worldsim's stamp lies within the round trip and the offset is exactly 0
+    clocks = [a["clock"] for a in lat["agents"].values()]
+    assert all(c["measured"] and c["offset_ms"] == 0.0 and 0 < c["error_ms"] < 50 for c in clocks)
     assert {"report.png", "run.rrd", "metrics.json", "scenario.toml"} <= {
         f.name for f in out.iterdir()
     }

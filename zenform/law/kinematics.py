@@ -18,6 +18,15 @@ FloatArray = NDArray[np.float64]
 # rule is then exact to ~(ωdt)² relative, far below float resolution.
 STRAIGHT_EPS = 1e-9
 
+# What a base applies at most when the scenario sets no v_max / w_max: far
+# beyond any robot of this project, small enough that the integrator stays
+# finite (a finite 1e308 m/s times dt overflows it). worldsim clamps every
+# command to it (zenform/nodes/world/physics.py), and so does the reference
+# simulator, so both move a robot alike even when the unsaturated law asks
+# for more (it can, near the APF's singular radius).
+V_BOUND = 100.0  # m/s
+W_BOUND = 100.0  # rad/s
+
 
 def wrap_angle(a: FloatArray | float) -> FloatArray:
     """Wrap angles (rad) to (−π, π]; any shape."""

@@ -21,7 +21,7 @@ import numpy as np
 from zenform.config.network import KINDS, LINK_KIND, LOCKSTEP_EPS, PERFECT, LinkParams
 from zenform.config.scenario import Scenario
 from zenform.law.control import FreezeState, control_step, repulsion
-from zenform.law.kinematics import FloatArray, integrate_unicycle
+from zenform.law.kinematics import V_BOUND, W_BOUND, FloatArray, integrate_unicycle
 from zenform.law.reckoning import ReferenceSensing
 
 Progress = Callable[[int, int], None]
@@ -178,14 +178,19 @@ def simulate(
         out, state = control_step(
             pose, live, float(lead_v[k]), float(lead_w[k]), grad, inside, state, t, sc.control
         )
+        # the bases' bound, as worldsim's (kinematics.V_BOUND): a no-op for the
+        # paper's runs, which stay far below it
+        v, w = out.v, out.w
+        if np.abs(v).max(initial=0.0) > V_BOUND or np.abs(w).max(initial=0.0) > W_BOUND:
+            v, w = np.clip(v, -V_BOUND, V_BOUND), np.clip(w, -W_BOUND, W_BOUND)
         if k % log_every == 0:
             s = k // log_every
             tr.pose[s] = pose
             tr.desired[s] = out.ref
-            tr.v[s] = out.v
-            tr.w[s] = out.w
+            tr.v[s] = v
+            tr.w[s] = w
             tr.frozen[s] = state.frozen
-        pose = integrate_unicycle(pose, out.v, out.w, sc.dt)
+        pose = integrate_unicycle(pose, v, w, sc.dt)
         if sensing is not None:
             sensing.drove(out.v, out.w)
         if progress is not None and (k % report_every == 0 or k == k_total - 1):

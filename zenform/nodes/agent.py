@@ -27,6 +27,7 @@ from zenform.law.control import FreezeState, PairSet, control_step, repulsion
 from zenform.law.kinematics import FloatArray
 from zenform.law.reckoning import Sample, estimate, should_send
 from zenform.law.simulate import live_desired
+from zenform.nodes.clocksync import ClockOffset, measure
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.interest import Cell, interest_of
 from zenform.outputs.histogram import Histogram
@@ -118,6 +119,8 @@ class AgentNode:
         self.wall0 = 0.0  # wall time of simulation t = 0 (realtime)
         self.next_step = 0  # lockstep: the step to compute next
         self.wait_since: float | None = None
+        # worldsim's wall clock minus ours: wall0 and every stamp are on worldsim's
+        self.offset = ClockOffset()
         self._pairs_cache: tuple[tuple[int, ...], PairSet] | None = None
         self._disp = np.asarray(sc.displacements[robot : robot + 1])
         self._pose_dirty = False
@@ -175,6 +178,7 @@ class AgentNode:
                 break
             if self.obstacles is None:
                 return False
+            self.offset = measure(self.bus, self.keys, self.inbox.clock, drops=self.drops)
         # joining a run already under way (a restarted agent): take its start now
         for data in self.bus.query(self.keys.run_state(), timeout=obstacle_timeout):
             self.inbox.put("control", self.keys.control(), data)
@@ -292,7 +296,10 @@ class AgentNode:
                 predict=sense.dead_reckoning,
             ):
                 v, w = self.last_cmd  # what the robot is driving: for dead reckoning
-                out = Pose(robot=self.i, step=step, t=t, x=x, y=y, theta=th, v=v, w=w, t_wall=now)
+                off = self.offset.offset  # stamps on worldsim's clock (clocksync)
+                out = Pose(
+                    robot=self.i, step=step, t=t, x=x, y=y, theta=th, v=v, w=w, t_wall=now + off
+                )
                 self._published = Sample(x, y, th, t, v, w)
                 self.stats.poses_sent += 1
                 key = (
@@ -434,12 +441,12 @@ class AgentNode:
         if self.settings.mode == "lockstep":
             t = (step if step is not None else max(self.arrived_odom, 0)) * self.sc.dt
         else:
-            t = max(0.0, (now - self.wall0) * self.settings.speed)
+            t = max(0.0, (now + self.offset.offset - self.wall0) * self.settings.speed)
         return self.clock.time(t)
 
     def _run_time(self, now: float) -> float:
         """The run's simulation time (not the agent's own clock), realtime."""
-        return max(0.0, (now - self.wall0) * self.settings.speed)
+        return max(0.0, (now + self.offset.offset - self.wall0) * self.settings.speed)
 
     def tick_period(self) -> float | None:
         """For the serve loop: None until started, in lockstep, and when the
@@ -451,11 +458,12 @@ class AgentNode:
     def anchor(self) -> float:
         """Wall time of tick 0: the run's start, shifted by the agents' phase
         (odometry-triggered: worldsim's own phase, which its odometry follows)."""
+        wall0 = self.wall0 - self.offset.offset  # on our own clock
         if self.on_odom:
-            return self.wall0
+            return wall0
         s = self.settings
         phase = s.agent_phase + s.agent_spread * self.i / max(1, self.sc.n_robots)
-        return self.wall0 + phase * self.control_period()
+        return wall0 + phase * self.control_period()
 
     def control_period(self) -> float:
         """Wall seconds between two control ticks in realtime."""
@@ -578,7 +586,7 @@ class AgentNode:
             ref_y=float(ref[1]),
             ref_theta=float(ref[2]),
             frozen=bool(self.freeze.frozen[0]),
-            t_wall=now,
+            t_wall=now + self.offset.offset,
         )
         self._before_command(step)
         self.bus.publish(self.keys.cmd(self.i), encode(cmd))
@@ -634,7 +642,7 @@ class AgentNode:
         self._compute_now(now)
 
     def _compute_now(self, now: float) -> None:
-        t_run = max(0.0, (now - self.wall0) * self.settings.speed)
+        t_run = self._run_time(now)
         if self.grid is not None:
             self._forget_far(t_run)
         self.compute(int(t_run / self.sc.dt + 1e-9), self.clock.time(t_run), now)
@@ -686,8 +694,9 @@ class AgentNode:
             bodies[n] = self._neighbour_xy(j, p, t_run)
             self.stats.pose_age_sim.add(t - p.t)
             if p.t_wall is not None:
-                self.stats.pose_age_wall.add(now - p.t_wall)
-                oldest = max(oldest, now - p.t_wall)
+                age = now + self.offset.offset - p.t_wall  # both on worldsim's clock
+                self.stats.pose_age_wall.add(age)
+                oldest = max(oldest, age)
         bodies[len(ids) :] = self.obstacles[:, :2]
         pose = np.array([[o.x, o.y, o.theta]])
         grad, inside, _ = repulsion(pose[:, :2], bodies, self._pairs(ids))
@@ -713,7 +722,7 @@ class AgentNode:
             ref_y=float(ref[1]),
             ref_theta=float(ref[2]),
             frozen=frozen,
-            t_wall=now,
+            t_wall=now + self.offset.offset,
         )
         self._before_command(step)
         self.bus.publish(self.keys.cmd(self.i), encode(cmd))
@@ -723,7 +732,7 @@ class AgentNode:
                 robot=self.i,
                 step=step,
                 t=t,
-                t_wall=now,
+                t_wall=now + self.offset.offset,
                 values={
                     "E_x": float(out.E[0, 0]),
                     "E_y": float(out.E[0, 1]),
@@ -762,6 +771,7 @@ class AgentNode:
                 if h[q] is not None:
                     values[f"{name}_{q}"] = float(h[q])
         values["ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
+        values.update(self.offset.summary())
         for reason, n in sorted(self.drops.snapshot().items()):
             values[f"drop_{reason}"] = n
         values["lost_total"] = self.gaps.total()

@@ -8,10 +8,12 @@ the plan (zenform.law.leader), so it is the reference simulator's to the bit.
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 from zenform.config.scenario import Scenario
 from zenform.config.settings import RunSettings, accept_start, run_control_rate
+from zenform.nodes.clocksync import ClockOffset, measure
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
@@ -51,6 +53,8 @@ class LeaderNode:
         self.started = False
         self.stopped = False
         self.wall0 = 0.0
+        # worldsim's wall clock minus ours (zenform.nodes.clocksync): wall0 is worldsim's
+        self.offset = ClockOffset()
         self.published = 0
         self.viz = viz  # a zenform.outputs.rerun_log.RerunLogger, or None
         self._viz_every = max(1, round(0.1 / sc.dt))
@@ -85,6 +89,8 @@ class LeaderNode:
                     return
                 (self.settings, self.wall0), self.started = start, True
                 self.step = max(self.step, msg.step)
+                if self.settings.mode == "realtime":  # its clock drives the publications
+                    self.offset = measure(self.bus, self.keys, self.inbox.clock, drops=self.drops)
             elif msg.command == "stop":
                 self.stopped = True
         elif kind == "clock":  # decoded in realtime too: garbage is counted
@@ -108,6 +114,7 @@ class LeaderNode:
             theta=float(pose[2]),
             v=float(v),
             w=float(w),
+            t_wall=time.time() + self.offset.offset,
         )
         self.bus.publish(self.keys.leader(), encode(msg))
         self.published += 1
@@ -120,7 +127,8 @@ class LeaderNode:
         return self.period()
 
     def anchor(self) -> float:
-        return self.wall0 + self.settings.leader_phase * self.period()
+        wall0 = self.wall0 - self.offset.offset  # on our own clock
+        return wall0 + self.settings.leader_phase * self.period()
 
     def period(self) -> float:
         """Wall seconds between two realtime publications."""
@@ -128,6 +136,7 @@ class LeaderNode:
 
     def tick(self, now: float) -> None:
         """Realtime: publish the state of the current simulation time."""
+        now += self.offset.offset  # on worldsim's clock, as wall0
         if not self.started or self.stopped or now < self.wall0:
             return
         t = (now - self.wall0) * self.settings.speed

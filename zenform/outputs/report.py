@@ -7,7 +7,7 @@ thread (a launcher, a test worker) without a display.
 Layout (4 rows × 3 columns, row-major as in the paper): a b c / d e f /
 g h i / j k and a text cell with the scenario and the run's metrics. A
 distributed run (its latency.json given) adds a fifth row: l) sense→act
-latency, m) pose ages (raw cross-host clocks) and their figures.
+latency, m) pose ages (on worldsim's clock) and their figures.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ PANEL_TITLES = (
 
 LATENCY_TITLES = (
     "l) Sense→act latency (worldsim's clock)",
-    "m) Pose age of the oldest neighbour (raw cross-host clocks)",
+    "m) Pose age of the oldest neighbour (on worldsim's clock)",
 )
 
 INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
@@ -384,9 +384,9 @@ def _panel_latency_info(ax: Axes, lat: Mapping[str, Any]) -> None:
         f"step timeouts: {_fmt(lat.get('step_timeouts'))}",
         f"in range, unheard: {_fmt(lat.get('in_range_unheard_total'))}",
         "",
-        "Pose ages are raw: an agent's wall clock minus the",
-        "sender's stamp. Hosts' clocks are not synchronised,",
-        "so across hosts an age includes their offset.",
+        "Pose ages: an agent's wall clock minus the sender's",
+        "stamp, both corrected to worldsim's clock by offsets",
+        "measured at the start (latency.json agents.<i>.clock).",
     ]
     # at the bottom of its cell: a long metrics list above may reach into the row
     ax.text(0.0, 0.0, "\n".join(lines), va="bottom", ha="left", family="monospace", fontsize=9,
@@ -491,7 +491,7 @@ def build_figure(
         dist = latency.get("distributions") or {}
         _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
         _panel_distribution(
-            axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), "ms (raw, unsynchronised clocks)"
+            axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), "ms (on worldsim's clock)"
         )
         _panel_latency_info(axes[14], latency)
     return fig

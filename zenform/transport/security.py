@@ -113,13 +113,14 @@ def grants(namespace: str, n_robots: int) -> dict[str, Grants]:
         WORLDSIM: Grants(
             put=(k.all_odom(), k.clock(), k.control(), k.status()),
             subscribe=(k.all_cmds(), k.all_telemetry(), k.leader(), k.control()),
-            queryable=(k.obstacles(), k.slots()),
+            queryable=(k.obstacles(), k.slots(), k.run_state(), k.time()),
             token=(k.world_alive(),),
             watch=(k.all_alive(), k.leader_alive()),
         ),
         LEADER: Grants(
             put=(k.leader(),),
             subscribe=(k.clock(), k.control()),
+            query=(k.run_state(), k.time()),
             token=(k.leader_alive(),),
         ),
     }
@@ -127,7 +128,7 @@ def grants(namespace: str, n_robots: int) -> dict[str, Grants]:
         out[agent_identity(i)] = Grants(
             put=(k.pose(i), k.cell_poses_of(i), k.cmd(i), k.telemetry(i)),
             subscribe=(k.odom(i), k.all_poses(), k.leader(), k.control()),
-            query=(k.obstacles(), k.slots()),
+            query=(k.obstacles(), k.slots(), k.run_state(), k.time()),
             token=(k.alive(i),),
             watch=(k.all_alive(),),
         )

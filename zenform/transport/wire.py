@@ -271,6 +271,10 @@ class Keys:
     def obstacles(self) -> str:
         return f"{self.namespace}/world/obstacles"
 
+    def time(self) -> str:
+        """Queryable: a Clock stamped with worldsim's wall clock (clock offsets)."""
+        return f"{self.namespace}/world/time"
+
     def slots(self) -> str:
         return f"{self.namespace}/world/slots"
 

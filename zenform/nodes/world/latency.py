@@ -6,9 +6,11 @@ and was latched (a robot base applies a command on receipt). The agents'
 own figures (pose ages, missed deadlines) come in their summaries; the
 pose-age distribution is built here from the ages their telemetry carries.
 
-Pose ages are raw: an agent's wall clock minus the sender's stamp, on
-different hosts' unsynchronised clocks, so across hosts they include the
-clocks' offset (and can be negative, counted as 0).
+Pose ages are an agent's wall clock minus the sender's stamp, both put on
+worldsim's clock by each node's measured offset (zenform.nodes.clocksync;
+per agent in agents.<i>.clock), so across hosts they are off by at most the
+two offsets' error bounds. A sender that does not correct its stamps (an
+outside program) is compared on its own clock.
 """
 
 from __future__ import annotations
@@ -87,6 +89,12 @@ class Latency:
                 "in_range_unheard": s.get("in_range_unheard"),
                 "redeclares": s.get("redeclares"),
                 "poses_sent": s.get("poses_sent"),
+                # worldsim's wall clock minus the agent's, and the bound of its error
+                "clock": {
+                    "measured": s.get("clock_measured"),
+                    "offset_ms": s.get("clock_offset_ms"),
+                    "error_ms": s.get("clock_error_ms"),
+                },
                 "summary_received": bool(s),
             }
         age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]
@@ -100,7 +108,8 @@ class Latency:
                 "sense_act_ms": self.sense_act.bins(),
                 "pose_age_ms": {
                     **self.pose_age.bins(),
-                    "clock": "raw: agent wall clock minus the sender's stamp, hosts unsynchronised",
+                    "clock": "worldsim's: receiver and sender corrected by their measured "
+                    "offsets (agents.<i>.clock; an offset within its error bound is 0)",
                     "sampled": "the oldest neighbour pose of each telemetry message",
                 },
             },

@@ -166,6 +166,7 @@ class WorldNode:
         # a process (re)started mid-run asks how the run goes: the start message
         self.subs.add(self.bus.queryable(k.run_state(), self._run_state))
         self.subs.add(self.bus.queryable(k.slots(), self._claim))
+        self.subs.add(self.bus.queryable(k.time(), self._time))
         # commands are stamped on arrival (sense→act); in realtime the side
         # streams wait in rings for the next tick, with no wake-up per sample
         side = 16 * self.n + 16 if self.settings.mode == "realtime" else 0
@@ -231,6 +232,12 @@ class WorldNode:
             return None
         params = {**self._start_params, "alive": robots_mask(list(self.alive))}
         return self._control("start", params, step=self.step)
+
+    def _time(self, key: str, payload: bytes) -> bytes:
+        """worldsim's wall clock, for the others' clock offsets (zenform.nodes.clocksync)."""
+        t = self.step * self.sc.dt
+        running = self.phase == RUNNING
+        return encode(Clock(step=self.step, t=t, running=running, t_wall=self.inbox.clock()))
 
     def _window(self) -> int:
         return future_window(self.sc.dt, self.settings.speed)

@@ -15,14 +15,8 @@ import math
 
 import numpy as np
 
-from zenform.law.kinematics import integrate_unicycle
+from zenform.law.kinematics import V_BOUND, W_BOUND, integrate_unicycle
 from zenform.transport.wire import Command
-
-# What a base applies at most when the scenario sets no v_max / w_max: far
-# beyond any robot of this project, small enough that the integrator stays
-# finite (a finite 1e308 m/s times dt overflows it).
-V_BOUND = 100.0  # m/s
-W_BOUND = 100.0  # rad/s
 
 
 class Physics:
