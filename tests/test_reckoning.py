@@ -14,7 +14,7 @@ from tests.conftest import small_raw
 from zenform.config.errors import ScenarioError
 from zenform.config.scenario import parse_scenario
 from zenform.config.settings import RunSettings
-from zenform.law.kinematics import integrate_unicycle
+from zenform.law.kinematics import V_BOUND, integrate_unicycle
 from zenform.law.reckoning import UNHEARD, Sample, arc, estimate, should_send, usable
 from zenform.law.simulate import Trajectory, reference_sensing, simulate
 from zenform.nodes.inproc import run_inproc
@@ -191,3 +191,15 @@ def test_a_bad_agent_option_is_named_with_its_value(key, value, expected):
         parse_scenario(_raw({key: value}))
     assert f"agent.{key}" in str(e.value) and expected in str(e.value)
     assert repr(value) in str(e.value) or str(value) in str(e.value)
+
+
+def test_the_reference_bounds_commands_as_worldsim_does(tmp_path):
+    # a position gain of 100/s asks for hundreds of m/s; the bases apply at most
+    # kinematics.V_BOUND, in the reference as in worldsim, which then agree
+    sc = parse_scenario(small_raw(n=3, duration=0.5, c2=100.0))
+    ref = simulate(sc)
+    assert np.abs(ref.v).max() == V_BOUND
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    tr, _ = load_record(tmp_path)
+    for f in Trajectory.FIELDS:
+        assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f
