@@ -8,6 +8,8 @@ out of range contributes an exact 0.0 to the sums in `control.repulsion`,
 and both lists are sorted alike, so both finders give the same numbers.
 
 Bodies are indexed robots first (0..N−1), then obstacles (N..N+M−1).
+scipy (a third of a second to import) is imported by `VerletPairs` only:
+the dense finder of a small run needs none of it.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from zenform.law.control import PairSet
 from zenform.law.kinematics import FloatArray
@@ -61,12 +62,16 @@ class VerletPairs:
         self.cut = float(np.max(body_R)) + skin
         self.half_skin = 0.5 * skin
         self.obstacles = obstacles
+        from scipy.spatial import cKDTree
+
         self.obs_tree = cKDTree(obstacles) if obstacles.shape[0] else None
         self._anchor: FloatArray | None = None
         self._set: PairSet | None = None
         self.rebuilds = 0
 
     def _build(self, pos: FloatArray) -> PairSet:
+        from scipy.spatial import cKDTree
+
         self.rebuilds += 1
         rr = cKDTree(pos).query_pairs(self.cut, output_type="ndarray")
         pi = [rr[:, 0], rr[:, 1]]
