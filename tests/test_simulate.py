@@ -69,3 +69,82 @@ def test_paper_scenario_with_bases_limited_to_2_m_s_still_avoids_and_converges()
     assert m["max_abs_v"] == pytest.approx(2.0)
     assert m["collisions"] == 0 and m["min_robot_distance"] > 0.4
     assert m["settled"] and m["final_max_position_error"] < 0.05
+
+
+def _plain_simulate(sc, steps):
+    """The reference loop as first written (fancy indexing, masks, column by
+    column), independent of the tuned control.py/kinematics.py code paths."""
+    from zenform.law.control import _dVdl_active, excitation
+    from zenform.law.kinematics import STRAIGHT_EPS, wrap_angle
+    from zenform.law.pairs import DensePairs
+
+    n, p = sc.n_robots, sc.control
+    pairs = DensePairs(n, sc.body_radius(), sc.body_range()).pairs(None)
+    t_all = np.arange(steps) * sc.dt
+    lead, lead_v, lead_w = sc.leader.states(t_all)
+    pose = np.array(sc.poses, dtype=np.float64)
+    bodies = np.empty((n + sc.n_obstacles, 2))
+    bodies[n:] = sc.obstacles
+    frozen, held, t_ref = np.zeros(n, dtype=bool), np.zeros((n, 3)), np.full(n, -np.inf)
+    out = {f: [] for f in ("pose", "desired", "v", "w", "frozen")}
+    for k in range(steps):
+        t = float(t_all[k])
+        bodies[:n] = pose[:, :2]
+        d = pose[:, :2][pairs.pi] - bodies[pairs.pj]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        near = dist < pairs.R
+        inside = np.bincount(pairs.pi[near], minlength=n) > 0
+        act = np.flatnonzero(near & (dist > pairs.r))
+        grad = np.zeros((n, 2))
+        if act.size:
+            coef = _dVdl_active(dist[act], pairs.r[act], pairs.R[act]) / dist[act]
+            grad[:, 0] = np.bincount(pairs.pi[act], coef * d[act, 0], minlength=n)
+            grad[:, 1] = np.bincount(pairs.pi[act], coef * d[act, 1], minlength=n)
+        live = np.empty((n, 3))
+        live[:, :2] = lead[k, :2] + sc.displacements
+        live[:, 2] = lead[k, 2]
+        take = inside & (~frozen | (t - t_ref >= p.t_u - 1e-9))
+        held = np.where(take[:, None], live, held)
+        t_ref = np.where(take, t, t_ref)
+        ref = np.where(inside[:, None], held, live)
+        frozen = inside.copy()
+        v_r = np.where(frozen, 0.0, float(lead_v[k]))
+        w_r = np.where(frozen, 0.0, float(lead_w[k]))
+        c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+        P_x = ref[:, 0] - pose[:, 0] - grad[:, 0]
+        P_y = ref[:, 1] - pose[:, 1] - grad[:, 1]
+        E_x, E_y = c * P_x + s * P_y, -s * P_x + c * P_y
+        v = v_r + p.c2 * E_x
+        w = w_r + excitation(t, p) * np.tanh(E_y) + p.c1 * wrap_angle(ref[:, 2] - pose[:, 2])
+        v = np.where(np.abs(v) < p.v_t, np.where(v < 0.0, -p.v_t, p.v_t), v)
+        v, w = np.clip(v, -p.v_max, p.v_max), np.clip(w, -p.w_max, p.w_max)
+        for f, x in (("pose", pose), ("desired", ref), ("v", v), ("w", w), ("frozen", frozen)):
+            out[f].append(x.copy())
+        dth = w * sc.dt
+        th, th1 = pose[:, 2], pose[:, 2] + dth
+        arc = np.abs(dth) > STRAIGHT_EPS
+        ratio = np.where(arc, v * sc.dt / np.where(arc, dth, 1.0), 0.0)
+        mid = th + 0.5 * dth
+        dx = np.where(arc, ratio * (np.sin(th1) - np.sin(th)), v * sc.dt * np.cos(mid))
+        dy = np.where(arc, ratio * (np.cos(th) - np.cos(th1)), v * sc.dt * np.sin(mid))
+        pose = np.column_stack([pose[:, 0] + dx, pose[:, 1] + dy, wrap_angle(th1)])
+    return {f: np.array(x) for f, x in out.items()}
+
+
+@pytest.mark.parametrize(
+    "overrides, finder",
+    [([], "dense"), ([], "verlet"), (["control.v_max=2.0", "control.w_max=1.5"], "dense")],
+)
+def test_tuned_loop_equals_the_plain_one_on_the_barrier_crossing(overrides, finder):
+    """The paper's first 25 s (the barrier crossing, every freeze): the tuned
+    simulate() equals a straightforward re-implementation to 1e-12."""
+    sc = load_scenario(SCENARIOS / "paper.toml", overrides)
+    steps = 2500
+    tr = simulate(sc, steps=steps, pair_finder=finder)
+    plain = _plain_simulate(sc, steps)
+    assert plain["frozen"].any() and (np.abs(plain["v"]) > 1.0).any()  # APF really exercised
+    for f, x in plain.items():
+        if x.dtype == bool:
+            assert np.array_equal(getattr(tr, f), x), f
+        else:
+            np.testing.assert_allclose(getattr(tr, f), x, rtol=0, atol=1e-12, err_msg=f)
