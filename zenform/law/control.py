@@ -15,6 +15,7 @@ Only this module uses the paper's short names (e_x, E_y, c1, ...).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,8 @@ IntArray = NDArray[np.intp]
 # The freeze clock compares differences of float times; a refresh due at
 # exactly t_u must not slip one step because 1.13 − 0.13 = 0.99999...
 _CLOCK_TOL = 1e-9
+# [1, −1]: the signs of the rotation's off-diagonal terms in control_law
+_FLIP = np.array([1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -151,19 +154,28 @@ def repulsion(
         2's "avoidance region", collision region included); l (P,) pair
         distances (m).
     """
+    # Called once per step on a few hundred pairs, so numpy's per-call cost is
+    # what counts: take() gathers the same rows as pos[pi] in a third of the
+    # time, count_nonzero is any() without its Python wrapper, and most steps
+    # have no pair within range at all.
     n = pos.shape[0]
-    d = pos[pairs.pi] - bodies[pairs.pj]
+    d = pos.take(pairs.pi, axis=0)
+    d -= bodies.take(pairs.pj, axis=0)
     l = np.hypot(d[:, 0], d[:, 1])
     near = l < pairs.R
+    grad = np.zeros((n, 2))
+    if not np.count_nonzero(near):
+        return grad, np.zeros(n, dtype=bool), l
     inside = np.bincount(pairs.pi[near], minlength=n) > 0
     act = np.flatnonzero(near & (l > pairs.r))
-    grad = np.zeros((n, 2))
     if act.size:
         # ∇_{x_i} V = dV/dl · (x_i − x_j)/l  (docs/paper-notes.md, "APF")
-        coef = _dVdl_active(l[act], pairs.r[act], pairs.R[act]) / l[act]
+        la = l[act]
+        coef = _dVdl_active(la, pairs.r[act], pairs.R[act]) / la
+        terms = d[act] * coef[:, None]
         pi = pairs.pi[act]
-        grad[:, 0] = np.bincount(pi, coef * d[act, 0], minlength=n)
-        grad[:, 1] = np.bincount(pi, coef * d[act, 1], minlength=n)
+        grad[:, 0] = np.bincount(pi, terms[:, 0], minlength=n)
+        grad[:, 1] = np.bincount(pi, terms[:, 1], minlength=n)
     return grad, inside, l
 
 
@@ -235,27 +247,30 @@ def control_law(
         v_r, w_r: (n,) feed-forward velocities (the leader's, or 0 when frozen).
         phi: φ(t) of the persistent excitation (rad/s).
     """
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    th = pose[:, 2]
+    c, s = np.cos(th), np.sin(th)
     # eq 8 with the corrected eq 11: P_i = p_i − ŵ_i, ŵ_i taken w.r.t. x_i
-    P_x = ref[:, 0] - pose[:, 0] - grad[:, 0]
-    P_y = ref[:, 1] - pose[:, 1] - grad[:, 1]
-    # eqs 9/14/17: E_i = Rot(−θ_i) P_i
-    E_x = c * P_x + s * P_y
-    E_y = -s * P_x + c * P_y
-    e_th = wrap_angle(ref[:, 2] - pose[:, 2])
+    P = ref[:, :2] - pose[:, :2]
+    P -= grad
+    # eqs 9/14/17: E_i = Rot(−θ_i) P_i = [c P_x + s P_y, c P_y − s P_x], on
+    # (n, 2) arrays: half the numpy calls of column by column, the same sums
+    E = P * c[:, None]
+    sP = P[:, ::-1] * s[:, None]
+    sP *= _FLIP
+    E += sP
+    E_x, E_y = E[:, 0], E[:, 1]
+    e_th = wrap_angle(ref[:, 2] - th)
     # eq 18 with h(t, E_y) = φ(t) tanh(E_y)
     v = v_r + p.c2 * E_x
     w = w_r + phi * np.tanh(E_y) + p.c1 * e_th
     # Assumption 3: |v| < v_t is replaced by S(v)·v_t, S(0) = +1
     slow = np.abs(v) < p.v_t
-    if slow.any():
+    if np.count_nonzero(slow):
         v = np.where(slow, np.where(v < 0.0, -p.v_t, p.v_t), v)
-    if np.isfinite(p.v_max):
+    if math.isfinite(p.v_max):
         v = np.clip(v, -p.v_max, p.v_max)
-    if np.isfinite(p.w_max):
+    if math.isfinite(p.w_max):
         w = np.clip(w, -p.w_max, p.w_max)
-    E = np.empty((pose.shape[0], 2))
-    E[:, 0], E[:, 1] = E_x, E_y
     return ControlOutput(v=v, w=w, E=E, e_theta=e_th, ref=ref)
 
 
@@ -277,9 +292,12 @@ def control_step(
         v_l (m/s), w_l (rad/s): the leader's velocities at t;
         grad, inside: from `repulsion` on the poses of time t.
     """
-    state, ref = freeze_step(state, inside, live, t, p.t_u)
-    v_r = np.where(state.frozen, 0.0, v_l)
-    w_r = np.where(state.frozen, 0.0, w_l)
+    if np.count_nonzero(inside) or np.count_nonzero(state.frozen):
+        state, ref = freeze_step(state, inside, live, t, p.t_u)
+        v_r = np.where(state.frozen, 0.0, v_l)
+        w_r = np.where(state.frozen, 0.0, w_l)
+    else:  # nobody avoiding, now or a step ago: what freeze_step would give, cheaper
+        ref, v_r, w_r = live.copy(), v_l, w_l
     out = control_law(pose, ref, grad, v_r, w_r, excitation(t, p), p)
     return out, state
 

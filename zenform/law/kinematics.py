@@ -47,7 +47,7 @@ def integrate_unicycle(
     th1 = th + dth
     arc = np.abs(dth) > STRAIGHT_EPS
     # Only the branches in use are evaluated: this runs once per control step.
-    if arc.all():
+    if np.count_nonzero(arc) == arc.size:
         ratio = v * dt / dth  # = v/ω
         dx = ratio * (np.sin(th1) - np.sin(th))
         dy = ratio * (np.cos(th) - np.cos(th1))
@@ -56,12 +56,15 @@ def integrate_unicycle(
         vdt = v * dt
         dx = vdt * np.cos(mid)
         dy = vdt * np.sin(mid)
-        if arc.any():
+        if np.count_nonzero(arc):
             ratio = vdt / np.where(arc, dth, 1.0)
             dx = np.where(arc, ratio * (np.sin(th1) - np.sin(th)), dx)
             dy = np.where(arc, ratio * (np.cos(th) - np.cos(th1)), dy)
-    out = np.empty(np.broadcast_shapes(pose.shape, (*np.shape(dx), 3)), dtype=np.float64)
-    out[..., 0] = x + dx
-    out[..., 1] = y + dy
-    out[..., 2] = wrap_angle(th1)
+    # written in place: per call this is most of the cost for a few robots
+    same = np.shape(dx) == th.shape
+    shape = pose.shape if same else np.broadcast_shapes(pose.shape, (*np.shape(dx), 3))
+    out = np.empty(shape, dtype=np.float64)
+    np.add(x, dx, out=out[..., 0])
+    np.add(y, dy, out=out[..., 1])
+    np.subtract(np.pi, np.mod(np.pi - th1, 2.0 * np.pi), out=out[..., 2])  # wrap_angle(th1)
     return out
