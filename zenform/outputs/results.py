@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -90,21 +91,52 @@ def write_results(
     warn: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Write the result folder; returns the metrics written. A latency.json
-    already there (a distributed run) adds its panels to report.png."""
+    already there (a distributed run) adds its panels to report.png.
+
+    trajectory.npz is written on a second thread meanwhile: its deflating and
+    CRCs run without the GIL, beside the metrics and the report.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(dump_scenario(sc))
-    if save_trajectory:
-        tr.save(out / "trajectory.npz")
-    metrics = compute_metrics(tr, sc)
-    if extra_metrics:
-        metrics.update(extra_metrics)
-    write_json(out / "metrics.json", metrics)
-    if report:
-        from zenform.outputs.report import write_report  # matplotlib only when drawing
+    saving = _Background(tr.save, out / "trajectory.npz") if save_trajectory else None
+    try:
+        metrics = compute_metrics(tr, sc)
+        if extra_metrics:
+            metrics.update(extra_metrics)
+        write_json(out / "metrics.json", metrics)
+        if report:
+            from zenform.outputs.report import write_report  # matplotlib only when drawing
 
-        write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
+            write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
+    except BaseException:
+        if saving is not None:
+            saving.join(reraise=False)  # this error is the one to tell
+        raise
+    if saving is not None:
+        saving.join()  # the folder is complete (or the save's error raised) on return
     return metrics
+
+
+class _Background:
+    """fn(*args) on a thread started now; join() waits and re-raises its exception."""
+
+    def __init__(self, fn: Callable[..., object], *args: object) -> None:
+        self._error: BaseException | None = None
+
+        def run() -> None:
+            try:
+                fn(*args)
+            except BaseException as exc:  # handed to join()
+                self._error = exc
+
+        self._thread = threading.Thread(target=run, name="write-trajectory", daemon=True)
+        self._thread.start()
+
+    def join(self, reraise: bool = True) -> None:
+        self._thread.join()
+        if reraise and self._error is not None:
+            raise self._error
 
 
 def read_latency(out: Path, warn: Callable[[str], None] = print) -> dict[str, Any] | None:
