@@ -81,18 +81,23 @@ COMMANDS: dict[str, tuple[str, tuple[AddArgs, Handler]]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser; given `only`, the other subcommands are listed without their
+    arguments (adding them imports their programs: 0.06 s of `zenform simulate`)."""
     parser = argparse.ArgumentParser(
         prog="zenform", description="Formation control of unicycle robots over Eclipse Zenoh."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, (add_args, _)) in COMMANDS.items():
-        add_args(sub.add_parser(name, help=help_, description=help_))
+        p = sub.add_parser(name, help=help_, description=help_)
+        if only is None or name == only:
+            add_args(p)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ns = build_parser().parse_args(argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    ns = build_parser(args[0] if args and args[0] in COMMANDS else None).parse_args(args)
     try:
         return COMMANDS[ns.command][1][1](ns)
     except (ScenarioError, ValueError) as exc:  # a bad flag or value: one line, no traceback
