@@ -4,10 +4,14 @@ and `zenform simulate scenarios/paper.toml` as a whole command split into its pa
     .venv/bin/python bench/reference.py [--repeat 3] [--only command|steps]
 
 The command table: the whole command timed as a child process (wall and its
-CPU time, which a busy shared machine inflates less), then its parts in this
-process: interpreter start and imports (a child importing what the command
-imports), simulate, write trajectory.npz, metrics, report.png (matplotlib's
-import included). Goal: the whole command under 2 s.
+CPU time, user + system, which a busy shared machine inflates less), then its
+parts, each repeat in fresh child processes so that every import is paid as
+the command pays it: interpreter start and the command's imports (one child),
+then in a second child simulate, write trajectory.npz, metrics, matplotlib's
+import (zenform.outputs.report) and report.png (build, draw, PNG). The
+command writes trajectory.npz on a second thread beside metrics and report,
+so its parts add up to more than it takes. The load average (1 min) before
+and after the runs is in the title. Goal: the whole command ≤ 2 s.
 
 N = 15 is the paper scenario itself (25,000 steps; goal: under 2 s wall).
 Larger N: a grid formation 2.5 m apart with 7 obstacles per 15 robots (the
@@ -19,6 +23,8 @@ and Verlet side by side so their ratio is meaningful on a noisy machine.
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
 import os
 import resource
 import statistics
@@ -101,47 +107,61 @@ def _timed_cpu(fn: Any) -> tuple[float, float, Any]:
     return time.perf_counter() - t0, time.process_time() - c0, out
 
 
-def command_table(repeat: int) -> Table:
-    """`zenform simulate scenarios/paper.toml --out DIR --force`, whole and in parts."""
+IMPORTS = "import launch.cli, launch.offline, zenform.law.simulate, zenform.outputs.results"
+
+
+def command_parts(out: Path) -> dict[str, tuple[float, float]]:
+    """The command's parts after its imports, timed in this (fresh) process."""
     from zenform.outputs.metrics import compute_metrics
 
+    out.mkdir(parents=True, exist_ok=True)
+    sc = load_scenario(ROOT / "scenarios" / "paper.toml")
+    rows: dict[str, tuple[float, float]] = {}
+    wall, cpu, tr = _timed_cpu(lambda: simulate(sc))
+    rows["simulate (the loop)"] = (wall, cpu)
+    rows["write trajectory.npz"] = _timed_cpu(lambda: tr.save(out / "trajectory.npz"))[:2]
+    wall, cpu, metrics = _timed_cpu(lambda: compute_metrics(tr, sc))
+    rows["metrics"] = (wall, cpu)
+    wall, cpu, mod = _timed_cpu(lambda: importlib.import_module("zenform.outputs.report"))
+    rows["import matplotlib (report)"] = (wall, cpu)
+    rows["report.png (build, draw, PNG)"] = _timed_cpu(
+        lambda: mod.write_report(tr, sc, out / "report.png", metrics)
+    )[:2]
+    return rows
+
+
+def command_table(repeat: int) -> Table:
+    """`zenform simulate scenarios/paper.toml --out DIR --force`, whole and in parts."""
     paper = ROOT / "scenarios" / "paper.toml"
     exe = str(Path(sys.executable).with_name("zenform"))
-    imports = "import launch.cli, launch.offline, zenform.law.simulate, zenform.outputs.results"
     rows: dict[str, list[tuple[float, float]]] = {}
+    load = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         for _ in range(repeat):
             cmd = [exe, "simulate", str(paper), "--out", str(out), "--force"]
             rows.setdefault("whole command", []).append(_child(cmd))
-            rows.setdefault("start + import", []).append(_child([sys.executable, "-c", imports]))
-            sc = load_scenario(paper)
-            wall, cpu, tr = _timed_cpu(lambda sc=sc: simulate(sc))
-            rows.setdefault("simulate", []).append((wall, cpu))
-            rows.setdefault("write npz", []).append(
-                _timed_cpu(lambda tr=tr: tr.save(out / "trajectory.npz"))[:2]
-            )
-            wall, cpu, metrics = _timed_cpu(lambda tr=tr, sc=sc: compute_metrics(tr, sc))
-            rows.setdefault("metrics", []).append((wall, cpu))
-
-            def report(tr: Any = tr, sc: Any = sc, metrics: Any = metrics) -> None:
-                from zenform.outputs.report import write_report
-
-                write_report(tr, sc, out / "report.png", metrics)
-
-            rows.setdefault("report", []).append(_timed_cpu(report)[:2])
-    table = Table(title=f"zenform simulate paper.toml (median of {repeat}, {os.cpu_count()} CPUs)")
+            rows.setdefault("start + imports", []).append(_child([sys.executable, "-c", IMPORTS]))
+            res = Path(tmp) / "parts.json"
+            child = [sys.executable, __file__, "--parts-child", str(Path(tmp) / "parts"), str(res)]
+            _child(child)
+            for name, wc in json.loads(res.read_text()).items():
+                rows.setdefault(name, []).append((wc[0], wc[1]))
+    load.append(os.getloadavg()[0])
+    table = Table(
+        title=f"zenform simulate scenarios/paper.toml (median of {repeat}, {os.cpu_count()} CPUs, "
+        f"load {load[0]:.2f} before, {load[1]:.2f} after)"
+    )
     for col in ("part", "wall s", "CPU s"):
         table.add_column(col, justify="right")
+    med = {k: [statistics.median(x[j] for x in v) for j in (0, 1)] for k, v in rows.items()}
     parts = [name for name in rows if name != "whole command"]
     for name in ["whole command", *parts]:
-        table.add_row(
-            name,
-            f"{statistics.median(w for w, _ in rows[name]):.3f}",
-            f"{statistics.median(c for _, c in rows[name]):.3f}",
-        )
-    total = [sum(statistics.median(x[j] for x in rows[p]) for p in parts) for j in (0, 1)]
+        table.add_row(name, f"{med[name][0]:.3f}", f"{med[name][1]:.3f}")
+    total = [sum(med[p][j] for p in parts) for j in (0, 1)]
     table.add_row("sum of parts", f"{total[0]:.3f}", f"{total[1]:.3f}")
+    rest = [med["whole command"][j] - total[j] for j in (0, 1)]
+    table.add_row("whole − parts (overlap < 0 < rest)", f"{rest[0]:+.3f}", f"{rest[1]:+.3f}")
     table.add_row("goal", "≤ 2", "")
     return table
 
@@ -151,7 +171,12 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--steps", type=int, default=2000, help="steps for N = 100 and 1000")
     ap.add_argument("--only", choices=["command", "steps"], help="one of the two tables")
+    ap.add_argument("--parts-child", nargs=2, metavar=("OUT", "JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.parts_child:  # one repeat of the command's parts, in a fresh process
+        res = command_parts(Path(args.parts_child[0]))
+        Path(args.parts_child[1]).write_text(json.dumps(res))
+        return 0
     if args.only != "steps":
         Console().print(command_table(args.repeat))
     if args.only == "command":
