@@ -103,8 +103,11 @@ def envelope(
     tp = np.concatenate([t, np.full(pad, t[-1])]) if pad else t
     blocks = yp.reshape(nb, b, p)
     nan = np.isnan(blocks)
-    imin = np.where(nan, np.inf, blocks).argmin(axis=1)
-    imax = np.where(nan, -np.inf, blocks).argmax(axis=1)
+    if nan.any():
+        imin = np.where(nan, np.inf, blocks).argmin(axis=1)
+        imax = np.where(nan, -np.inf, blocks).argmax(axis=1)
+    else:  # the usual case: no copies needed
+        imin, imax = blocks.argmin(axis=1), blocks.argmax(axis=1)
     first = np.minimum(imin, imax)
     second = np.maximum(imin, imax)
     base = (np.arange(nb) * b)[:, None]
@@ -195,11 +198,15 @@ def _plot_series(
     marker: str | None = None,
     drawstyle: str = "default",
 ) -> list[Line2D]:
-    """One decimated line per column of y (K, N), column i in colors[i]."""
+    """One decimated line per column of y (K, N), column i in colors[i].
+
+    The Line2D are made and added directly: what ax.plot makes of these
+    arguments, without its argument parsing (a third of the report's build).
+    """
     tt, yy = envelope(t, y)
     lines = []
     for i in range(yy.shape[1]):
-        lines += ax.plot(
+        line = Line2D(
             tt[:, i],
             yy[:, i],
             color=colors[i % len(colors)],
@@ -210,6 +217,8 @@ def _plot_series(
             ms=4,
             drawstyle=drawstyle,
         )
+        lines.append(ax.add_line(line))
+    ax.autoscale_view()
     return lines
 
 
@@ -280,14 +289,20 @@ def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
     else:
         d = robot_distances(tr.pose)
         tt, dd = envelope(tr.t, d)
-        ax.plot(tt, dd, lw=0.4, alpha=0.6, color="tab:blue")
         finite = dd[np.isfinite(dd)]
         top = max(3.0 * big, 2.5 * 2.0 * r)  # the part near 2r stays readable
         clipped = bool(finite.size) and float(finite.max()) > top
         note = f", y clipped at {top:.3g} m" if clipped else ""
-        ax.plot([], [], lw=0.4, color="tab:blue", label=f"{d.shape[1]} pairs{note}")
         if finite.size:
             top = max(min(top, float(finite.max()) * 1.05), 2.0 * r * 1.5)
+        # a pair never below the top (2/5 of the paper's 105) draws nothing: not drawn
+        # (a pixel's margin kept for the line's width); one pair stays for the x limits
+        low = np.where(np.isfinite(dd), dd, np.inf).min(axis=0)
+        seen = low <= top * 1.01
+        seen[np.argmin(low)] = True
+        ax.plot(tt[:, seen], dd[:, seen], lw=0.4, alpha=0.6, color="tab:blue")
+        ax.plot([], [], lw=0.4, color="tab:blue", label=f"{d.shape[1]} pairs{note}")
+        if finite.size:
             ax.set_ylim(0.0, top)
             k, p = np.unravel_index(np.nanargmin(d), d.shape)
             ax.plot([tr.t[k]], [d[k, p]], "v", color="crimson", ms=6, zorder=5,
