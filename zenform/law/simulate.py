@@ -116,25 +116,29 @@ def simulate(
     report_every = max(1, k_total // 200)
     block = 1024  # live desired poses are computed a block of steps at a time
     lives = np.empty((block, n, 3))
+    # Per step, numpy's call overhead is the cost (n = 15): what does not change
+    # is looked up once; times and leader speeds as Python floats (the same values).
+    times, speeds, turns = t_all.tolist(), lead_v.tolist(), lead_w.tolist()
+    robots = bodies[:n]  # a view: the robots' rows of bodies
+    log_pose, log_desired, log_v, log_w, log_frozen = tr.pose, tr.desired, tr.v, tr.w, tr.frozen
+    params = sc.control
     for k in range(k_total):
-        t = float(t_all[k])
+        t = times[k]
         if k % block == 0:  # the same sums as live_desired, vectorised over steps
             b = lead_pose[k : k + block]
             lives[: b.shape[0], :, :2] = b[:, None, :2] + sc.displacements[None]
             lives[: b.shape[0], :, 2] = b[:, None, 2]
         bodies[:n] = pose[:, :2]
-        grad, inside, _ = repulsion(pose[:, :2], bodies, finder.pairs(bodies[:n]))
+        grad, inside, _ = repulsion(pose[:, :2], bodies, finder.pairs(robots))
         live = lives[k % block]
-        out, state = control_step(
-            pose, live, float(lead_v[k]), float(lead_w[k]), grad, inside, state, t, sc.control
-        )
+        out, state = control_step(pose, live, speeds[k], turns[k], grad, inside, state, t, params)
         if k % log_every == 0:
             s = k // log_every
-            tr.pose[s] = pose
-            tr.desired[s] = out.ref
-            tr.v[s] = out.v
-            tr.w[s] = out.w
-            tr.frozen[s] = state.frozen
+            log_pose[s] = pose
+            log_desired[s] = out.ref
+            log_v[s] = out.v
+            log_w[s] = out.w
+            log_frozen[s] = state.frozen
         pose = integrate_unicycle(pose, out.v, out.w, sc.dt)
         if progress is not None and (k % report_every == 0 or k == k_total - 1):
             progress(k + 1, k_total)
