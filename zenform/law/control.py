@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from zenform.law.kinematics import FloatArray, wrap_angle
+from zenform.law.kinematics import FloatArray, count_nonzero, wrap_angle
 
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.intp]
@@ -156,7 +156,7 @@ def repulsion(
     """
     # Called once per step on a few hundred pairs, so numpy's per-call cost is
     # what counts: take() gathers the same rows as pos[pi] in a third of the
-    # time, count_nonzero is any() without its Python wrapper, and most steps
+    # time, count_nonzero is any() without its Python wrappers, and most steps
     # have no pair within range at all.
     n = pos.shape[0]
     d = pos.take(pairs.pi, axis=0)
@@ -164,7 +164,7 @@ def repulsion(
     l = np.hypot(d[:, 0], d[:, 1])
     near = l < pairs.R
     grad = np.zeros((n, 2))
-    if not np.count_nonzero(near):
+    if not count_nonzero(near):
         return grad, np.zeros(n, dtype=bool), l
     inside = np.bincount(pairs.pi[near], minlength=n) > 0
     act = np.flatnonzero(near & (l > pairs.r))
@@ -250,7 +250,8 @@ def control_law(
     th = pose[:, 2]
     c, s = np.cos(th), np.sin(th)
     # eq 8 with the corrected eq 11: P_i = p_i − ŵ_i, ŵ_i taken w.r.t. x_i
-    P = ref[:, :2] - pose[:, :2]
+    D = ref - pose
+    P = D[:, :2]
     P -= grad
     # eqs 9/14/17: E_i = Rot(−θ_i) P_i = [c P_x + s P_y, c P_y − s P_x], on
     # (n, 2) arrays: half the numpy calls of column by column, the same sums
@@ -259,13 +260,13 @@ def control_law(
     sP *= _FLIP
     E += sP
     E_x, E_y = E[:, 0], E[:, 1]
-    e_th = wrap_angle(ref[:, 2] - th)
+    e_th = wrap_angle(D[:, 2])
     # eq 18 with h(t, E_y) = φ(t) tanh(E_y)
     v = v_r + p.c2 * E_x
     w = w_r + phi * np.tanh(E_y) + p.c1 * e_th
     # Assumption 3: |v| < v_t is replaced by S(v)·v_t, S(0) = +1
     slow = np.abs(v) < p.v_t
-    if np.count_nonzero(slow):
+    if count_nonzero(slow):
         v = np.where(slow, np.where(v < 0.0, -p.v_t, p.v_t), v)
     if math.isfinite(p.v_max):
         v = np.clip(v, -p.v_max, p.v_max)
@@ -292,7 +293,7 @@ def control_step(
         v_l (m/s), w_l (rad/s): the leader's velocities at t;
         grad, inside: from `repulsion` on the poses of time t.
     """
-    if np.count_nonzero(inside) or np.count_nonzero(state.frozen):
+    if count_nonzero(inside) or count_nonzero(state.frozen):
         state, ref = freeze_step(state, inside, live, t, p.t_u)
         v_r = np.where(state.frozen, 0.0, v_l)
         w_r = np.where(state.frozen, 0.0, w_l)

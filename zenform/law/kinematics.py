@@ -13,6 +13,11 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+try:  # np.count_nonzero without its Python wrapper: a third of the cost on a few robots
+    from numpy._core.multiarray import count_nonzero
+except ImportError:  # numpy 1.x
+    count_nonzero = np.count_nonzero
+
 # Below this |ω·dt| the arc formula loses precision to cancellation
 # (sin(θ+ωdt) − sin θ is ~ωdt while v/ω is huge); the second-order midpoint
 # rule is then exact to ~(ωdt)² relative, far below float resolution.
@@ -47,7 +52,7 @@ def integrate_unicycle(
     th1 = th + dth
     arc = np.abs(dth) > STRAIGHT_EPS
     # Only the branches in use are evaluated: this runs once per control step.
-    if np.count_nonzero(arc) == arc.size:
+    if count_nonzero(arc) == arc.size:
         ratio = v * dt / dth  # = v/ω
         dx = ratio * (np.sin(th1) - np.sin(th))
         dy = ratio * (np.cos(th) - np.cos(th1))
@@ -56,12 +61,12 @@ def integrate_unicycle(
         vdt = v * dt
         dx = vdt * np.cos(mid)
         dy = vdt * np.sin(mid)
-        if np.count_nonzero(arc):
+        if count_nonzero(arc):
             ratio = vdt / np.where(arc, dth, 1.0)
             dx = np.where(arc, ratio * (np.sin(th1) - np.sin(th)), dx)
             dy = np.where(arc, ratio * (np.cos(th) - np.cos(th1)), dy)
     # written in place: per call this is most of the cost for a few robots
-    same = np.shape(dx) == th.shape
+    same = dx.shape == th.shape
     shape = pose.shape if same else np.broadcast_shapes(pose.shape, (*np.shape(dx), 3))
     out = np.empty(shape, dtype=np.float64)
     np.add(x, dx, out=out[..., 0])
