@@ -134,11 +134,15 @@ class Case:
     duration: float  # s of simulation
     trigger: str = "timer"  # realtime agents: on their own timer, or on their odometry
     interest: bool = True
+    # zenform's publications: "batch" (Zenoh may batch, the launcher's realtime
+    # default) or "express" (each sent at once: --no-batch)
+    publish: str = "batch"
 
     @property
     def slug(self) -> str:
         rate = f"-{self.rate:g}hz" if self.rate else ""
         extra = f"-{self.trigger}" + ("" if self.interest else "-all")
+        extra += "" if self.publish == "batch" else f"-{self.publish}"
         return f"n{self.n}-{self.mode}-{self.transport}{rate}{extra}"
 
     @property
@@ -153,7 +157,9 @@ class Case:
             pattern = "interest" if self.transport == "floor" else "all-to-all"
             return f"floor, {pattern}, {self.trigger}"
         if self.mode == "realtime":
-            return f"zenform, {'interest' if self.interest else 'all-to-all'}, {self.trigger}"
+            pattern = "interest" if self.interest else "all-to-all"
+            express = "" if self.publish == "batch" else f", {self.publish}"
+            return f"zenform, {pattern}, {self.trigger}{express}"
         return self.mode
 
 
@@ -378,6 +384,8 @@ def run_case(case: Case, scenario: Path, root: Path, timeout: float, every: floa
         argv += ["--control-rate", f"{case.rate:g}"]
     argv += ["--set", f'runtime.trigger="{case.trigger}"']
     argv += ["--set", f"runtime.interest={str(case.interest).lower()}"]
+    if case.mode == "realtime":
+        argv += ["--batch" if case.publish == "batch" else "--no-batch"]
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")  # as the launcher gives its children
@@ -634,6 +642,12 @@ def main() -> int:
     ap.add_argument(
         "--all-to-all", action="store_true", help="also zenform without spatial interest"
     )
+    ap.add_argument(
+        "--publish",
+        default="batch",
+        help="zenform's realtime publications, one row each: batch (Zenoh batches, the "
+        "launcher's default), express (each sent at once); e.g. batch,express",
+    )
     ap.add_argument("--lockstep-ns", default="15", help="lockstep rows' agent counts (15)")
     ap.add_argument("--duration", type=float, default=20.0, help="s of simulation per realtime run")
     ap.add_argument("--lockstep-steps", type=int, default=1000, help="steps per lockstep run")
@@ -647,6 +661,10 @@ def main() -> int:
     args = ap.parse_args()
     rt_rows = [(int(a), float(b)) for a, b in (x.split("@") for x in args.rows.split(",") if x)]
     triggers = [x for x in args.triggers.split(",") if x]
+    publishes = [x for x in args.publish.split(",") if x]
+    for x in publishes:
+        if x not in ("batch", "express"):
+            ap.error(f'--publish "{x}": expected batch or express (comma-separated)')
     lock_ns = [int(x) for x in args.lockstep_ns.split(",") if x.strip()]
     duration, steps = args.duration, args.lockstep_steps
     if args.quick:
@@ -661,7 +679,8 @@ def main() -> int:
     cases: list[Case] = []
     for n, r in rt_rows:
         for trig in triggers:
-            cases.append(Case(n, "realtime", "zenoh", r, 1.0 / r, duration, trig))
+            for pub in publishes:
+                cases.append(Case(n, "realtime", "zenoh", r, 1.0 / r, duration, trig, publish=pub))
             if args.all_to_all:
                 cases.append(Case(n, "realtime", "zenoh", r, 1.0 / r, duration, trig, False))
             if not args.no_floor:

@@ -128,6 +128,8 @@ def test_distributed_lockstep_equals_the_reference_with_the_options_on(tmp_path,
     lat = json.loads((tmp_path / "latency.json").read_text())
     sent = [lat["agents"][str(i)]["poses_sent"] for i in range(sc.n_robots)]
     assert sent == [len(s) for s in sensing.sent_steps]
+    rates = [lat["agents"][str(i)]["poses_per_s"] for i in range(sc.n_robots)]
+    assert rates == pytest.approx([n / (sc.n_steps * sc.dt) for n in sent], rel=0.01)
     if sc.agent.on_delta:
         assert sum(sent) < 0.5 * sc.n_robots * sc.n_steps
         assert lat["lost_total"] == 0  # skipped steps are not losses

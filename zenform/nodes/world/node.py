@@ -491,6 +491,9 @@ class WorldNode:
             s = self.summaries.get(int(i), {})
             a["lost"] = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
             a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
+            # poses per second of simulation, over the run (docs/reckoning.md)
+            sent, span = a.get("poses_sent"), self.step * self.sc.dt
+            a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
             lost_total += int(s.get("lost_total", 0))
         lat["lost_total"] = lost_total
         return lat
