@@ -298,3 +298,158 @@ __all__ = [
     "freeze_step",
     "repulsion",
 ]
+
+
+# === The scalar path: ONE controlled robot (n = 1) in plain floats ===========
+#
+# What a distributed agent runs at every tick. The same equations as the
+# vectorised functions above, written operation for operation in the same
+# order (sums in body order, as `repulsion`'s bincount adds them) on Python
+# floats with `math`, so that no numpy call is made per tick: numpy's per-call
+# overhead on arrays of one robot was most of an agent's control step
+# (README, "Performance"). `math` and numpy's SIMD kernels may round exp,
+# expm1, hypot and tanh differently in the last bit, so the two paths agree to
+# about 1e-15 relative per step, not bit for bit (tests/test_control_scalar.py).
+
+import math  # noqa: E402  (this section is kept apart from the vectorised one)
+from collections.abc import Iterable  # noqa: E402
+from typing import NamedTuple  # noqa: E402
+
+Body1 = tuple[float, float, float, float]  # x_j, y_j (m), r_j, R_j (m)
+
+
+class FreezeState1(NamedTuple):
+    """Assumption 2 state of one robot: FreezeState with n = 1, as floats.
+
+    frozen: reference currently held; held: the held desired pose
+    (x, y, θ); t_refresh: time (s) the held pose was last taken.
+    """
+
+    frozen: bool = False
+    held: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    t_refresh: float = -math.inf
+
+
+class ControlOutput1(NamedTuple):
+    """ControlOutput of one robot: v (m/s), w (rad/s), E = (E_x, E_y) (m, eq 17),
+    e_theta (rad), ref = (x_d, y_d, θ_d) the tracked reference pose."""
+
+    v: float
+    w: float
+    E_x: float
+    E_y: float
+    e_theta: float
+    ref: tuple[float, float, float]
+
+
+def _wrap_angle1(a: float) -> float:
+    """kinematics.wrap_angle of one float: (−π, π], Python's % is np.mod's rule."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def repulsion1(x: float, y: float, bodies: Iterable[Body1]) -> tuple[float, float, bool]:
+    """`repulsion` for one robot at (x, y) (m): ŵ = Σ_j ∇_x V_j (eq 8).
+
+    bodies: (x_j, y_j, r_j, R_j) in the order of the vectorised PairSet
+    (by body index), each one pair. Returns the gradient (g_x, g_y) (1/m)
+    and inside: some l_j < R_j (Assumption 2's avoidance region).
+    """
+    g_x = g_y = 0.0
+    inside = False
+    for b_x, b_y, r, R in bodies:
+        d_x, d_y = x - b_x, y - b_y
+        l = math.hypot(d_x, d_y)
+        if l < R:
+            inside = True
+            if l > r:
+                # eqs 6–7: dV/dl as `_dVdl_active`, then ∇_x V = dV/dl · d/l
+                a = l - R
+                z = (l - r) / a
+                em1 = math.expm1(z)
+                coef = math.exp(z) * (r - R) / (a * a * em1 * em1) / l
+                g_x += coef * d_x
+                g_y += coef * d_y
+    return g_x, g_y, inside
+
+
+def freeze_step1(
+    state: FreezeState1,
+    inside: bool,
+    live: tuple[float, float, float],
+    t: float,
+    t_u: float,
+) -> tuple[FreezeState1, tuple[float, float, float]]:
+    """`freeze_step` (Assumption 2) for one robot; returns the new state and
+    the reference the law tracks at t."""
+    if not inside:
+        return FreezeState1(False, state.held, state.t_refresh), live
+    if not state.frozen or t - state.t_refresh >= t_u - _CLOCK_TOL:
+        return FreezeState1(True, live, t), live
+    return FreezeState1(True, state.held, state.t_refresh), state.held
+
+
+def control_law1(
+    pose: tuple[float, float, float],
+    ref: tuple[float, float, float],
+    g_x: float,
+    g_y: float,
+    v_r: float,
+    w_r: float,
+    phi: float,
+    p: ControlParams,
+) -> ControlOutput1:
+    """`control_law` for one robot: eq 18 on the corrected eqs 8–17, then
+    Assumption 3 and the optional saturation."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    # eq 8 with the corrected eq 11: P = p − ŵ
+    P_x = ref[0] - x - g_x
+    P_y = ref[1] - y - g_y
+    # eqs 9/14/17: E = Rot(−θ) P
+    E_x = c * P_x + s * P_y
+    E_y = -s * P_x + c * P_y
+    e_th = _wrap_angle1(ref[2] - th)
+    # eq 18 with h(t, E_y) = φ(t) tanh(E_y)
+    v = v_r + p.c2 * E_x
+    w = w_r + phi * math.tanh(E_y) + p.c1 * e_th
+    # Assumption 3: |v| < v_t is replaced by S(v)·v_t, S(0) = +1
+    if abs(v) < p.v_t:
+        v = -p.v_t if v < 0.0 else p.v_t
+    if math.isfinite(p.v_max):
+        v = min(max(v, -p.v_max), p.v_max)
+    if math.isfinite(p.w_max):
+        w = min(max(w, -p.w_max), p.w_max)
+    return ControlOutput1(v, w, E_x, E_y, e_th, ref)
+
+
+def control_step1(
+    pose: tuple[float, float, float],
+    live: tuple[float, float, float],
+    v_l: float,
+    w_l: float,
+    g_x: float,
+    g_y: float,
+    inside: bool,
+    state: FreezeState1,
+    t: float,
+    p: ControlParams,
+) -> tuple[ControlOutput1, FreezeState1]:
+    """`control_step` for one robot: Assumption 2, then eq 18.
+
+    pose, live: (x, y, θ) the robot's pose and its live desired pose at t;
+    v_l, w_l: the leader's velocities; g_x, g_y, inside: from `repulsion1`.
+    """
+    state, ref = freeze_step1(state, inside, live, t, p.t_u)
+    v_r, w_r = (0.0, 0.0) if state.frozen else (v_l, w_l)
+    return control_law1(pose, ref, g_x, g_y, v_r, w_r, excitation(t, p), p), state
+
+
+__all__ += [
+    "Body1",
+    "ControlOutput1",
+    "FreezeState1",
+    "control_law1",
+    "control_step1",
+    "freeze_step1",
+    "repulsion1",
+]
