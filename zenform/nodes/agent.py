@@ -23,9 +23,8 @@ from zenform.config.scenario import Scenario
 from zenform.config.settings import RunSettings, accept_start, agent_control_rate
 from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
-from zenform.law.control import FreezeState, PairSet, control_step, repulsion
+from zenform.law.control import Body1, FreezeState1, control_step1, repulsion1
 from zenform.law.kinematics import FloatArray
-from zenform.law.simulate import live_desired
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.interest import Cell, interest_of
 from zenform.outputs.histogram import Histogram
@@ -110,14 +109,17 @@ class AgentNode:
         self.neighbours: dict[int, _Heard] = {}
         self.dead: set[int] = set()
         self.obstacles: FloatArray | None = None  # (M, 4) x, y, r, R
-        self.freeze = FreezeState.initial(1)
+        self.freeze = FreezeState1()  # Assumption 2, scalar (control.py's n = 1 path)
         self.started = False
         self.stopped = False
         self.wall0 = 0.0  # wall time of simulation t = 0 (realtime)
         self.next_step = 0  # lockstep: the step to compute next
         self.wait_since: float | None = None
-        self._pairs_cache: tuple[tuple[int, ...], PairSet] | None = None
-        self._disp = np.asarray(sc.displacements[robot : robot + 1])
+        # neighbour ids → their (r, R), and the obstacles as bodies (x, y, r, R)
+        self._pairs_cache: tuple[tuple[int, ...], list[tuple[float, float]], list[Body1]] | None = (
+            None
+        )
+        self._disp = (float(sc.displacements[robot, 0]), float(sc.displacements[robot, 1]))
         self._pose_dirty = False
         self._pose_sent = -1
         self.viz = viz  # optional zenform.outputs.rerun_log.RerunLogger of this agent's own view
@@ -540,7 +542,7 @@ class AgentNode:
         """Re-send the last command for this step (zero-order hold at the agent)."""
         o = self.odom.msg if self.odom is not None else None
         v, w = self.last_cmd
-        ref = self.freeze.held[0] if self.freeze.frozen[0] else np.zeros(3)
+        ref = self.freeze.held if self.freeze.frozen else (0.0, 0.0, 0.0)
         cmd = Command(
             robot=self.i,
             step=step,
@@ -548,10 +550,10 @@ class AgentNode:
             v=v,
             w=w,
             t_sense_wall=o.t_wall if o is not None and o.t_wall is not None else 0.0,
-            ref_x=float(ref[0]),
-            ref_y=float(ref[1]),
-            ref_theta=float(ref[2]),
-            frozen=bool(self.freeze.frozen[0]),
+            ref_x=ref[0],
+            ref_y=ref[1],
+            ref_theta=ref[2],
+            frozen=self.freeze.frozen,
             t_wall=now,
         )
         self._before_command(step)
@@ -611,42 +613,59 @@ class AgentNode:
             self._forget_far(t_run)
         self.compute(int(t_run / self.sc.dt + 1e-9), self.clock.time(t_run), now)
 
-    def _pairs(self, ids: tuple[int, ...]) -> PairSet:
+    def _pairs(self, ids: tuple[int, ...]) -> tuple[list[tuple[float, float]], list[Body1]]:
+        """The bodies' constants: (r, R) of each neighbour in ids, and the obstacles
+        as (x, y, r, R), in the order the reference simulator sums them."""
         if self._pairs_cache is None or self._pairs_cache[0] != ids:
             assert self.obstacles is not None
-            r = np.concatenate([self.sc.radius[list(ids)], self.obstacles[:, 2]])
-            R = np.concatenate([self.sc.range[list(ids)], self.obstacles[:, 3]])
-            m = r.shape[0]
-            self._pairs_cache = (ids, PairSet.build(np.zeros(m, np.intp), np.arange(m), r, R))
-        return self._pairs_cache[1]
+            radii = [(float(self.sc.radius[j]), float(self.sc.range[j])) for j in ids]
+            obstacles = [(x, y, r, R) for x, y, r, R in self.obstacles.tolist()]
+            self._pairs_cache = (ids, radii, obstacles)
+        return self._pairs_cache[1], self._pairs_cache[2]
+
+    def _neighbour_xy(self, j: int, p: Pose, t_run: float) -> tuple[float, float]:
+        """Where neighbour j is taken to be at run time t_run (s): its last pose p."""
+        return p.x, p.y
 
     def compute(self, step: int, t: float, now: float) -> Command:
         """Run the control law on what is known now and send the command."""
         assert self.odom is not None and self.leader is not None and self.obstacles is not None
         o, ld = self.odom.msg, self.leader.msg
         ids = tuple(sorted(self.neighbours))
-        bodies = np.empty((len(ids) + self.obstacles.shape[0], 2))
+        radii, obstacles = self._pairs(ids)
+        t_run = step * self.sc.dt if self.settings.mode == "lockstep" else self._run_time(now)
+        bodies: list[Body1] = []
         oldest = 0.0
-        for n, j in enumerate(ids):
+        for j, (r, R) in zip(ids, radii, strict=True):
             p = self.neighbours[j].msg
-            bodies[n] = (p.x, p.y)
+            bodies.append((*self._neighbour_xy(j, p, t_run), r, R))
             self.stats.pose_age_sim.add(t - p.t)
             if p.t_wall is not None:
                 self.stats.pose_age_wall.add(now - p.t_wall)
                 oldest = max(oldest, now - p.t_wall)
-        bodies[len(ids) :] = self.obstacles[:, :2]
-        pose = np.array([[o.x, o.y, o.theta]])
-        grad, inside, _ = repulsion(pose[:, :2], bodies, self._pairs(ids))
+        bodies += obstacles
+        # the scalar path of control.py: the same law as the reference simulator's
+        # vectorised one, in plain floats (no numpy call per tick)
+        g_x, g_y, inside = repulsion1(o.x, o.y, bodies)
         if not self.leader_alive:
-            inside = np.ones(1, dtype=bool)  # no leader: hold the reference, as if frozen
-        live = live_desired(np.array([ld.x, ld.y, ld.theta]), self._disp)
-        out, self.freeze = control_step(
-            pose, live, ld.v, ld.w, grad, inside, self.freeze, t, self.sc.control
+            inside = True  # no leader: hold the reference, as if frozen
+        d_x, d_y = self._disp
+        live = (ld.x + d_x, ld.y + d_y, ld.theta)  # eq 2, as simulate.live_desired
+        out, self.freeze = control_step1(
+            (o.x, o.y, o.theta),
+            live,
+            ld.v,
+            ld.w,
+            g_x,
+            g_y,
+            inside,
+            self.freeze,
+            t,
+            self.sc.control,
         )
-        v, w = float(out.v[0]), float(out.w[0])
+        v, w = out.v, out.w
         self.last_cmd = (v, w)
-        frozen = bool(self.freeze.frozen[0])
-        ref = out.ref[0]
+        ref = out.ref
         self.stats.computes += 1
         cmd = Command(
             robot=self.i,
@@ -655,10 +674,10 @@ class AgentNode:
             v=v,
             w=w,
             t_sense_wall=o.t_wall if o.t_wall is not None else 0.0,
-            ref_x=float(ref[0]),
-            ref_y=float(ref[1]),
-            ref_theta=float(ref[2]),
-            frozen=frozen,
+            ref_x=ref[0],
+            ref_y=ref[1],
+            ref_theta=ref[2],
+            frozen=self.freeze.frozen,
             t_wall=now,
         )
         self._before_command(step)
@@ -671,9 +690,9 @@ class AgentNode:
                 t=t,
                 t_wall=now,
                 values={
-                    "E_x": float(out.E[0, 0]),
-                    "E_y": float(out.E[0, 1]),
-                    "e_theta": float(out.e_theta[0]),
+                    "E_x": out.E_x,
+                    "E_y": out.E_y,
+                    "e_theta": out.e_theta,
                     "neighbours": len(ids),
                     "pose_age_ms": 1e3 * oldest,
                 },
