@@ -225,7 +225,37 @@ def _plot_series(
 # --------------------------------------------------------------------------- panels
 
 
+def _panel_xy_frame(ax: Axes, sc: Scenario) -> None:
+    """Panel (a) before its data: obstacles, labels, legend (the scenario's alone)."""
+    for c, r, big in zip(sc.obstacles, sc.obstacle_radius, sc.obstacle_range, strict=True):
+        ax.add_patch(Circle(tuple(c), float(r), fc="0.35", ec="0.15", lw=0.6, zorder=3))
+        ax.add_patch(Circle(tuple(c), float(big), fill=False, ec="0.35", ls="--", lw=0.7))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(PANEL_TITLES[0], loc="left", fontsize=11)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, lw=0.4, alpha=0.5)
+    handles = [
+        Line2D([], [], color="k", ls="--", lw=1.0, label="virtual leader"),
+        Line2D([], [], color="0.3", marker="o", mfc="none", ls="", label="start"),
+        Line2D([], [], color="0.3", marker="o", ls="", label="end (arrow: heading)"),
+        Line2D([], [], color="0.3", marker="x", ls="", label="final desired point"),
+    ]
+    if sc.n_obstacles:
+        handles += [
+            Patch(fc="0.35", ec="0.15", label="obstacle, radius r"),
+            Patch(fill=False, ec="0.35", ls="--", label="APF range R"),
+        ]
+    ax.legend(handles=handles, loc="best", fontsize=7, framealpha=0.8)
+
+
 def _panel_xy(ax: Axes, tr: Trajectory, sc: Scenario, colors: Sequence[Any]) -> None:
+    """Panel (a)'s data: paths, start and end points, goals, headings.
+
+    Every artist here has a z-order of its own kind (lines 2, points 4 and 5,
+    arrows 6; the obstacles 1 and 3), so drawing them after the frame's
+    obstacles gives the picture of one pass.
+    """
     n = tr.pose.shape[1]
     idx = _stride(tr.t.shape[0])
     p = tr.pose[idx]
@@ -233,9 +263,6 @@ def _panel_xy(ax: Axes, tr: Trajectory, sc: Scenario, colors: Sequence[Any]) -> 
         ax.plot(p[:, i, 0], p[:, i, 1], color=colors[i], lw=_LW, label=f"robot {i}")
     lead = tr.leader[idx]
     ax.plot(lead[:, 0], lead[:, 1], color="k", ls="--", lw=1.0, label="leader")
-    for c, r, big in zip(sc.obstacles, sc.obstacle_radius, sc.obstacle_range, strict=True):
-        ax.add_patch(Circle(tuple(c), float(r), fc="0.35", ec="0.15", lw=0.6, zorder=3))
-        ax.add_patch(Circle(tuple(c), float(big), fill=False, ec="0.35", ls="--", lw=0.7))
     start, end = tr.pose[0], tr.pose[-1]
     ax.scatter(start[:, 0], start[:, 1], s=28, facecolors="none", edgecolors=colors, zorder=4)
     ax.scatter(end[:, 0], end[:, 1], s=22, c=colors, zorder=5)
@@ -258,27 +285,9 @@ def _panel_xy(ax: Axes, tr: Trajectory, sc: Scenario, colors: Sequence[Any]) -> 
         width=0.004,
         zorder=6,
     )
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(PANEL_TITLES[0], loc="left", fontsize=11)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(True, lw=0.4, alpha=0.5)
-    handles = [
-        Line2D([], [], color="k", ls="--", lw=1.0, label="virtual leader"),
-        Line2D([], [], color="0.3", marker="o", mfc="none", ls="", label="start"),
-        Line2D([], [], color="0.3", marker="o", ls="", label="end (arrow: heading)"),
-        Line2D([], [], color="0.3", marker="x", ls="", label="final desired point"),
-    ]
-    if sc.n_obstacles:
-        handles += [
-            Patch(fc="0.35", ec="0.15", label="obstacle, radius r"),
-            Patch(fill=False, ec="0.35", ls="--", label="APF range R"),
-        ]
-    ax.legend(handles=handles, loc="best", fontsize=7, framealpha=0.8)
 
 
 def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
-    _time_axes(ax, PANEL_TITLES[10], "distance [m]")
     n = tr.pose.shape[1]
     r = float(sc.radius.max())
     big = float(sc.range.max())
@@ -312,29 +321,30 @@ def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
 
 
-def _panel_freeze(ax: Axes, tr: Trajectory, colors: Sequence[Any]) -> None:
+def _panel_freeze_frame(ax: Axes, n: int) -> None:
     _time_axes(ax, PANEL_TITLES[9], "robot (lane raised = frozen)")
+    ax.set_ylim(-0.4, n - 0.1)
+    if n <= 20:
+        ax.set_yticks(np.arange(n), [str(i) for i in range(n)], fontsize=7)
+
+
+def _panel_freeze(ax: Axes, tr: Trajectory, colors: Sequence[Any]) -> None:
     n = tr.frozen.shape[1]
     lanes = np.arange(n)[None, :] + 0.7 * tr.frozen.astype(np.float64)
     marker = "o" if tr.t.shape[0] == 1 else None
     _plot_series(ax, tr.t, lanes, colors, lw=1.0, marker=marker, drawstyle="steps-post")
-    ax.set_ylim(-0.4, n - 0.1)
-    if n <= 20:
-        ax.set_yticks(np.arange(n), [str(i) for i in range(n)], fontsize=7)
     frozen_any = np.flatnonzero(tr.frozen.any(axis=1))
     if frozen_any.size:
         ax.axvline(tr.t[frozen_any[-1]], color="0.4", ls=":", lw=0.8)
 
 
-def _panel_info(ax: Axes, sc: Scenario, tr: Trajectory, metrics: Mapping[str, Any] | None) -> None:
-    ax.set_label(INFO_LABEL)
-    ax.axis("off")
+def _panel_info(ax: Axes, sc: Scenario, k: int, metrics: Mapping[str, Any] | None) -> None:
     c = sc.control
     lines = [
         f"scenario: {sc.name}",
         f"robots N = {sc.n_robots}, obstacles M = {sc.n_obstacles}",
         f"robot r = {float(sc.radius.max()):g} m, R = {float(sc.range.max()):g} m (max)",
-        f"dt = {sc.dt:g} s, duration = {sc.duration:g} s, samples K = {tr.t.shape[0]}",
+        f"dt = {sc.dt:g} s, duration = {sc.duration:g} s, samples K = {k}",
         f"c1 = {c.c1:g}, c2 = {c.c2:g}, t_u = {c.t_u:g} s, v_t = {c.v_t:g} m/s",
     ]
     bounds = (("v_max", c.v_max, "m/s"), ("w_max", c.w_max, "rad/s"))
@@ -419,6 +429,107 @@ def _suptitle(fig: Figure, sc: Scenario, n: int, metrics: Mapping[str, Any] | No
     fig.suptitle(text, fontsize=14)
 
 
+class Report:
+    """Fig. 9 built in three steps, each from what is known by then.
+
+    `Report(sc)` makes the figure, its panels' titles, labels, grids, legends
+    and the obstacles: the scenario's part, which a worker process builds
+    while the run is still simulated. `add_trajectory(tr)` draws the data and
+    `add_metrics(metrics, latency)` the suptitle, the text cell and the
+    latency row. The artists are those of one pass in the same drawing order
+    (the frame's lines come before the data only where they did so anyway).
+    n: robots (the scenario's by default); rows: 5 for a latency row.
+    """
+
+    def __init__(self, sc: Scenario, *, n: int | None = None, rows: int = 4) -> None:
+        self.sc = sc
+        self.n = sc.n_robots if n is None else n
+        self.rows = rows
+        self.k: int | None = None
+        self.fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
+        FigureCanvasAgg(self.fig)
+        grid = dict(GRID)
+        grid["top"] = 1.0 - (1.0 - GRID["top"]) * 4 / rows  # the suptitle keeps its height
+        self.axes = axes = self.fig.subplots(rows, 3, gridspec_kw=grid).ravel()
+        self.colors = robot_colors(self.n)
+
+        _panel_xy_frame(axes[0], sc)
+        ylabels = ("x [m]", "y [m]", "θ [rad] (unwrapped)")
+        for j, ylabel in enumerate(ylabels):
+            ax = axes[1 + j]
+            _time_axes(ax, PANEL_TITLES[1 + j], ylabel)
+            ax.legend(
+                handles=[
+                    Line2D([], [], color="0.3", lw=_LW, label="robot"),
+                    Line2D([], [], color="0.3", lw=_LW_REF, ls="--", label="desired (tracked)"),
+                ],
+                loc="best",
+                fontsize=7,
+            )
+        ylabels = (
+            "$x_d - x$ [m]",
+            "$y_d - y$ [m]",
+            r"$\theta_d - \theta$ [rad], wrapped to (−π, π]",
+        )
+        for j, ylabel in enumerate(ylabels):
+            ax = axes[4 + j]
+            _time_axes(ax, PANEL_TITLES[4 + j], ylabel)
+            ax.axhline(0.0, color="0.5", lw=0.6)
+        axes[6].set_ylim(-1.1 * np.pi, 1.1 * np.pi)
+        axes[6].set_yticks(
+            [-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi], ["−π", "−π/2", "0", "π/2", "π"]
+        )
+        _time_axes(axes[7], PANEL_TITLES[7], "v [m/s]")
+        _time_axes(axes[8], PANEL_TITLES[8], "ω [rad/s]")
+        _panel_freeze_frame(axes[9], self.n)
+        _time_axes(axes[10], PANEL_TITLES[10], "distance [m]")
+        axes[11].set_label(INFO_LABEL)
+        axes[11].axis("off")
+
+    def add_trajectory(self, tr: Trajectory) -> None:
+        """Panels (a)–(k) from tr's K ≥ 1 samples of self.n robots (build_figure's tr)."""
+        k, n = tr.pose.shape[0], tr.pose.shape[1]
+        if k == 0 or n != self.n:
+            raise ValueError(f"a report of {self.n} robots cannot draw {k} samples of {n}")
+        self.k = k
+        axes, colors, t = self.axes, self.colors, tr.t
+        mk = "o" if k == 1 else None  # a single sample is a point, not a line
+
+        _panel_xy(axes[0], tr, self.sc, colors)
+        th, th_ref = unwrapped_headings(tr.pose[..., 2], tr.desired[..., 2])
+        coords = [(tr.pose[..., 0], tr.desired[..., 0]), (tr.pose[..., 1], tr.desired[..., 1])]
+        for j, (actual, ref) in enumerate([*coords, (th, th_ref)]):
+            _plot_series(axes[1 + j], t, actual, colors, marker=mk)
+            _plot_series(axes[1 + j], t, ref, colors, lw=_LW_REF, ls="--", alpha=0.7)
+        err = tr.desired - tr.pose
+        for j, e in enumerate((err[..., 0], err[..., 1], wrap_angle(err[..., 2]))):
+            _plot_series(axes[4 + j], t, e, colors, marker=mk)
+        _plot_series(axes[7], t, tr.v, colors, marker=mk)
+        _plot_series(axes[8], t, tr.w, colors, marker=mk)
+        _panel_freeze(axes[9], tr, colors)
+        _panel_distances(axes[10], tr, self.sc)
+
+    def add_metrics(
+        self, metrics: Mapping[str, Any] | None, latency: Mapping[str, Any] | None = None
+    ) -> Figure:
+        """The suptitle, the text cell and (rows = 5) the latency row; returns the figure."""
+        if self.k is None:
+            raise ValueError("add_trajectory first")
+        if bool(latency) != (self.rows == 5):
+            raise ValueError(f"a report of {self.rows} rows, latency given: {bool(latency)}")
+        _suptitle(self.fig, self.sc, self.n, metrics)
+        _panel_info(self.axes[11], self.sc, self.k, metrics)
+        if latency:
+            axes = self.axes
+            dist = latency.get("distributions") or {}
+            _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
+            _panel_distribution(
+                axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), "ms (on worldsim's clock)"
+            )
+            _panel_latency_info(axes[14], latency)
+        return self.fig
+
+
 def build_figure(
     tr: Trajectory,
     sc: Scenario,
@@ -440,76 +551,19 @@ def build_figure(
     drawn as a fifth row of distributions (the figure grows by a quarter).
     """
     rows = 5 if latency else 4
-    fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
-    FigureCanvasAgg(fig)
     k, n = tr.pose.shape[0], tr.pose.shape[1]
-    _suptitle(fig, sc, n, metrics)
     if k == 0:
+        fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
+        FigureCanvasAgg(fig)
+        _suptitle(fig, sc, n, metrics)
         ax = fig.add_subplot(1, 1, 1)
         ax.axis("off")
         ax.text(0.5, 0.5, "no samples", ha="center", va="center", fontsize=40, color="0.4",
                 transform=ax.transAxes)  # fmt: skip
         return fig
-
-    grid = dict(GRID)
-    grid["top"] = 1.0 - (1.0 - GRID["top"]) * 4 / rows  # the suptitle keeps its height
-    axes = fig.subplots(rows, 3, gridspec_kw=grid).ravel()
-    colors = robot_colors(n)
-    t = tr.t
-    mk = "o" if k == 1 else None  # a single sample is a point, not a line
-
-    _panel_xy(axes[0], tr, sc, colors)
-
-    th, th_ref = unwrapped_headings(tr.pose[..., 2], tr.desired[..., 2])
-    coords = [
-        (tr.pose[..., 0], tr.desired[..., 0], "x [m]"),
-        (tr.pose[..., 1], tr.desired[..., 1], "y [m]"),
-        (th, th_ref, "θ [rad] (unwrapped)"),
-    ]
-    for j, (actual, ref, ylabel) in enumerate(coords):
-        ax = axes[1 + j]
-        _time_axes(ax, PANEL_TITLES[1 + j], ylabel)
-        _plot_series(ax, t, actual, colors, marker=mk)
-        _plot_series(ax, t, ref, colors, lw=_LW_REF, ls="--", alpha=0.7)
-        ax.legend(
-            handles=[
-                Line2D([], [], color="0.3", lw=_LW, label="robot"),
-                Line2D([], [], color="0.3", lw=_LW_REF, ls="--", label="desired (tracked)"),
-            ],
-            loc="best",
-            fontsize=7,
-        )
-
-    err = tr.desired - tr.pose
-    errors = [
-        (err[..., 0], "$x_d - x$ [m]"),
-        (err[..., 1], "$y_d - y$ [m]"),
-        (wrap_angle(err[..., 2]), r"$\theta_d - \theta$ [rad], wrapped to (−π, π]"),
-    ]
-    for j, (e, ylabel) in enumerate(errors):
-        ax = axes[4 + j]
-        _time_axes(ax, PANEL_TITLES[4 + j], ylabel)
-        ax.axhline(0.0, color="0.5", lw=0.6)
-        _plot_series(ax, t, e, colors, marker=mk)
-    axes[6].set_ylim(-1.1 * np.pi, 1.1 * np.pi)
-    axes[6].set_yticks([-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi], ["−π", "−π/2", "0", "π/2", "π"])
-
-    _time_axes(axes[7], PANEL_TITLES[7], "v [m/s]")
-    _plot_series(axes[7], t, tr.v, colors, marker=mk)
-    _time_axes(axes[8], PANEL_TITLES[8], "ω [rad/s]")
-    _plot_series(axes[8], t, tr.w, colors, marker=mk)
-
-    _panel_freeze(axes[9], tr, colors)
-    _panel_distances(axes[10], tr, sc)
-    _panel_info(axes[11], sc, tr, metrics)
-    if latency:
-        dist = latency.get("distributions") or {}
-        _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
-        _panel_distribution(
-            axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), "ms (on worldsim's clock)"
-        )
-        _panel_latency_info(axes[14], latency)
-    return fig
+    report = Report(sc, n=n, rows=rows)
+    report.add_trajectory(tr)
+    return report.add_metrics(metrics, latency)
 
 
 def write_report(
