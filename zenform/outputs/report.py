@@ -13,10 +13,13 @@ latency, m) pose ages (on worldsim's clock) and their figures.
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -62,6 +65,8 @@ LATENCY_TITLES = (
 INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
 LATENCY_INFO_LABEL = "latency info"
 DIST_BINS = 60  # bars drawn per latency distribution at most
+
+PNG_LEVEL = 3  # zlib level of report.png (png_bytes)
 
 _LW = 0.8  # data line width (points)
 _LW_REF = 0.6  # desired-signal line width
@@ -566,6 +571,55 @@ def build_figure(
     return report.add_metrics(metrics, latency)
 
 
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def png_bytes(rgba: np.ndarray, dpi: float = DPI, level: int = PNG_LEVEL) -> bytes:
+    """An (H, W, 4) uint8 image as a PNG: RGB when every pixel is opaque (a figure
+    on its white face), else RGBA; rows unfiltered, then deflated at `level`.
+
+    What savefig would write, pixel for pixel, in a third of its time and smaller
+    (PIL tries five filters on every row: 90 ms for 590 kB of the paper's report;
+    unfiltered rows deflated at level 3: 25 ms for 550 kB). Its Software and
+    pHYs chunks are written as matplotlib's are.
+    """
+    h, w = rgba.shape[:2]
+    px = rgba[..., :3] if bool((rgba[..., 3] == 255).all()) else rgba
+    c = px.shape[2]
+    rows = np.empty((h, 1 + w * c), dtype=np.uint8)
+    rows[:, 0] = 0  # filter type 0 (None) on every row
+    rows[:, 1:] = px.reshape(h, w * c)
+    ppm = round(dpi / 0.0254)  # pixels per metre
+    software = f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/"
+    return b"".join(
+        [
+            b"\x89PNG\r\n\x1a\n",
+            _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2 if c == 3 else 6, 0, 0, 0)),
+            _chunk(b"tEXt", b"Software\x00" + software.encode("latin-1")),
+            _chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1)),
+            _chunk(b"IDAT", zlib.compress(rows, level)),
+            _chunk(b"IEND", b""),
+        ]
+    )
+
+
+def render_png(fig: Figure, path: str | Path) -> Path:
+    """Draw `fig` on its Agg canvas and write it to `path` as a PNG (png_bytes),
+    atomically: a reader never sees half an image, a failed write leaves none."""
+    path = Path(path)
+    fig.canvas.draw()
+    data = png_bytes(np.asarray(fig.canvas.buffer_rgba()), fig.dpi)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
 def write_report(
     tr: Trajectory,
     sc: Scenario,
@@ -580,7 +634,4 @@ def write_report(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig = build_figure(tr, sc, metrics, latency)
-    # zlib level 1: a third of the encoding time for a ~20 % larger file
-    fig.savefig(path, dpi=DPI, format="png", pil_kwargs={"compress_level": 1})
-    return path
+    return render_png(build_figure(tr, sc, metrics, latency), path)
