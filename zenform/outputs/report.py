@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Container, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -106,15 +106,17 @@ def envelope(
     pad = nb * b - k
     yp = np.concatenate([y, np.full((pad, p), np.nan)]) if pad else y
     tp = np.concatenate([t, np.full(pad, t[-1])]) if pad else t
-    blocks = yp.reshape(nb, b, p)
+    # column by column, each bucket's samples adjacent in memory: the reductions
+    # run along it (3x faster; the pair distances come column-major already)
+    blocks = np.ascontiguousarray(yp.T).reshape(p, nb, b)
     nan = np.isnan(blocks)
     if nan.any():
-        imin = np.where(nan, np.inf, blocks).argmin(axis=1)
-        imax = np.where(nan, -np.inf, blocks).argmax(axis=1)
+        imin = np.where(nan, np.inf, blocks).argmin(axis=2)
+        imax = np.where(nan, -np.inf, blocks).argmax(axis=2)
     else:  # the usual case: no copies needed
-        imin, imax = blocks.argmin(axis=1), blocks.argmax(axis=1)
-    first = np.minimum(imin, imax)
-    second = np.maximum(imin, imax)
+        imin, imax = blocks.argmin(axis=2), blocks.argmax(axis=2)
+    first = np.minimum(imin, imax).T
+    second = np.maximum(imin, imax).T
     base = (np.arange(nb) * b)[:, None]
     idx = np.stack([first + base, second + base], axis=1).reshape(2 * nb, p)
     return tp[idx], np.take_along_axis(yp, idx, axis=0)
@@ -123,11 +125,33 @@ def envelope(
 def _unwrap(a: FloatArray) -> FloatArray:
     """np.unwrap along axis 0, per column, over the finite samples only (NaN stays NaN)."""
     out = np.array(a, dtype=np.float64, copy=True)
+    if np.isfinite(out).all():  # the usual case: all columns at once
+        return _unwrap_finite(out)
     for j in range(out.shape[1]):
         ok = np.isfinite(out[:, j])
         if ok.any():
             out[ok, j] = np.unwrap(out[ok, j])
     return out
+
+
+def _unwrap_finite(p: FloatArray) -> FloatArray:
+    """np.unwrap(p, axis=0) of finite samples, its arithmetic only where it corrects.
+
+    np.unwrap reduces every step modulo 2π and then keeps the correction only
+    of steps of π or more: a few of the paper's 375,000; the rest add 0 to the
+    same cumulative sum, so this is bit for bit np.unwrap's, in a third of its time.
+    """
+    dd = np.diff(p, axis=0)
+    big = np.abs(dd) >= np.pi
+    correct = np.zeros_like(dd)
+    if big.any():
+        d = dd[big]
+        mod = np.mod(d + np.pi, 2 * np.pi) - np.pi
+        mod[(mod == -np.pi) & (d > 0)] = np.pi
+        correct[big] = mod - d
+    up = p.copy()
+    up[1:] = p[1:] + correct.cumsum(axis=0)
+    return up
 
 
 def _first_finite(a: FloatArray) -> FloatArray:
@@ -318,12 +342,22 @@ def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
         ax.plot([], [], lw=0.4, color="tab:blue", label=f"{d.shape[1]} pairs{note}")
         if finite.size:
             ax.set_ylim(0.0, top)
-            k, p = np.unravel_index(np.nanargmin(d), d.shape)
+            k, p = _first_min(d)
             ax.plot([tr.t[k]], [d[k, p]], "v", color="crimson", ms=6, zorder=5,
                     label=f"closest: {d[k, p]:.3f} m at t = {tr.t[k]:.2f} s")  # fmt: skip
     ax.axhline(2.0 * r, color="crimson", ls="--", lw=1.0, label=f"2r = {2.0 * r:g} m")
     ax.axhline(r, color="crimson", ls=":", lw=1.0, label=f"r = {r:g} m")
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+
+
+def _first_min(d: FloatArray) -> tuple[int, int]:
+    """(k, p) of the smallest value of a (K, P) array, NaN skipped, the first in
+    row-major order: np.nanargmin's, without its copy of d (a fifth of panel k)."""
+    cols = d.T  # (P, K), contiguous as robot_distances returns it
+    hit = cols == np.nanmin(cols)
+    ks = np.where(hit.any(axis=1), hit.argmax(axis=1), d.shape[0])
+    p = int(np.argmin(ks))
+    return int(ks[p]), p
 
 
 def _panel_freeze_frame(ax: Axes, n: int) -> None:
@@ -491,8 +525,9 @@ class Report:
         axes[11].set_label(INFO_LABEL)
         axes[11].axis("off")
 
-    def add_trajectory(self, tr: Trajectory) -> None:
-        """Panels (a)–(k) from tr's K ≥ 1 samples of self.n robots (build_figure's tr)."""
+    def add_trajectory(self, tr: Trajectory, only: Container[int] | None = None) -> None:
+        """Panels (a)–(k) from tr's K ≥ 1 samples of self.n robots (build_figure's tr);
+        only: those of these indices into self.axes (0 = a, …, 10 = k)."""
         k, n = tr.pose.shape[0], tr.pose.shape[1]
         if k == 0 or n != self.n:
             raise ValueError(f"a report of {self.n} robots cannot draw {k} samples of {n}")
@@ -500,39 +535,74 @@ class Report:
         axes, colors, t = self.axes, self.colors, tr.t
         mk = "o" if k == 1 else None  # a single sample is a point, not a line
 
-        _panel_xy(axes[0], tr, self.sc, colors)
-        th, th_ref = unwrapped_headings(tr.pose[..., 2], tr.desired[..., 2])
+        def want(i: int) -> bool:
+            return only is None or i in only
+
+        if want(0):
+            _panel_xy(axes[0], tr, self.sc, colors)
         coords = [(tr.pose[..., 0], tr.desired[..., 0]), (tr.pose[..., 1], tr.desired[..., 1])]
-        for j, (actual, ref) in enumerate([*coords, (th, th_ref)]):
-            _plot_series(axes[1 + j], t, actual, colors, marker=mk)
-            _plot_series(axes[1 + j], t, ref, colors, lw=_LW_REF, ls="--", alpha=0.7)
-        err = tr.desired - tr.pose
-        for j, e in enumerate((err[..., 0], err[..., 1], wrap_angle(err[..., 2]))):
-            _plot_series(axes[4 + j], t, e, colors, marker=mk)
-        _plot_series(axes[7], t, tr.v, colors, marker=mk)
-        _plot_series(axes[8], t, tr.w, colors, marker=mk)
-        _panel_freeze(axes[9], tr, colors)
-        _panel_distances(axes[10], tr, self.sc)
+        if want(3):
+            coords.append(unwrapped_headings(tr.pose[..., 2], tr.desired[..., 2]))
+        for j, (actual, ref) in enumerate(coords):
+            if want(1 + j):
+                _plot_series(axes[1 + j], t, actual, colors, marker=mk)
+                _plot_series(axes[1 + j], t, ref, colors, lw=_LW_REF, ls="--", alpha=0.7)
+        for j in range(3):
+            if want(4 + j):
+                e = tr.desired[..., j] - tr.pose[..., j]
+                _plot_series(axes[4 + j], t, wrap_angle(e) if j == 2 else e, colors, marker=mk)
+        if want(7):
+            _plot_series(axes[7], t, tr.v, colors, marker=mk)
+        if want(8):
+            _plot_series(axes[8], t, tr.w, colors, marker=mk)
+        if want(9):
+            _panel_freeze(axes[9], tr, colors)
+        if want(10):
+            _panel_distances(axes[10], tr, self.sc)
 
     def add_metrics(
-        self, metrics: Mapping[str, Any] | None, latency: Mapping[str, Any] | None = None
+        self,
+        metrics: Mapping[str, Any] | None,
+        latency: Mapping[str, Any] | None = None,
+        only: Container[int] | None = None,
     ) -> Figure:
-        """The suptitle, the text cell and (rows = 5) the latency row; returns the figure."""
+        """The suptitle (with panel 0), the text cell (11) and (rows = 5) the
+        latency row (12–14); returns the figure. only: as in add_trajectory."""
         if self.k is None:
             raise ValueError("add_trajectory first")
         if bool(latency) != (self.rows == 5):
             raise ValueError(f"a report of {self.rows} rows, latency given: {bool(latency)}")
-        _suptitle(self.fig, self.sc, self.n, metrics)
-        _panel_info(self.axes[11], self.sc, self.k, metrics)
+
+        def want(i: int) -> bool:
+            return only is None or i in only
+
+        if want(0):
+            _suptitle(self.fig, self.sc, self.n, metrics)
+        if want(11):
+            _panel_info(self.axes[11], self.sc, self.k, metrics)
         if latency:
             axes = self.axes
             dist = latency.get("distributions") or {}
-            _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
-            _panel_distribution(
-                axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), "ms (on worldsim's clock)"
-            )
-            _panel_latency_info(axes[14], latency)
+            if want(12):
+                _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
+            if want(13):
+                xlabel = "ms (on worldsim's clock)"
+                _panel_distribution(axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), xlabel)
+            if want(14):
+                _panel_latency_info(axes[14], latency)
         return self.fig
+
+    def show_only(self, only: Container[int] | None) -> None:
+        """Draw only these axes (and the suptitle with axes 0); None: all of them.
+
+        Two processes may each draw some rows of the same figure: where their
+        ink does not meet, the rows of the two images make the one-pass image.
+        """
+        for i, ax in enumerate(self.axes):
+            ax.set_visible(only is None or i in only)
+        sup = self.fig._suptitle  # None until add_metrics(…, only ∋ 0)
+        if sup is not None:
+            sup.set_visible(only is None or 0 in only)
 
 
 def build_figure(
@@ -604,12 +674,11 @@ def png_bytes(rgba: np.ndarray, dpi: float = DPI, level: int = PNG_LEVEL) -> byt
     )
 
 
-def render_png(fig: Figure, path: str | Path) -> Path:
-    """Draw `fig` on its Agg canvas and write it to `path` as a PNG (png_bytes),
-    atomically: a reader never sees half an image, a failed write leaves none."""
+def save_png(rgba: np.ndarray, path: str | Path, dpi: float = DPI) -> Path:
+    """png_bytes(rgba) written to `path` atomically: a reader never sees half an
+    image, and a failed write leaves none."""
     path = Path(path)
-    fig.canvas.draw()
-    data = png_bytes(np.asarray(fig.canvas.buffer_rgba()), fig.dpi)
+    data = png_bytes(rgba, dpi)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         tmp.write_bytes(data)
@@ -618,6 +687,12 @@ def render_png(fig: Figure, path: str | Path) -> Path:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def render_png(fig: Figure, path: str | Path) -> Path:
+    """Draw `fig` on its Agg canvas and save it as a PNG at `path` (save_png)."""
+    fig.canvas.draw()
+    return save_png(np.asarray(fig.canvas.buffer_rgba()), path, fig.dpi)
 
 
 def write_report(
