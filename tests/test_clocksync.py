@@ -88,7 +88,11 @@ def test_the_leader_publishes_the_run_time_of_worldsims_clock(tmp_path):
     assert decode(got[-1], LeaderState).t == pytest.approx(2.0)
 
 
-def test_no_worldsim_means_no_offset_after_one_try():
+def test_no_worldsim_means_no_offset_after_two_tries():
     hub = InMemoryBus.create_hub()
-    off = measure(hub.client(), Keys("zenform/none"), lambda: T, timeout=0.01)
-    assert off == ClockOffset() and not off.measured
+    asked = []
+    bus = hub.client()
+    real = bus.query
+    bus.query = lambda *a, **kw: asked.append(a) or real(*a, **kw)  # type: ignore[method-assign]
+    off = measure(bus, Keys("zenform/none"), lambda: T, timeout=0.01)
+    assert off == ClockOffset() and not off.measured and len(asked) == 2

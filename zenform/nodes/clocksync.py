@@ -61,11 +61,16 @@ def measure(
     clock: Callable[[], float],
     *,
     rounds: int = ROUNDS,
-    timeout: float = 0.5,
+    timeout: float = 1.0,
     drops: DropCounter | None = None,
 ) -> ClockOffset:
-    """Ask worldsim's time `rounds` times; ClockOffset() if it never answers."""
+    """Ask worldsim's time `rounds` times; ClockOffset() if it never answers.
+
+    A round without an answer (a worldsim busy starting 15 agents) is skipped;
+    two in a row before any answer mean no worldsim (or an old one that has no
+    `world/time`): the node does not wait `rounds` timeouts."""
     samples = []
+    misses = 0
     for _ in range(rounds):
         t0 = clock()
         replies = bus.query(keys.time(), timeout=timeout)
@@ -76,5 +81,7 @@ def measure(
                 samples.append((t0, msg.t_wall, t1))
                 break
         else:
-            break  # no worldsim (or an old one): do not wait `rounds` timeouts
+            misses += 1
+            if not samples and misses >= 2:
+                break
     return best_offset(samples)
