@@ -8,7 +8,7 @@ from tests.conftest import small_raw
 from zenform.config.scenario import parse_scenario
 from zenform.config.settings import RunSettings
 from zenform.nodes.agent import AgentNode
-from zenform.nodes.clocksync import ClockOffset, best_offset, measure
+from zenform.nodes.clocksync import MISSES, RETRY_PAUSE, ClockOffset, best_offset, measure
 from zenform.nodes.leader import LeaderNode
 from zenform.nodes.world import WorldNode
 from zenform.transport.memory import InMemoryBus
@@ -88,11 +88,30 @@ def test_the_leader_publishes_the_run_time_of_worldsims_clock(tmp_path):
     assert decode(got[-1], LeaderState).t == pytest.approx(2.0)
 
 
-def test_no_worldsim_means_no_offset_after_two_tries():
+def test_no_worldsim_means_no_offset_after_a_few_paused_tries():
     hub = InMemoryBus.create_hub()
-    asked = []
+    asked, paused = [], []
     bus = hub.client()
     real = bus.query
     bus.query = lambda *a, **kw: asked.append(a) or real(*a, **kw)  # type: ignore[method-assign]
-    off = measure(bus, Keys("zenform/none"), lambda: T, timeout=0.01)
-    assert off == ClockOffset() and not off.measured and len(asked) == 2
+    off = measure(bus, Keys("zenform/none"), lambda: T, timeout=0.01, pause=paused.append)
+    assert off == ClockOffset() and not off.measured
+    assert len(asked) == MISSES and paused == [RETRY_PAUSE] * MISSES
+
+
+def test_a_worldsim_declared_after_the_first_try_is_still_measured(tmp_path):
+    # the first queries find no world/time yet (come back empty at once): the
+    # node pauses and asks again
+    hub = InMemoryBus.create_hub()
+    keys = Keys("zenform/late")
+    sc = parse_scenario(small_raw(n=2))
+    bus = hub.client()
+    tries = []
+
+    def pause(s: float) -> None:
+        tries.append(s)
+        if len(tries) == 2:
+            _world(tmp_path, hub, keys, sc)
+
+    off = measure(bus, keys, lambda: T - SKEW, pause=pause)
+    assert off.measured and off.offset == pytest.approx(SKEW) and len(tries) == 2

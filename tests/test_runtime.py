@@ -65,13 +65,12 @@ def test_lockstep_run_equals_the_reference_simulator(tmp_path: Path, tiny: Path)
     assert np.array_equal(tr.frozen, ref.frozen) and np.allclose(tr.desired, ref.desired, atol=1e-9)
     lat = json.loads((out / "latency.json").read_text())
     assert lat["step_timeouts"] == 0 and lat["sense_act_ms"]["count"] == 4 * 300
-    # an agent that measured its clock against worldsim's over Zenoh found an
-    # offset of exactly 0: one host, so worldsim's stamp lies within the round
-    # trip (however long it took on a busy machine). Not every agent gets an
-    # answer from world/time during a loaded start (seen: 3 of 4 in lockstep; an
-    # open defect, the offset is then 0): the test asserts what every answer says
+    # each agent measured its clock against worldsim's over Zenoh: one host, so
+    # worldsim's stamp lies within the round trip and the offset is exactly 0
+    # (however long the round trip took on a busy machine)
     clocks = [a["clock"] for a in lat["agents"].values()]
-    assert all(c["offset_ms"] == 0.0 and c["error_ms"] > 0 for c in clocks if c["measured"])
+    ok = [c["measured"] and c["offset_ms"] == 0.0 and c["error_ms"] > 0 for c in clocks]
+    assert all(ok), clocks
     assert {"report.png", "run.rrd", "metrics.json", "scenario.toml"} <= {
         f.name for f in out.iterdir()
     }

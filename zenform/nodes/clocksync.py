@@ -16,6 +16,7 @@ exactly one clock.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,6 +24,8 @@ from zenform.transport.base import Bus
 from zenform.transport.wire import Clock, DropCounter, Keys, safe_decode
 
 ROUNDS = 8
+MISSES = 10  # rounds without an answer before giving up
+RETRY_PAUSE = 0.05  # s between them
 
 
 @dataclass(frozen=True)
@@ -63,15 +66,17 @@ def measure(
     rounds: int = ROUNDS,
     timeout: float = 1.0,
     drops: DropCounter | None = None,
+    pause: Callable[[float], None] = time.sleep,
 ) -> ClockOffset:
     """Ask worldsim's time `rounds` times; ClockOffset() if it never answers.
 
-    A round without an answer (a worldsim busy starting 15 agents) is skipped;
-    two in a row before any answer mean no worldsim (or an old one that has no
-    `world/time`): the node does not wait `rounds` timeouts."""
+    A round without an answer is skipped, after a short pause: a query that
+    reaches the router before worldsim's `world/time` is declared there comes
+    back empty at once. MISSES rounds in a row without any answer mean no
+    worldsim (or an old one without `world/time`): the node gives up then."""
     samples = []
     misses = 0
-    for _ in range(rounds):
+    while len(samples) < rounds and misses < MISSES:
         t0 = clock()
         replies = bus.query(keys.time(), timeout=timeout)
         t1 = clock()
@@ -82,6 +87,5 @@ def measure(
                 break
         else:
             misses += 1
-            if not samples and misses >= 2:
-                break
+            pause(RETRY_PAUSE)
     return best_offset(samples)

@@ -162,11 +162,13 @@ class WorldNode:
             )
         )
         reply = encode(Obstacles(step=0, t=0.0, obstacles=obstacles))
+        # world/time before obstacles: an agent asks for its clock offset once
+        # its obstacle query was answered (zenform.nodes.clocksync)
+        self.subs.add(self.bus.queryable(k.time(), self._time))
         self.subs.add(self.bus.queryable(k.obstacles(), lambda key, payload: reply))
         # a process (re)started mid-run asks how the run goes: the start message
         self.subs.add(self.bus.queryable(k.run_state(), self._run_state))
         self.subs.add(self.bus.queryable(k.slots(), self._claim))
-        self.subs.add(self.bus.queryable(k.time(), self._time))
         # commands are stamped on arrival (sense→act); in realtime the side
         # streams wait in rings for the next tick, with no wake-up per sample
         side = 16 * self.n + 16 if self.settings.mode == "realtime" else 0
