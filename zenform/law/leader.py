@@ -9,6 +9,7 @@ simulator that steps through every t_k.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -35,6 +36,15 @@ class LeaderPlan:
         if not self.segments:
             raise ValueError("leader needs at least one segment, got none")
 
+    @cached_property
+    def _tables(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Segment start times (S,), start poses (S, 3), v (S,) and ω (S,): computed
+        once per plan (the realtime leader evaluates the plan at every tick)."""
+        times, poses = self._starts()
+        vs = np.array([s.v for s in self.segments])
+        ws = np.array([s.w for s in self.segments])
+        return times, poses, vs, ws
+
     def _starts(self) -> tuple[FloatArray, FloatArray]:
         """Segment start times (S,) and start poses (S, 3)."""
         times = np.zeros(len(self.segments))
@@ -55,9 +65,7 @@ class LeaderPlan:
             beyond the last boundary the last segment continues.
         """
         t = np.asarray(t, dtype=np.float64)
-        times, poses = self._starts()
-        vs = np.array([s.v for s in self.segments])
-        ws = np.array([s.w for s in self.segments])
+        times, poses, vs, ws = self._tables
         k = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 1)
         pose = integrate_unicycle(poses[k], vs[k], ws[k], t - times[k])
         return pose, vs[k], ws[k]

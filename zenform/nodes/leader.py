@@ -61,7 +61,9 @@ class LeaderNode:
 
     def start(self) -> None:
         cb = self.inbox.callback
-        self.subs.add(self.bus.subscribe(self.keys.clock(), cb("clock")))
+        # worldsim's clock paces the leader in lockstep only: a realtime start closes it
+        # (a callback per step would wake this process's Python 100 times a second)
+        self._clock_sub: Any = self.subs.add(self.bus.subscribe(self.keys.clock(), cb("clock")))
         self.subs.add(self.bus.subscribe(self.keys.control(), cb("control")))
         self.subs.add(self.bus.liveliness_token(self.keys.leader_alive()))
         for data in self.bus.query(self.keys.run_state(), timeout=1.0):  # a restarted leader
@@ -91,9 +93,12 @@ class LeaderNode:
                 self.step = max(self.step, msg.step)
                 if self.settings.mode == "realtime":  # its clock drives the publications
                     self.offset = measure(self.bus, self.keys, self.inbox.clock, drops=self.drops)
+                    if self._clock_sub is not None:
+                        self._clock_sub.close()
+                        self._clock_sub = None
             elif msg.command == "stop":
                 self.stopped = True
-        elif kind == "clock":  # decoded in realtime too: garbage is counted
+        elif kind == "clock":  # decoded whenever heard (until a realtime start): garbage is counted
             msg = safe_decode(payload, Clock, key, self.drops)
             if msg is None or self.settings.mode != "lockstep":
                 return
