@@ -44,10 +44,16 @@ pytestmark = pytest.mark.zenoh
 PORT = 7447
 WORLD_IP, A_IP, B_IP = "10.77.0.1", "10.77.0.2", "10.77.0.3"
 DURATION = 30.0  # s of simulation = wall s (realtime, speed 1)
+# the cut-off runs: the lease drop at CUT_AT + 12 s, then a stall of up to 10 s (below),
+# then the stopped robots of the connected hosts catch up with the formation
+CUT_DURATION = 50.0
 DT = 0.02
 WATCHDOG = 1.5  # wall s without commands before worldsim stops a robot
-LEASE_MS = 3000  # Zenoh session lease: a silent session is dropped after this
-RUN_TIMEOUT = DURATION + 75.0  # start-up (8 processes on a busy machine) + wind-down
+# Zenoh session lease: a silent session is dropped after this. Above zenoh's 10 s TCP
+# linger: closing the dead host's links can stall the router for that long (below),
+# and a shorter lease then expires the connected hosts' sessions too (docs/multi-host.md)
+LEASE_MS = 12000
+RUN_TIMEOUT = CUT_DURATION + 75.0  # start-up (8 processes on a busy machine) + wind-down
 CUT_AT = 8.0  # s of simulation time at which zf-b's link is cut
 _seq = itertools.count()
 
@@ -233,10 +239,10 @@ def procs(net: Net, tmp_path: Path) -> Iterator[Procs]:
         p.close()
 
 
-def _scenario(tmp_path: Path) -> Path:
+def _scenario(tmp_path: Path, duration: float) -> Path:
     """6 robots on a 4 m ring (>= 4 m apart) around a leader moving along +x at
     0.2 m/s, each starting 1.5 m behind and 0.5 m beside its place."""
-    raw = small_raw(n=6, duration=DURATION, dt=DT)
+    raw = small_raw(n=6, duration=duration, dt=DT)
     disp = parse_scenario(raw).displacements
     del raw["robots"]["random_poses"]
     raw["robots"]["poses"] = [[float(d[0]) - 1.5, float(d[1]) + 0.5, 0.0] for d in disp]
@@ -266,14 +272,16 @@ class Session:
     out: Path
 
 
-def _start(net: Net, procs: Procs, tmp_path: Path, remote: str = "agents") -> Session:
+def _start(
+    net: Net, procs: Procs, tmp_path: Path, remote: str = "agents", duration: float = DURATION
+) -> Session:
     """zenform run in zf-world (robots 0-1), robots 2-3 on zf-a and 4-5 on zf-b.
 
     remote "agents": `zenform agents --robots ...` on each host (as documented);
     "agent-drop": one `zenform agent --robot i` per robot with the realtime
     publication settings `zenform run` gives its own agents (drop, batched).
     """
-    sc, cfg = _scenario(tmp_path), _zenoh_cfg(tmp_path)
+    sc, cfg = _scenario(tmp_path, duration), _zenoh_cfg(tmp_path)
     out = tmp_path / "run"
     namespace = f"zenform/mh-{os.getpid()}-{next(_seq)}"
     common = ["--namespace", namespace, "--config", str(cfg)]
@@ -363,9 +371,11 @@ def test_three_hosts_run_to_convergence(net: Net, procs: Procs, tmp_path: Path) 
 # is why realtime runs must never use it.
 # When the lease finally drops the dead host's sessions, routing at times stalls
 # for up to ~10 s (5 of 13 runs): the connected robots are watchdog-stopped, then
-# recover. Likely cause: zenoh opens TCP links with SO_LINGER = 10 s (compiled-in
-# TCP_LINGER_TIMEOUT), and close() of a socket with unacknowledged data blocks
-# that long. Tolerated here, bounded: robots stopped then must recover.
+# recover (with a lease shorter than the stall, the connected hosts lose their
+# sessions too: seen in CI with a 3 s lease). Likely cause: zenoh opens TCP links
+# with SO_LINGER = 10 s (compiled-in TCP_LINGER_TIMEOUT), and close() of a socket
+# with unacknowledged data blocks that long. Tolerated here, bounded: robots
+# stopped then must recover.
 MAX_STALL = 12.0  # s
 
 
@@ -413,7 +423,7 @@ def _longest_stop(tr: Trajectory, robots: list[int], after: float) -> float:
 def test_host_cut_off_is_stopped_the_rest_carries_on(
     net: Net, procs: Procs, tmp_path: Path, remote: str
 ) -> None:
-    s = _start(net, procs, tmp_path, remote)
+    s = _start(net, procs, tmp_path, remote, CUT_DURATION)
     wall0 = _run_started_wall(s.out, s.world, procs, timeout=70.0)
     deadline = time.monotonic() + 30.0
     while not list((s.out / "record").glob("chunk-*.npz")) or time.time() < wall0 + CUT_AT:
@@ -445,12 +455,14 @@ def test_host_cut_off_is_stopped_the_rest_carries_on(
     for i in (4, 5):
         assert i in stops and stops[i] <= t_cut + WATCHDOG + 1.0, (stops, t_cut)
     # the router dropped zf-b's sessions after the lease: worldsim saw them go
-    lost = {e["robot"]: e["t"] for e in events if e["kind"] == "agent_lost" and e["t"] < DURATION}
+    lost = {
+        e["robot"]: e["t"] for e in events if e["kind"] == "agent_lost" and e["t"] < CUT_DURATION
+    }
     assert set(lost) == {4, 5}, lost
     assert all(t_cut <= t <= t_cut + LEASE_MS / 1000 + 3.0 for t in lost.values()), lost
     assert stall <= MAX_STALL, stall
 
-    assert tr.t[-1] >= DURATION - 2 * DT
+    assert tr.t[-1] >= CUT_DURATION - 2 * DT
     for i in (4, 5):
         after = tr.t >= stops[i]
         assert np.all(tr.v[after, i] == 0.0) and np.all(tr.w[after, i] == 0.0)
