@@ -25,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from launch.proc import Child, python_module, stop_children
+from launch.proc import NODE_NICE, Child, python_module, stop_children
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario
@@ -96,6 +96,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
         help="also write run.mcap: every message of the run as JSON (Foxglove, mcap CLI)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_nice_arg(p)
     p.add_argument(
         "--transport",
         choices=["zenoh", "memory"],
@@ -200,6 +201,7 @@ def add_agents_args(p: argparse.ArgumentParser) -> None:
         help="the run's clock (as given to zenform run): it picks the same Zenoh "
         "congestion control and batching, so a lost host never blocks the router",
     )
+    add_nice_arg(p)
     add_secure_arg(p)
 
 
@@ -215,6 +217,39 @@ def add_router_args(p: argparse.ArgumentParser) -> None:
     _add_zenoh_config(p)
     add_secure_arg(p)
     add_allow_open_arg(p)
+
+
+def _nice(text: str) -> int:
+    try:
+        nice = int(text)
+    except ValueError:
+        nice = None
+    if nice is None or not -20 <= nice <= 19:
+        raise argparse.ArgumentTypeError(f"{fmt(text)}: expected an integer from -20 to 19")
+    return nice
+
+
+def add_nice_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--nice",
+        type=_nice,
+        default=NODE_NICE,
+        metavar="N",
+        help=f"the node processes' priority in realtime runs (default {NODE_NICE}: ahead "
+        "of the machine's other work, as robot controllers run; needs root or "
+        "CAP_SYS_NICE, else they run as the launcher does; 0: as the launcher)",
+    )
+
+
+def warn_priority(children: list[Child], quiet: bool) -> None:
+    """Say once if the children could not take the priority they asked for."""
+    asked = [c for c in children if c.nice]
+    if asked and not quiet and not all(c.priority_taken() for c in asked):
+        print(
+            f"zenform: the node processes run at normal priority (--nice {asked[0].nice} "
+            "needs root or CAP_SYS_NICE): other work on this machine delays their ticks",
+            file=sys.stderr,
+        )
 
 
 def add_force_arg(p: argparse.ArgumentParser) -> None:
@@ -425,19 +460,24 @@ def run(ns: argparse.Namespace) -> int:
         recorder = McapRecorder(out / "run.mcap", keys)
         mcap_sub = router.subscribe(keys.everything(), recorder.on_sample)
     children: list[Child] = []
+    nice = ns.nice if settings.mode == "realtime" else 0  # lockstep waits, whatever the load
     try:
-        world = Child("worldsim", python_module("worldsim", world_args), logs / "worldsim.log")
+        world = Child(
+            "worldsim", python_module("worldsim", world_args), logs / "worldsim.log", nice=nice
+        )
         children.append(world)
         leader_args = [
             *common,
             *_rerun_args(use_rerun, rec_id, parts_dir / "leader.rrd", viewer_url),
         ]
-        children.append(Child("leader", python_module("leader", leader_args), logs / "leader.log"))
+        argv = python_module("leader", leader_args)
+        children.append(Child("leader", argv, logs / "leader.log", nice=nice))
         for i in robots:
             # agents stream their series to worldsim, which logs them: no rerun
             # (and its pyarrow) in every agent process; `--rerun-*` on an agent adds it
             argv = python_module("agent", [*common, "--robot", str(i)])
-            children.append(Child(f"agent-{i}", argv, logs / f"agent-{i}.log"))
+            children.append(Child(f"agent-{i}", argv, logs / f"agent-{i}.log", nice=nice))
+        warn_priority(children, ns.quiet)
         with open(out / "pids.json", "w") as f:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
@@ -615,7 +655,9 @@ class FaultRunner:
             self.killed.add(old.pid)
             old.signal(signal.SIGKILL)
             old.proc.wait(timeout=10)
-        self.children.append(Child(name, self.argvs[name], self.logs / f"{name}.log"))
+        # the priority its first start asked for (a crashed one is no longer alive)
+        nice = next((c.nice for c in reversed(self.children) if c.name == name), 0)
+        self.children.append(Child(name, self.argvs[name], self.logs / f"{name}.log", nice=nice))
         with open(self.pids_file, "w") as f:
             json.dump({c.name: c.pid for c in self.children if c.alive()}, f)
 
@@ -715,9 +757,11 @@ def agents(ns: argparse.Namespace) -> int:
             f"agent-{i}",
             python_module("agent", [*common, "--robot", str(i)]),
             ns.log_dir / f"agent-{i}.log" if ns.log_dir else None,
+            nice=ns.nice if realtime else 0,
         )
         for i in robots
     ]
+    warn_priority(children, quiet=False)
     try:
         while any(c.alive() for c in children) and not stop.is_set():
             time.sleep(0.2)

@@ -19,14 +19,38 @@ from pathlib import Path
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
-def die_with_parent() -> Callable[[], None] | None:
+# The node processes' scheduling priority in realtime runs (`--nice`): ahead of the
+# machine's other work, as robot controllers run. A formation at 100 Hz keeps both
+# cores of a small machine busy; at the same priority as a neighbour's busy loop its
+# ticks queue behind it (README, "Performance": one core kept busy, sense→act p99
+# 336-1,700 ms and 3-10 collisions in 12 s, against 90-100 ms and none).
+NODE_NICE = -10
+
+
+def raise_priority(nice: int) -> None:
+    """In a child, after its setsid: run at `nice`. Both the process's nice and its
+    session's autogroup (with Linux's sched_autogroup every session competes as one
+    group, whatever its processes' nice; each child has a session of its own).
+    Raising needs root, CAP_SYS_NICE or RLIMIT_NICE; without, nothing changes."""
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    with contextlib.suppress(OSError):
+        fd = os.open("/proc/self/autogroup", os.O_WRONLY)
+        try:
+            os.write(fd, str(nice).encode())
+        finally:
+            os.close(fd)
+
+
+def die_with_parent(nice: int = 0) -> Callable[[], None] | None:
     """A preexec_fn that has Linux send the child SIGTERM when its launcher dies.
 
     Each child leads its own process group, so a SIGKILLed launcher (no chance to
     run stop_children) would leave them all running: the kernel's parent-death
     signal stops them instead, and SIGTERM lets worldsim write what it recorded.
     The signal follows the *thread* that started the child: the launcher and the
-    sweep start children from their main thread. None off Linux.
+    sweep start children from their main thread. A nonzero `nice` also sets the
+    child's priority (raise_priority). None off Linux.
     """
     if not sys.platform.startswith("linux"):
         return None
@@ -37,6 +61,8 @@ def die_with_parent() -> Callable[[], None] | None:
         prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         if os.getppid() != parent:  # the launcher died before prctl took effect
             os.kill(os.getpid(), signal.SIGTERM)
+        if nice:
+            raise_priority(nice)
 
     return preexec
 
@@ -46,11 +72,16 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
 
 
 def child_env() -> dict[str, str]:
-    """The environment of a node process: numpy's BLAS single-threaded, since a
-    node's arrays are tiny and idle BLAS threads only compete for the cores."""
+    """The environment of a node process (one Zenoh session each): numpy's BLAS
+    single-threaded, since a node's arrays are tiny and idle BLAS threads only
+    compete for the cores, and one Zenoh runtime thread instead of six
+    (zenform.transport.zenoh_bus.ONE_THREAD_RUNTIME). Values the user set win."""
+    from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
+
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")
+    env.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
     return env
 
 
@@ -65,9 +96,11 @@ class Child:
         log: Path | None = None,
         env: dict[str, str] | None = None,
         mode: str = "ab",
+        nice: int = 0,
     ) -> None:
         self.name = name
         self.argv = argv
+        self.nice = nice  # the priority asked for (raise_priority); a restart asks again
         self.log_path = log
         self._log = open(log, mode) if log else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(
@@ -77,13 +110,21 @@ class Child:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            # preexec_fn only calls prctl, getppid and kill: takes no lock a thread could hold
-            preexec_fn=die_with_parent(),
+            # preexec_fn only calls prctl, getppid, kill, setpriority and writes one /proc
+            # file: takes no lock a thread could hold
+            preexec_fn=die_with_parent(nice),
         )
 
     @property
     def pid(self) -> int:
         return self.proc.pid
+
+    def priority_taken(self) -> bool:
+        """Whether the child runs at the nice it asked for (False: not allowed to)."""
+        try:
+            return os.getpriority(os.PRIO_PROCESS, self.proc.pid) == self.nice
+        except OSError:  # already gone
+            return True
 
     def alive(self) -> bool:
         return self.proc.poll() is None

@@ -158,6 +158,9 @@ class AgentNode:
         self._odom_done = -1  # the newest odometry step computed from (odom trigger)
         self._gather: tuple[int, float] | None = None  # (odometry step, wall deadline)
         self._cells: dict[Cell, Any] = {}  # the grid cells subscribed to, by cell
+        self._pumped_at = 0.0  # the wall time of the poll whose pump() is running
+        # (arrival, future window, current step) of the inputs being taken in
+        self._step_ctx: tuple[float, int, int] | None = None
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
         self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
@@ -201,7 +204,11 @@ class AgentNode:
         waits on their arrival) or deferred (realtime, which reads them at its
         ticks: no wake-up per sample). A switch declares the new subscriptions
         before it closes the old ones, so nothing in between is missed."""
-        k, cb = self.keys, self.inbox.callback
+        k = self.keys
+
+        def cb(kind: str, ring: int) -> Any:
+            return self._pumped(kind) if ring else self.inbox.callback(kind)
+
         # rings of ~8 periods of samples: room for a tick or two running late
         own = 8 if deferred else 0
         # an odometry-triggered agent is woken by its odometry: a callback, never deferred
@@ -209,13 +216,13 @@ class AgentNode:
         # an odometry-triggered agent gathers the step's neighbour poses: each wakes it
         poses = 8 * (self.sc.n_robots + 2) if deferred and not self.on_odom else 0
         new = {
-            "odom": self.bus.subscribe(k.odom(self.i), cb("odom"), deferred=odom_ring),
-            "leader": self.bus.subscribe(k.leader(), cb("leader"), deferred=own),
+            "odom": self.bus.subscribe(k.odom(self.i), cb("odom", odom_ring), deferred=odom_ring),
+            "leader": self.bus.subscribe(k.leader(), cb("leader", own), deferred=own),
         }
         # all-to-all: every pose; with spatial interest the cells come from _follow,
         # and the plain keys stay for senders that publish there (outside programs)
         every = k.all_poses() if self.grid is None else k.plain_poses()
-        new["pose"] = self.bus.subscribe(every, cb("pose"), deferred=poses)
+        new["pose"] = self.bus.subscribe(every, cb("pose", poses), deferred=poses)
         for name, sub in new.items():
             self.subs.add(sub)
             old = self._inputs.pop(name, None)
@@ -228,6 +235,11 @@ class AgentNode:
             self._follow(*self._position(), force=True)
             for sub in old_cells.values():
                 sub.close()
+
+    def _pumped(self, kind: str) -> Any:
+        """The callback of a deferred ring: bus.pump() runs it in this node's own
+        thread (poll), so the sample is taken in at once, not queued in the inbox."""
+        return lambda key, payload: self._input(kind, key, payload, self._pumped_at)
 
     def _position(self) -> tuple[float, float]:
         """Where this robot is, as far as it knows: its odometry, else its start pose."""
@@ -249,7 +261,7 @@ class AgentNode:
             return
         ring = self._inputs_deferred and not self.on_odom
         deferred = 8 * (self.sc.n_robots + 2) if ring else 0
-        cb = self.inbox.callback("pose")
+        cb = self._pumped("pose") if deferred else self.inbox.callback("pose")
         for c in want - self._cells.keys():
             self._cells[c] = self.bus.subscribe(self.keys.cell_poses(c), cb, deferred=deferred)
         for c in self._cells.keys() - want:
@@ -268,7 +280,10 @@ class AgentNode:
 
     def poll(self, now: float) -> None:
         """Handle everything that arrived; in lockstep, compute when ready."""
-        self.bus.pump()  # the deferred inputs (realtime), stamped as arriving now
+        # the deferred inputs (realtime), stamped as arriving now: pump() hands each
+        # to _input in this thread, without the inbox (_pumped)
+        self._pumped_at = now
+        self.bus.pump()
         for kind, key, payload, arrival in self.inbox.drain():
             self._handle(kind, key, payload, arrival)
         lockstep = self.settings.mode == "lockstep"
@@ -345,8 +360,14 @@ class AgentNode:
 
     def _input(self, kind: str, key: str, payload: Any, now: float) -> None:
         """Own odometry, a neighbour's pose or the leader's state."""
-        window = future_window(self.sc.dt, self.settings.speed)
-        current = self._current_step(now)
+        ctx = self._step_ctx
+        if ctx is None or ctx[0] != now:  # all of one pump share their arrival time
+            ctx = self._step_ctx = (
+                now,
+                future_window(self.sc.dt, self.settings.speed),
+                self._current_step(now),
+            )
+        _, window, current = ctx
         if kind == "odom":
             msg = safe_decode(payload, Pose, key, self.drops)
             if msg is None or from_future(msg.step, current, window, self.drops):
@@ -381,6 +402,7 @@ class AgentNode:
 
     def _control(self, key: str, payload: Any, now: float) -> None:
         """worldsim's start / stop; a message without the run token is not worldsim's."""
+        self._step_ctx = None
         msg = safe_decode(payload, Control, key, self.drops)
         if msg is None or not token_ok(msg.params, self.run_token, self.drops):
             return

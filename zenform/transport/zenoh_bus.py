@@ -58,6 +58,19 @@ _LOGGED_ERRORS = 10  # log the first N callback exceptions, then only count
 
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 
+# Zenoh runs its I/O on tokio runtimes it starts on first use (app, acc, tx, rx, net:
+# six worker threads per process), set only by this environment variable (RON). A
+# node process holds one session moving a few small messages per tick: one thread
+# for all of them wakes fewer threads per message. 17 processes of six threads each
+# on two cores spend the CPU on switching between them (README, "Performance").
+# Not for a process of several sessions or a router: a DROP publication waits at
+# most 1 ms for its queue, and one thread busy with the other sessions' traffic
+# then drops it (seen in tests/test_zenoh_bus.py's one-process router and clients).
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+ONE_THREAD_RUNTIME = (
+    "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
+)
+
 
 class _Declared:
     """A Subscription wrapping one zenoh entity (subscriber, queryable, token)."""
