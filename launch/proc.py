@@ -72,16 +72,11 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
 
 
 def child_env() -> dict[str, str]:
-    """The environment of a node process (one Zenoh session each): numpy's BLAS
-    single-threaded, since a node's arrays are tiny and idle BLAS threads only
-    compete for the cores, and one Zenoh runtime thread instead of six
-    (zenform.transport.zenoh_bus.ONE_THREAD_RUNTIME). Values the user set win."""
-    from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
-
+    """The environment of a node process: numpy's BLAS single-threaded, since a
+    node's arrays are tiny and idle BLAS threads only compete for the cores."""
     env = dict(os.environ)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")
-    env.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
     return env
 
 

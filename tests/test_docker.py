@@ -563,9 +563,9 @@ import launch.main as lm
 from launch.cli import build_parser
 seen = {{}}
 class Recorder(lm.Child):
-    def __init__(self, name, argv, log=None, env=None, mode="ab"):
+    def __init__(self, name, argv, log=None, env=None, mode="ab", nice=0):
         seen[name] = argv
-        super().__init__(name, [sys.executable, "-c", ""], log, env, mode)
+        super().__init__(name, [sys.executable, "-c", ""], log, env, mode, nice)
 lm.Child = Recorder
 lm.run(build_parser().parse_args(["run", *{run_args!r}]))
 print("ARGVS" + json.dumps(seen))

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 from launch.cli import build_parser
-from launch.proc import NODE_NICE, Child, child_env
+from launch.proc import NODE_NICE, Child
 from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
 
 _REPORT = (
@@ -27,11 +28,53 @@ def _report(tmp_path: Path, nice: int) -> tuple[int, str]:
     return int(got), group
 
 
-def test_node_processes_get_one_zenoh_runtime_thread_unless_the_user_chose(monkeypatch):
-    monkeypatch.delenv(ZENOH_RUNTIME_ENV, raising=False)
-    assert child_env()[ZENOH_RUNTIME_ENV] == ONE_THREAD_RUNTIME
-    monkeypatch.setenv(ZENOH_RUNTIME_ENV, "(app: (worker_threads: 2))")
-    assert child_env()[ZENOH_RUNTIME_ENV] == "(app: (worker_threads: 2))"
+_THREADS = """
+import argparse, os, sys, time
+from zenform.nodes.program import run_main
+from zenform.transport import zenoh_bus as zb
+
+def main(conf, ns):
+    ep = zb.loopback_endpoint()  # two peers linked over loopback: a link's rx and tx
+    a = zb.open_bus(zb.make_config("peer", listen=[ep]))
+    b = zb.open_bus(zb.make_config("peer", connect=[ep]))
+    got = []
+    b.subscribe("probe/x", lambda k, p: got.append(p))
+    a.wait_subscribers("probe/x")
+    a.publish("probe/x", b"1")
+    deadline = time.monotonic() + 10
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tasks = os.listdir("/proc/self/task")
+    names = {open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks}
+    print(os.environ.get(zb.ZENOH_RUNTIME_ENV), got, sorted(n.split("-")[0] for n in names))
+    b.close()
+    a.close()
+    return 0
+
+parser = argparse.ArgumentParser()
+zb.add_zenoh_args(parser)
+ns = parser.parse_args([])
+ns.secure = None
+sys.exit(run_main(main, ns, lambda ns: "probe"))
+"""
+
+
+def _node_threads(env: dict[str, str]) -> str:
+    out = subprocess.run(
+        [sys.executable, "-c", _THREADS], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def test_a_node_program_runs_zenoh_on_one_thread_unless_the_user_chose():
+    env = {k: v for k, v in os.environ.items() if k != ZENOH_RUNTIME_ENV}
+    got = _node_threads(env)
+    assert got.startswith(ONE_THREAD_RUNTIME) and "[b'1']" in got, got  # it works...
+    assert "'rx'" not in got and "'tx'" not in got, got  # ...without zenoh's rx and tx threads
+    chosen = "(app: (worker_threads: 2))"
+    got = _node_threads({**env, ZENOH_RUNTIME_ENV: chosen})
+    assert got.startswith(chosen) and "'rx'" in got, got  # the user's choice: zenoh's own rx
 
 
 def test_a_child_runs_at_the_nice_it_asks_for(tmp_path):

@@ -21,7 +21,13 @@ from typing import Any, Protocol
 from zenform.config.errors import ScenarioError
 from zenform.config.settings import MODES, RunSettings
 from zenform.nodes.runloop import LoopStats, Served, serve
-from zenform.transport.zenoh_bus import ZenohBus, ZenohConfig, add_zenoh_args, config_from_args
+from zenform.transport.zenoh_bus import (
+    ZenohBus,
+    ZenohConfig,
+    add_zenoh_args,
+    config_from_args,
+    use_one_runtime_thread,
+)
 
 Main = Callable[[ZenohConfig, argparse.Namespace], int]
 
@@ -273,6 +279,7 @@ def run_main(
 ) -> int:
     """main(conf, ns) with ordinary mistakes printed as one line, not a traceback."""
     _log_to_stderr()
+    use_one_runtime_thread()  # a node process holds one session (zenoh_bus.ONE_THREAD_RUNTIME)
     try:
         return main(node_config(ns, identity(ns)), ns)
     except (ScenarioError, OSError, ValueError) as exc:

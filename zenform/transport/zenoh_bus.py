@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -63,13 +64,21 @@ _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionCo
 # node process holds one session moving a few small messages per tick: one thread
 # for all of them wakes fewer threads per message. 17 processes of six threads each
 # on two cores spend the CPU on switching between them (README, "Performance").
-# Not for a process of several sessions or a router: a DROP publication waits at
+# Set by the node programs (zenform.nodes.program.run_main), not for a process
+# of several sessions or a router: a DROP publication waits at
 # most 1 ms for its queue, and one thread busy with the other sessions' traffic
 # then drops it (seen in tests/test_zenoh_bus.py's one-process router and clients).
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_THREAD_RUNTIME = (
     "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
 )
+
+
+def use_one_runtime_thread() -> None:
+    """A node process: one Zenoh runtime thread, unless ZENOH_RUNTIME is set already.
+    Effective only before the process's first session; the processes it starts
+    inherit it."""
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
 
 
 class _Declared:
