@@ -34,7 +34,10 @@ Agents act on their own timer (the phase schedule above), or with
 ``[runtime] trigger = "odom"``).
 
 Publications use congestion control DROP without express (Zenoh may batch), as
-zenform does in realtime. Every process is started, waits until all are
+zenform does in realtime. The world and the agents run as zenform's node
+processes do in realtime: one Zenoh runtime thread (ZENOH_RUNTIME, unless it
+is set already) and nice -10 where allowed (`--nice`, `--default-runtime`);
+the router, like zenform's launcher, runs as started. Every process is started, waits until all are
 connected (a ready file each), then gets the shared start wall time wall0 =
 now + warm-up on its stdin and exits by itself at wall0 + duration (+ a short
 tail so the parent samples /proc while everyone is still alive).
@@ -45,6 +48,7 @@ Run (from the repository root; keep it short on a shared 2-core machine):
     .venv/bin/python bench/floor.py --n 15 --hz 100 --duration 10 --interest
     .venv/bin/python bench/floor.py --n 15 --hz 100 --duration 10 --both
     .venv/bin/python bench/floor.py ... --no-rust-backtrace   # RUST_BACKTRACE unset
+    .venv/bin/python bench/floor.py ... --nice 0 --default-runtime  # as started
 
 or from Python (bench/ is not a package; put it on sys.path):
 
@@ -83,6 +87,13 @@ TAIL = 0.3  # s every process runs past the window, so the parent samples it ali
 WARMUP = 2.0  # s between "everyone connected" and wall0 (declarations propagate)
 KIND_POSE, KIND_CMD, KIND_ODOM = 1, 2, 8  # the message type field, as in zenform's wire
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+# What zenform's node processes run with in realtime, copied because the floor
+# never imports zenform: zenform/transport/zenoh_bus.py ONE_THREAD_RUNTIME and
+# launch/proc.py NODE_NICE (tests/test_floor_env.py keeps the copies equal).
+ONE_THREAD_RUNTIME = (
+    "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
+)
+NODE_NICE = -10
 FIELDS = (
     "p50_ms",
     "p99_ms",
@@ -417,6 +428,35 @@ def child_env(env: dict[str, str] | None, rust_backtrace: bool | None = None) ->
     return out
 
 
+def node_env(env: dict[str, str], one_thread: bool) -> dict[str, str]:
+    """The world's and the agents' environment: `env`, and with `one_thread` one Zenoh
+    runtime thread unless ZENOH_RUNTIME is set already (as zenform's nodes)."""
+    out = dict(env)
+    if one_thread:
+        out.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
+    return out
+
+
+def set_priority(nice: int) -> Callable[[], None] | None:
+    """A preexec_fn running the child at `nice`: the process and its session's
+    autogroup (each child has a session of its own), as launch/proc.py's
+    raise_priority; without the right to, the child runs as started."""
+    if not nice:
+        return None
+
+    def preexec() -> None:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        with contextlib.suppress(OSError):
+            fd = os.open("/proc/self/autogroup", os.O_WRONLY)
+            try:
+                os.write(fd, str(nice).encode())
+            finally:
+                os.close(fd)
+
+    return preexec
+
+
 def run_floor(
     n: int,
     hz: float,
@@ -427,8 +467,11 @@ def run_floor(
     reach: float = 3.2,
     env: dict[str, str] | None = None,
     odom_trigger: bool = False,
+    nice: int = NODE_NICE,
+    one_thread: bool = True,
 ) -> dict[str, float]:
-    """One floor run: router, world and n agents for `duration` s at `hz`.
+    """One floor run: router, world and n agents for `duration` s at `hz`; the world
+    and the agents at `nice` and, with `one_thread`, one Zenoh runtime thread each.
 
     Returns p50_ms / p99_ms / max_ms (sense→act), missed_pct (% of agent ticks),
     cpu_total_pct (all processes incl. the router, % of one core), rss_agent_mb_median
@@ -440,6 +483,7 @@ def run_floor(
     if n < 1 or hz <= 0 or duration <= LATENCY_SKIP:
         raise ValueError(f"n = {n}, hz = {hz}, duration = {duration}: out of range")
     cenv = child_env(env)
+    nenv = node_env(cenv, one_thread)
     ns = f"floor/{uuid.uuid4().hex[:12]}"
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     ready_timeout = 15.0 + 0.5 * n  # 2 cores: n Python processes start one after another
@@ -456,13 +500,15 @@ def run_floor(
         def start(name: str, extra: list[str]) -> None:
             log = open(dir_ / f"{name}.log", "wb")  # noqa: SIM115 (closed in finally)
             logs.append(log)
+            node = name != "router"
             procs[name] = subprocess.Popen(
                 [sys.executable, str(Path(__file__).resolve()), *common, *extra],
                 stdin=subprocess.PIPE,
                 stdout=log,
                 stderr=subprocess.STDOUT,
-                env=cenv,
+                env=nenv if node else cenv,
                 start_new_session=True,  # own process group: killed as one below
+                preexec_fn=set_priority(nice) if node else None,  # after the setsid
             )
 
         def wait_ready(names: list[str], until: float) -> None:
@@ -485,6 +531,7 @@ def run_floor(
                 flags = ["--interest"] * interest + ["--odom-trigger"] * odom_trigger
                 start(agents[i], ["--role", "agent", "--i", str(i), *flags])
             wait_ready(list(procs), until)
+            world_nice = os.getpriority(os.PRIO_PROCESS, procs["world"].pid)
 
             wall0 = time.time() + WARMUP
             for p in procs.values():
@@ -549,6 +596,8 @@ def run_floor(
         "hz": float(hz),
         "duration_s": float(duration),
         "interest": float(interest),
+        "world_nice": float(world_nice),  # the priority the world runs at (asked: nice)
+        "one_thread_runtime": float(nenv.get("ZENOH_RUNTIME") == ONE_THREAD_RUNTIME),
         "latency_samples": float(lat.size),
         "agent_ticks": float(ticks),
         "world_missed_pct": 100.0 * results["world"]["missed"] / max(1, results["world"]["ticks"]),
@@ -610,6 +659,17 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="run the children with RUST_BACKTRACE unset",
     )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=NODE_NICE,
+        help=f"the world's and agents' priority (default {NODE_NICE}, as zenform's nodes)",
+    )
+    p.add_argument(
+        "--default-runtime",
+        action="store_true",
+        help="zenoh's default runtime threads, not one thread (as zenform's nodes)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     # the children's own arguments (internal)
     hidden = argparse.SUPPRESS
@@ -645,6 +705,8 @@ def main(argv: list[str] | None = None) -> int:
             reach=a.reach,
             env=env,
             odom_trigger=a.odom_trigger,
+            nice=a.nice,
+            one_thread=not a.default_runtime,
         )
         trig = ", odom" if a.odom_trigger else ""
         rows.append(("interest" + trig if interest else "all-to-all" + trig, r))
