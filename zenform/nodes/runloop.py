@@ -43,6 +43,7 @@ def serve(
     anchor: Callable[[], float],
     finished: Callable[[], bool],
     clock: Callable[[], float] = time.time,
+    sleep: Callable[[float], None] = time.sleep,
     idle_wait: float = 0.05,
     stats: LoopStats | None = None,
     on_stop: Callable[[float], None] | None = None,
@@ -54,6 +55,8 @@ def serve(
     (lockstep, or not started yet); anchor(): the wall time of tick 0.
     With `on_stop`, a set `stop` calls on_stop(now) once and the loop goes on
     (for at most `stop_grace` s) until finished() — worldsim's wind-down.
+    Between realtime ticks the loop sleeps (`sleep`), it does not wait on `stop`:
+    a set stop is seen at the next wake, at most a period or `idle_wait` later.
     """
     stats = stats if stats is not None else LoopStats()
     k: int | None = None
@@ -83,8 +86,10 @@ def serve(
             k = max(0, int((now - t0) / p))
         deadline = t0 + k * p
         if now < deadline:
-            # between ticks the inbox only fills; it is handled at the tick
-            stop.wait(min(deadline - now, idle_wait))
+            # Between ticks the inbox only fills; it is handled at the tick. A plain
+            # sleep: Event.wait's timed lock costs about twice its CPU per wake on
+            # this VM (README, "Performance"), once per tick in every node process.
+            sleep(min(deadline - now, idle_wait))
             continue
         late = now - deadline
         if late > p:  # fell behind by whole periods: skip them, count them
