@@ -668,7 +668,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--default-runtime",
         action="store_true",
-        help="zenoh's default runtime threads, not one thread (as zenform's nodes)",
+        help="the world and agents on zenoh's default runtime threads (default: one "
+        "runtime thread each, as zenform's nodes)",
     )
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     # the children's own arguments (internal)

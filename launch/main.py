@@ -236,18 +236,19 @@ def add_nice_arg(p: argparse.ArgumentParser) -> None:
         default=NODE_NICE,
         metavar="N",
         help=f"the node processes' priority in realtime runs (default {NODE_NICE}: ahead "
-        "of the machine's other work, as robot controllers run; needs root or "
-        "CAP_SYS_NICE, else they run as the launcher does; 0: as the launcher)",
+        "of the machine's other work, as robot controllers run; needs CAP_SYS_NICE "
+        "or an RLIMIT_NICE, else they run as the launcher does; 0: as the launcher)",
     )
 
 
-def warn_priority(children: list[Child], quiet: bool) -> None:
-    """Say once if the children could not take the priority they asked for."""
+def warn_priority(children: list[Child]) -> None:
+    """Say once if the children could not take the priority they asked for (also
+    under --quiet, which hides the progress bar, not what changes the results)."""
     asked = [c for c in children if c.nice]
-    if asked and not quiet and not all(c.priority_taken() for c in asked):
+    if asked and not all(c.priority_taken() for c in asked):
         print(
-            f"zenform: the node processes run at normal priority (--nice {asked[0].nice} "
-            "needs root or CAP_SYS_NICE): other work on this machine delays their ticks",
+            f"zenform: not every node process runs at --nice {asked[0].nice} (it needs "
+            "CAP_SYS_NICE or an RLIMIT_NICE): other work on this machine delays their ticks",
             file=sys.stderr,
         )
 
@@ -477,7 +478,7 @@ def run(ns: argparse.Namespace) -> int:
             # (and its pyarrow) in every agent process; `--rerun-*` on an agent adds it
             argv = python_module("agent", [*common, "--robot", str(i)])
             children.append(Child(f"agent-{i}", argv, logs / f"agent-{i}.log", nice=nice))
-        warn_priority(children, ns.quiet)
+        warn_priority(children)
         with open(out / "pids.json", "w") as f:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
@@ -761,7 +762,7 @@ def agents(ns: argparse.Namespace) -> int:
         )
         for i in robots
     ]
-    warn_priority(children, quiet=False)
+    warn_priority(children)
     try:
         while any(c.alive() for c in children) and not stop.is_set():
             time.sleep(0.2)

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -23,23 +25,56 @@ _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 # machine's other work, as robot controllers run. A formation at 100 Hz keeps both
 # cores of a small machine busy; at the same priority as a neighbour's busy loop its
 # ticks queue behind it (README, "Performance": one core kept busy, sense→act p99
-# 336-1,700 ms and 3-10 collisions in 12 s, against 90-100 ms and none).
+# 311-724 ms and 0-6 collisions in 12 s at nice 0, against 39-58 ms and none at -10).
 NODE_NICE = -10
+_CAP_SYS_NICE = 23  # <linux/capability.h>
+# Linux lets a process without CAP_SYS_ADMIN set an autogroup's nice once per 100 ms,
+# machine-wide (EAGAIN otherwise): children started one after another wait their turn.
+_AUTOGROUP_TRIES = 15
+_AUTOGROUP_RETRY = 0.02  # s
+
+
+def may_take_nice(nice: int) -> bool:
+    """Whether this process may run a child at `nice`: always at or above its own
+    nice; below it with CAP_SYS_NICE or an RLIMIT_NICE that reaches it (root
+    without CAP_SYS_NICE, as in a default container, may not)."""
+    if nice >= os.getpriority(os.PRIO_PROCESS, 0):
+        return True
+    with contextlib.suppress(OSError, ValueError):
+        for ln in Path("/proc/self/status").read_text().splitlines():
+            if ln.startswith("CapEff:") and int(ln.split()[1], 16) >> _CAP_SYS_NICE & 1:
+                return True
+    soft = resource.getrlimit(resource.RLIMIT_NICE)[0]
+    return soft == resource.RLIM_INFINITY or 20 - soft <= nice
+
+
+def autogroup_nice(pid: int) -> int | None:
+    """The nice of pid's session's autogroup (None without sched_autogroup or pid)."""
+    try:
+        return int(Path(f"/proc/{pid}/autogroup").read_text().split()[-1])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def raise_priority(nice: int) -> None:
     """In a child, after its setsid: run at `nice`. Both the process's nice and its
     session's autogroup (with Linux's sched_autogroup every session competes as one
     group, whatever its processes' nice; each child has a session of its own).
-    Raising needs root, CAP_SYS_NICE or RLIMIT_NICE; without, nothing changes."""
+    Raising needs CAP_SYS_NICE or RLIMIT_NICE; without, nothing changes."""
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, nice)
-    with contextlib.suppress(OSError):
-        fd = os.open("/proc/self/autogroup", os.O_WRONLY)
+    for _ in range(_AUTOGROUP_TRIES):
         try:
-            os.write(fd, str(nice).encode())
-        finally:
-            os.close(fd)
+            fd = os.open("/proc/self/autogroup", os.O_WRONLY)
+            try:
+                os.write(fd, str(nice).encode())
+            finally:
+                os.close(fd)
+            return
+        except OSError as e:
+            if e.errno != errno.EAGAIN:  # no autogroup here, or not allowed
+                return
+            time.sleep(_AUTOGROUP_RETRY)  # another session set its nice < 100 ms ago
 
 
 def die_with_parent(nice: int = 0) -> Callable[[], None] | None:
@@ -115,11 +150,14 @@ class Child:
         return self.proc.pid
 
     def priority_taken(self) -> bool:
-        """Whether the child runs at the nice it asked for (False: not allowed to)."""
+        """Whether the child runs at the nice it asked for, its session's autogroup
+        too where there is one (False: not allowed to)."""
         try:
-            return os.getpriority(os.PRIO_PROCESS, self.proc.pid) == self.nice
+            if os.getpriority(os.PRIO_PROCESS, self.proc.pid) != self.nice:
+                return False
         except OSError:  # already gone
             return True
+        return autogroup_nice(self.proc.pid) in (None, self.nice)
 
     def alive(self) -> bool:
         return self.proc.poll() is None

@@ -34,7 +34,8 @@ def test_the_floor_copies_zenforms_node_settings() -> None:
     assert floor.ONE_THREAD_RUNTIME == ONE_THREAD_RUNTIME
     assert floor.NODE_NICE == NODE_NICE
     assert ZENOH_RUNTIME_ENV == "ZENOH_RUNTIME"
-    assert "import zenform" not in FLOOR.read_text()  # the floor stays bare
+    src = FLOOR.read_text()
+    assert "import zenform" not in src and "from zenform" not in src  # the floor stays bare
 
 
 def test_node_env_sets_one_thread_unless_the_user_chose() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from launch.cli import build_parser
-from launch.proc import NODE_NICE, Child
+from launch.proc import NODE_NICE, Child, autogroup_nice, may_take_nice
 from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
 
 _REPORT = (
@@ -90,7 +91,10 @@ def test_without_a_nice_a_child_runs_as_the_launcher(tmp_path):
     assert got == os.getpriority(os.PRIO_PROCESS, 0)
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="raising a priority needs root or CAP_SYS_NICE")
+MAY_RAISE = may_take_nice(NODE_NICE)
+
+
+@pytest.mark.skipif(not MAY_RAISE, reason="raising a priority needs CAP_SYS_NICE or RLIMIT_NICE")
 def test_a_node_child_runs_ahead_of_the_machines_other_work(tmp_path):
     got, group = _report(tmp_path, NODE_NICE)
     assert got == NODE_NICE and group in ("-", str(NODE_NICE))
@@ -102,6 +106,43 @@ def test_a_node_child_runs_ahead_of_the_machines_other_work(tmp_path):
         c.proc.wait(timeout=10)
 
 
+_SIX = f"""
+import sys
+from launch.proc import Child, autogroup_nice
+cs = [Child(str(i), [sys.executable, "-c", "import time; time.sleep(20)"], nice={NODE_NICE})
+      for i in range(6)]
+try:
+    print([autogroup_nice(c.pid) for c in cs], all(c.priority_taken() for c in cs))
+finally:
+    for c in cs:
+        c.proc.kill()
+        c.proc.wait(timeout=10)
+"""
+
+
+@pytest.mark.skipif(
+    not MAY_RAISE or shutil.which("setpriv") is None or autogroup_nice(os.getpid()) is None,
+    reason="needs CAP_SYS_NICE, setpriv and sched_autogroup",
+)
+def test_children_started_together_all_get_their_sessions_priority():
+    # Without CAP_SYS_ADMIN Linux takes an autogroup's nice once per 100 ms across the
+    # machine: a launcher with only CAP_SYS_NICE (as the README asks for) must still
+    # give every node its session's priority, not only the first one started.
+    cmd = ["setpriv", "--bounding-set=-sys_admin", "--inh-caps=-sys_admin"]
+    out = subprocess.run(
+        [*cmd, sys.executable, "-c", _SIX],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parent.parent,
+        start_new_session=True,
+    )
+    if out.returncode != 0 and "setpriv" in out.stderr:
+        pytest.skip(f"setpriv cannot drop CAP_SYS_ADMIN here: {out.stderr.strip()}")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"{[NODE_NICE] * 6} True", out.stdout
+
+
 @pytest.mark.parametrize("bad", ["abc", "30", "-21", "1.5"])
 def test_a_bad_nice_is_refused_quoting_it(bad, capsys):
     with pytest.raises(SystemExit):
@@ -110,7 +151,7 @@ def test_a_bad_nice_is_refused_quoting_it(bad, capsys):
     assert bad in err and "expected an integer from -20 to 19" in err
 
 
-def test_run_and_agents_default_to_the_node_priority():
+def test_run_and_agents_default_to_the_node_priority_and_take_another():
     p = build_parser()
     assert p.parse_args(["run", "x.toml"]).nice == NODE_NICE
     args = ["agents", "x.toml", "-e", "tcp/127.0.0.1:7447", "--robots", "0-1", "--nice", "0"]

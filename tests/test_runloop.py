@@ -86,10 +86,34 @@ def test_an_overrun_is_a_missed_deadline_and_the_schedule_does_not_drift() -> No
     assert [round(t / PERIOD, 9) for t in node.ticks] == [0.0, 1.0, 3.5, 4.0]
 
 
-def test_a_stop_ends_the_loop_at_the_next_wake() -> None:
+def test_a_stop_during_a_sleep_ends_the_loop_at_that_wake() -> None:
+    # A signal handler sets `stop` while the loop sleeps between ticks: the loop
+    # must end when that sleep returns, with no tick and no further sleep.
+    clock, stop = FakeClock(0.0), threading.Event()
+    node = Ticker(clock, stop)
+    plain = clock.sleep
+
+    def sleep(s: float) -> None:
+        plain(s)
+        if len(clock.sleeps) == 3:
+            stop.set()
+
+    stats = serve(
+        node,
+        stop,
+        period=lambda: PERIOD,
+        anchor=lambda: 0.0,
+        finished=lambda: len(node.ticks) >= 100,
+        clock=clock,
+        sleep=sleep,
+    )
+    assert stats.ticks == 3 and len(clock.sleeps) == 3  # ticks 0, 1, 2; then the stop
+    assert round(clock.t / PERIOD, 9) == 3.0
+
+
+def test_a_stop_set_by_a_tick_ends_the_loop_before_the_next_sleep() -> None:
     clock, stop = FakeClock(0.0), threading.Event()
     node = Ticker(clock, stop)
     node.stop_at_tick = 3
     stats = _serve(node, clock, stop, 100)
-    assert stats.ticks == 3 and len(node.ticks) == 3
-    assert clock.t <= 3 * PERIOD + 1e-12  # no sleep after the stop
+    assert stats.ticks == 3 and len(clock.sleeps) == 2

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from launch.proc import NODE_NICE
+from launch.proc import NODE_NICE, autogroup_nice, may_take_nice
 from tests.conftest import SCENARIOS, finish_run, launch_run, small_raw
 from zenform.config.scenario import load_scenario
 from zenform.law.simulate import Trajectory, simulate
@@ -107,22 +107,14 @@ def _long_realtime_run(tmp_path: Path, chunks: int) -> tuple[subprocess.Popen[by
     pytest.fail(f"the run never recorded {chunks} chunk(s)")
 
 
-def _autogroup_nice(pid: int) -> int | None:
-    """The nice of pid's session's autogroup (None without sched_autogroup)."""
-    try:
-        return int(Path(f"/proc/{pid}/autogroup").read_text().split()[-1])
-    except (OSError, ValueError):
-        return None
-
-
 def test_ctrl_c_leaves_no_process_and_a_readable_recording(tmp_path: Path) -> None:
     p, out = _long_realtime_run(tmp_path, chunks=1)
     pids = json.loads((out / "pids.json").read_text())
     # a realtime run's nodes run ahead of the machine's other work (--nice), where allowed
-    want = NODE_NICE if os.geteuid() == 0 else os.getpriority(os.PRIO_PROCESS, 0)
+    want = NODE_NICE if may_take_nice(NODE_NICE) else os.getpriority(os.PRIO_PROCESS, 0)
     for name, pid in pids.items():
         assert os.getpriority(os.PRIO_PROCESS, pid) == want, name
-        assert _autogroup_nice(pid) in (None, want), name
+        assert autogroup_nice(pid) in (None, want), name
     p.send_signal(signal.SIGINT)
     code, log = _finish(p, 60)
     assert code == 130, log

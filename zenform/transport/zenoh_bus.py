@@ -59,11 +59,11 @@ _LOGGED_ERRORS = 10  # log the first N callback exceptions, then only count
 
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 
-# Zenoh runs its I/O on tokio runtimes it starts on first use (app, acc, tx, rx, net:
-# six worker threads per process), set only by this environment variable (RON). A
-# node process holds one session moving a few small messages per tick: one thread
-# for all of them wakes fewer threads per message. 17 processes of six threads each
-# on two cores spend the CPU on switching between them (README, "Performance").
+# Zenoh runs its I/O on tokio runtimes it starts on first use (app, acc, net, and rx
+# and tx for its links: a thread or more each), set only by this environment
+# variable (RON). A node process holds one session moving a few small messages per
+# tick: one thread for all of them wakes fewer threads per message, and at N = 15 on
+# two cores that cut the CPU and halved the sense→act p99 (README, "Performance").
 # Set by the node programs (zenform.nodes.program.run_main), not for a process
 # of several sessions or a router: a DROP publication waits at
 # most 1 ms for its queue, and one thread busy with the other sessions' traffic
