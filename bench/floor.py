@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
 import math
 import os
@@ -447,12 +448,18 @@ def set_priority(nice: int) -> Callable[[], None] | None:
     def preexec() -> None:
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, 0, nice)
-        with contextlib.suppress(OSError):
-            fd = os.open("/proc/self/autogroup", os.O_WRONLY)
+        for _ in range(15):  # EAGAIN: one autogroup write per 100 ms without CAP_SYS_ADMIN
             try:
-                os.write(fd, str(nice).encode())
-            finally:
-                os.close(fd)
+                fd = os.open("/proc/self/autogroup", os.O_WRONLY)
+                try:
+                    os.write(fd, str(nice).encode())
+                finally:
+                    os.close(fd)
+                return
+            except OSError as e:
+                if e.errno != errno.EAGAIN:
+                    return
+                time.sleep(0.02)
 
     return preexec
 
