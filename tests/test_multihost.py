@@ -53,6 +53,10 @@ WATCHDOG = 1.5  # wall s without commands before worldsim stops a robot
 # linger: closing the dead host's links can stall the router for that long (below),
 # and a shorter lease then expires the connected hosts' sessions too (docs/multi-host.md)
 LEASE_MS = 12000
+KEEP_ALIVE = 4  # keep-alives per lease
+# worldsim hears of the lost sessions a lease after the cut or somewhat later (seen:
+# 15.0 s with 12 s, one keep-alive interval more), and then some scheduling slack
+LOST_WITHIN = LEASE_MS / 1000 * (1 + 1 / KEEP_ALIVE) + 3.0
 RUN_TIMEOUT = CUT_DURATION + 75.0  # start-up (8 processes on a busy machine) + wind-down
 CUT_AT = 8.0  # s of simulation time at which zf-b's link is cut
 _seq = itertools.count()
@@ -257,7 +261,7 @@ def _zenoh_cfg(tmp_path: Path) -> Path:
     path = tmp_path / "zenoh.json5"
     path.write_text(
         "{\n"
-        f"  transport: {{ link: {{ tx: {{ lease: {LEASE_MS}, keep_alive: 4 }} }} }},\n"
+        f"  transport: {{ link: {{ tx: {{ lease: {LEASE_MS}, keep_alive: {KEEP_ALIVE} }} }} }},\n"
         "  scouting: { multicast: { enabled: false } },\n"
         "}\n"
     )
@@ -459,7 +463,7 @@ def test_host_cut_off_is_stopped_the_rest_carries_on(
         e["robot"]: e["t"] for e in events if e["kind"] == "agent_lost" and e["t"] < CUT_DURATION
     }
     assert set(lost) == {4, 5}, lost
-    assert all(t_cut <= t <= t_cut + LEASE_MS / 1000 + 3.0 for t in lost.values()), lost
+    assert all(t_cut <= t <= t_cut + LOST_WITHIN for t in lost.values()), lost
     assert stall <= MAX_STALL, stall
 
     assert tr.t[-1] >= CUT_DURATION - 2 * DT
