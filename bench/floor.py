@@ -3,8 +3,9 @@
 What a bare zenoh-python program costs on this machine for the same traffic as
 `zenform run` in realtime, so zenform's own runtime can be measured side by side
 against it: whatever zenform spends above the floor is zenform's, not Zenoh's
-(or Python's). It imports only the stdlib, zenoh and msgpack in the measured
-processes (numpy and rich only in the parent, for the summary), never `zenform`.
+(or Python's). It imports only the stdlib, zenoh, msgpack and the launcher's
+stdlib-only launch/proc.py in the measured processes (numpy and rich only in
+the parent, for the summary), never `zenform`.
 
 Processes, each its own OS process in its own session (process group):
 
@@ -36,11 +37,13 @@ Agents act on their own timer (the phase schedule above), or with
 Publications use congestion control DROP without express (Zenoh may batch), as
 zenform does in realtime. The world and the agents run as zenform's node
 processes do in realtime: one Zenoh runtime thread (ZENOH_RUNTIME, unless it
-is set already) and nice -10 where allowed (`--nice`, `--default-runtime`);
-the router, like zenform's launcher, runs as started. Every process is started, waits until all are
-connected (a ready file each), then gets the shared start wall time wall0 =
-now + warm-up on its stdin and exits by itself at wall0 + duration (+ a short
-tail so the parent samples /proc while everyone is still alive).
+is set already) and nice -10 where allowed (`--nice`, `--default-runtime`;
+the launcher's own stdlib-only launch/proc.py sets the priority); the router,
+like zenform's launcher, runs as started. Every process is started, waits
+until all are connected (a ready file each), then gets the shared start wall
+time wall0 = now + warm-up on its stdin and exits by itself at wall0 +
+duration (+ a short tail so the parent samples /proc while everyone is still
+alive).
 
 Run (from the repository root; keep it short on a shared 2-core machine):
 
@@ -60,7 +63,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import errno
+import functools
 import json
 import math
 import os
@@ -81,6 +84,8 @@ from typing import Any
 import msgpack
 import zenoh
 
+from launch.proc import NODE_NICE, raise_priority
+
 AGENT_PHASE = 0.15  # zenform's RunSettings.agent_phase: agents tick after the world...
 AGENT_SPREAD = 0.5  # ...spread over half a period, so they do not all wake at once
 LATENCY_SKIP = 0.5  # s of latencies dropped at the window's start (loops settling)
@@ -88,13 +93,12 @@ TAIL = 0.3  # s every process runs past the window, so the parent samples it ali
 WARMUP = 2.0  # s between "everyone connected" and wall0 (declarations propagate)
 KIND_POSE, KIND_CMD, KIND_ODOM = 1, 2, 8  # the message type field, as in zenform's wire
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-# What zenform's node processes run with in realtime, copied because the floor
-# never imports zenform: zenform/transport/zenoh_bus.py ONE_THREAD_RUNTIME and
-# launch/proc.py NODE_NICE (tests/test_floor_env.py keeps the copies equal).
+# The Zenoh runtime zenform's node processes run with, copied because the floor
+# never imports zenform: zenform/transport/zenoh_bus.py ONE_THREAD_RUNTIME
+# (tests/test_floor_env.py keeps the copy equal).
 ONE_THREAD_RUNTIME = (
     "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
 )
-NODE_NICE = -10
 FIELDS = (
     "p50_ms",
     "p99_ms",
@@ -439,29 +443,9 @@ def node_env(env: dict[str, str], one_thread: bool) -> dict[str, str]:
 
 
 def set_priority(nice: int) -> Callable[[], None] | None:
-    """A preexec_fn running the child at `nice`: the process and its session's
-    autogroup (each child has a session of its own), as launch/proc.py's
-    raise_priority; without the right to, the child runs as started."""
-    if not nice:
-        return None
-
-    def preexec() -> None:
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
-        for _ in range(15):  # EAGAIN: one autogroup write per 100 ms without CAP_SYS_ADMIN
-            try:
-                fd = os.open("/proc/self/autogroup", os.O_WRONLY)
-                try:
-                    os.write(fd, str(nice).encode())
-                finally:
-                    os.close(fd)
-                return
-            except OSError as e:
-                if e.errno != errno.EAGAIN:
-                    return
-                time.sleep(0.02)
-
-    return preexec
+    """A preexec_fn running the child at `nice` as the launcher runs its nodes
+    (launch/proc.py's raise_priority); without the right to, it runs as started."""
+    return functools.partial(raise_priority, nice) if nice else None
 
 
 def run_floor(

@@ -2,8 +2,9 @@
 
 The floor is what zenform is measured against side by side (bench/runtime.py), so
 its processes must get the same Zenoh runtime and priority as zenform's nodes.
-It never imports zenform, so it holds copies; these tests keep them equal and
-check that the environment and priority reach a real child.
+It never imports zenform, so it holds a copy of the runtime string (the priority
+comes from the launcher's stdlib-only launch/proc.py); these tests keep the copy
+equal and check that the environment and priority reach a real child.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def _floor() -> ModuleType:
 def test_the_floor_copies_zenforms_node_settings() -> None:
     floor = _floor()
     assert floor.ONE_THREAD_RUNTIME == ONE_THREAD_RUNTIME
-    assert floor.NODE_NICE == NODE_NICE
+    assert floor.NODE_NICE == NODE_NICE  # its default priority: the launcher's, imported
     assert ZENOH_RUNTIME_ENV == "ZENOH_RUNTIME"
     src = FLOOR.read_text()
     assert "import zenform" not in src and "from zenform" not in src  # the floor stays bare

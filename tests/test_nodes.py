@@ -15,7 +15,7 @@ from zenform.nodes.inproc import run_inproc
 from zenform.nodes.world import WorldNode
 from zenform.outputs.recording import load_record, read_events
 from zenform.transport.memory import InMemoryBus
-from zenform.transport.wire import Control, Keys, Obstacles, Pose, encode
+from zenform.transport.wire import Control, Keys, Obstacles, Pose, encode, future_window
 
 
 def test_lockstep_equals_the_reference_simulator(tmp_path):
@@ -118,6 +118,33 @@ def test_silent_neighbour_stays_an_obstacle():
     token.close()  # neighbour 1's agent is gone
     a.poll(0.1)
     assert 1 in a.dead and a.neighbours[1].msg.x == 1.0  # noted, not forgotten
+
+
+def test_inputs_arriving_together_are_judged_against_the_newest_odometry():
+    # Before the start (and in lockstep) an agent's current step is its newest
+    # odometry's. Inputs taken in at one poll share their arrival time: a pose
+    # arriving with an odometry that moved the step on is judged against the new
+    # step, not the one before it (a per-arrival cache must not keep the old).
+    hub = InMemoryBus.create_hub()
+    sc = parse_scenario(small_raw(n=2))
+    keys = Keys("zenform/together")
+    a = AgentNode(hub.client(), keys, sc, 0, RunSettings())
+    a.obstacles = np.zeros((0, 4))
+    a.inbox.clock = lambda: 5.0  # every arrival at the same instant
+    assert a.start()
+    window = future_window(sc.dt)
+    world = hub.client()
+    odom_step, pose_step = window - 1, 2 * window - 2  # the pose: ahead of 0 by > window
+    world.publish(
+        keys.odom(0), encode(Pose(robot=0, step=odom_step, t=0.0, x=0.0, y=0.0, theta=0.0))
+    )
+    world.publish(
+        keys.pose(1), encode(Pose(robot=1, step=pose_step, t=0.0, x=1.0, y=2.0, theta=0.0))
+    )
+    a.poll(5.0)
+    assert a.arrived_odom == odom_step
+    assert 1 in a.neighbours and a.neighbours[1].msg.step == pose_step
+    assert a.drops.total == 0
 
 
 def test_malformed_messages_are_dropped_and_counted(tmp_path):

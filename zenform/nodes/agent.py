@@ -361,7 +361,9 @@ class AgentNode:
     def _input(self, kind: str, key: str, payload: Any, now: float) -> None:
         """Own odometry, a neighbour's pose or the leader's state."""
         ctx = self._step_ctx
-        if ctx is None or ctx[0] != now:  # all of one pump share their arrival time
+        # all of one pump share their arrival time; _control and a newer odometry
+        # step (which _current_step reads in lockstep and before the start) clear it
+        if ctx is None or ctx[0] != now:
             ctx = self._step_ctx = (
                 now,
                 future_window(self.sc.dt, self.settings.speed),
@@ -372,7 +374,9 @@ class AgentNode:
             msg = safe_decode(payload, Pose, key, self.drops)
             if msg is None or from_future(msg.step, current, window, self.drops):
                 return
-            self.arrived_odom = max(self.arrived_odom, msg.step)
+            if msg.step > self.arrived_odom:
+                self.arrived_odom = msg.step
+                self._step_ctx = None  # lockstep and before the start, the step follows it
             self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
         elif kind == "pose":
             j = self.keys.robot_of(key)

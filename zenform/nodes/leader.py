@@ -15,7 +15,7 @@ from zenform.config.scenario import Scenario
 from zenform.config.settings import RunSettings, accept_start, run_control_rate
 from zenform.nodes.clocksync import ClockOffset, measure
 from zenform.nodes.inbox import Inbox, Subscriptions
-from zenform.transport.base import Bus
+from zenform.transport.base import Bus, Subscription
 from zenform.transport.wire import (
     Clock,
     Control,
@@ -58,12 +58,13 @@ class LeaderNode:
         self.published = 0
         self.viz = viz  # a zenform.outputs.rerun_log.RerunLogger, or None
         self._viz_every = max(1, round(0.1 / sc.dt))
+        self._clock_sub: Subscription | None = None  # worldsim's clock, lockstep only
 
     def start(self) -> None:
         cb = self.inbox.callback
         # worldsim's clock paces the leader in lockstep only: a realtime start closes it
         # (a callback per step would wake this process's Python 100 times a second)
-        self._clock_sub: Any = self.subs.add(self.bus.subscribe(self.keys.clock(), cb("clock")))
+        self._clock_sub = self.subs.add(self.bus.subscribe(self.keys.clock(), cb("clock")))
         self.subs.add(self.bus.subscribe(self.keys.control(), cb("control")))
         self.subs.add(self.bus.liveliness_token(self.keys.leader_alive()))
         for data in self.bus.query(self.keys.run_state(), timeout=1.0):  # a restarted leader
