@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -217,6 +218,28 @@ def test_failed_run_with_force_shows_no_stale_results_and_names_the_dead_child(
 # --- item 7: killing the launcher kills its children ---
 
 
+def _what_they_do(alive: dict[str, int], out: Path) -> str:
+    """For a failure message: each live child's state, kernel wait and threads'
+    waits (/proc), the end of its log, and a py-spy stack where py-spy is installed."""
+    lines = []
+    for name, pid in alive.items():
+        proc = Path(f"/proc/{pid}")
+        with contextlib.suppress(OSError):
+            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            waits = sorted({(t / "wchan").read_text() for t in (proc / "task").iterdir()})
+            lines.append(f"{name} (pid {pid}): state {state}, thread waits {waits}")
+        log = out / "logs" / f"{name}.log"
+        if log.exists():
+            lines.append(f"  log: {log.read_text()[-600:]!r}")
+        spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+        if Path(spy).exists():
+            dump = subprocess.run(
+                [spy, "dump", "--pid", str(pid)], capture_output=True, text=True, timeout=20
+            )
+            lines.append(dump.stdout[-3000:])
+    return "\n".join(lines)
+
+
 def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None:
     sc = _scenario(tmp_path, duration=3600.0)
     out = tmp_path / "out"
@@ -235,7 +258,7 @@ def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None
         while any(_alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
             time.sleep(0.1)
         alive = {name: pid for name, pid in pids.items() if _alive(pid)}
-        assert not alive, f"children outlived their launcher by 40 s: {alive}"
+        assert not alive, f"children outlived their launcher by 40 s: {_what_they_do(alive, out)}"
     finally:
         _kill_pids(pids)
         with contextlib.suppress(ProcessLookupError):

@@ -414,7 +414,10 @@ def test_an_agent_key_cannot_serve_as_the_router(layout: S.SecureLayout, router:
 
 @pytest.mark.zenoh
 def test_agent_may_publish_only_as_itself(clients: Callable[..., ZenohBus]) -> None:
-    ws, a0, ld, a3 = clients("worldsim"), clients("agent-0"), clients("leader"), clients("agent-3")
+    # lossless puts: with "drop", a busy machine's full queue drops some (seen in CI),
+    # which would read as denied
+    ws, a0, ld = clients("worldsim", congestion="block"), clients("agent-0"), clients("leader")
+    a3 = clients("agent-3", congestion="block")
     rec = Recorder()
     ws.subscribe(K.all_cmds(), rec.cb("worldsim"))
     ws.subscribe(K.all_telemetry(), rec.cb("worldsim"))
@@ -535,9 +538,10 @@ def test_a_lockstep_run_works_under_the_acl(
 ) -> None:
     sc = parse_scenario(small_raw(n=3, duration=2.0, dt=0.02, obstacles=[[-2.0, 0.0]]))
     settings = RunSettings(mode="lockstep")
-    world = WorldNode(clients("worldsim"), K, sc, settings, tmp_path, report=False)
-    leader = LeaderNode(clients("leader"), K, sc, settings)
-    agents = [AgentNode(clients(f"agent-{i}"), K, sc, i, settings) for i in range(3)]
+    block = {"congestion": "block"}  # lockstep is lossless, as the launcher runs it
+    world = WorldNode(clients("worldsim", **block), K, sc, settings, tmp_path, report=False)
+    leader = LeaderNode(clients("leader", **block), K, sc, settings)
+    agents = [AgentNode(clients(f"agent-{i}", **block), K, sc, i, settings) for i in range(3)]
     nodes = [world, leader, *agents]
     try:
         world.start(time.time())

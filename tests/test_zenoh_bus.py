@@ -117,21 +117,29 @@ def test_wildcard_subscription(pair: tuple[ZenohBus, ZenohBus]) -> None:
 
 
 def test_deferred_subscription_waits_for_pump_and_keeps_the_latest(
-    pair: tuple[ZenohBus, ZenohBus],
+    clients: Callable[..., ZenohBus],
 ) -> None:
-    a, b = pair
+    # lossless puts: with "drop", a machine too busy to drain the queue within
+    # zenoh's wait-before-drop loses some of the five (seen in CI)
+    a, b = clients(congestion="block"), clients()
     got: list[bytes] = []
     thread: list[int] = []
+    seen: list[bytes] = []
 
     def on(k: str, p: bytes) -> None:
         got.append(p)
         thread.append(threading.get_ident())
 
     sub = b.subscribe(K.all_poses(), on, deferred=3)
+    witness = b.subscribe(K.pose(1), lambda k, p: seen.append(p))  # a callback subscriber
     assert a.wait_subscribers(K.pose(1), WAIT)
     for n in range(5):
         a.publish(K.pose(1), b"%d" % n)
-    time.sleep(0.3)  # long enough for a callback subscriber to have seen all five
+    # b's session hands each sample to both its subscribers in one go: once the
+    # witness has the last, the ring has been offered all five
+    assert wait_for(lambda: seen == [b"0", b"1", b"2", b"3", b"4"]), seen
+    time.sleep(0.05)
+    witness.close()
     assert got == []
     assert b.pump() == 3 and got == [b"2", b"3", b"4"]  # the ring kept the newest
     assert set(thread) == {threading.get_ident()}  # handed over in the pumping thread
