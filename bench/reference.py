@@ -10,7 +10,10 @@ the command pays it: interpreter start and the command's imports (one child),
 then in a second child simulate, write trajectory.npz, metrics, matplotlib's
 import (zenform.outputs.report) and report.png (build, draw, PNG). The
 command writes trajectory.npz on a second thread beside metrics and report,
-so its parts add up to more than it takes. The load average (1 min) before
+so its parts add up to more than it takes; its report is drawn by two workers
+forked before the loop (zenform/outputs/drawing.py), and the same command with
+the report drawn in its own process, as before them, runs beside it in each
+repeat (their ratio is the median of the pairs). The load average (1 min) before
 and after the runs is in the title. Goal: the whole command ≤ 2 s.
 
 N = 15 is the paper scenario itself (25,000 steps; goal: under 2 s wall).
@@ -108,6 +111,14 @@ def _timed_cpu(fn: Any) -> tuple[float, float, Any]:
 
 
 IMPORTS = "import launch.cli, launch.offline, zenform.law.simulate, zenform.outputs.results"
+# The command with its report drawn in its own process, as before the workers
+# (zenform/outputs/drawing.py): the same entry point with ReportWorkers.start
+# answering None, as it does where processes cannot fork.
+ONE_PROCESS = (
+    "import sys, zenform.outputs.drawing as d; "
+    "d.ReportWorkers.start = classmethod(lambda cls, sc, rows=4: None); "
+    "from launch.cli import main; sys.exit(main(sys.argv[1:]))"
+)
 
 
 def command_parts(out: Path) -> dict[str, tuple[float, float]]:
@@ -139,8 +150,10 @@ def command_table(repeat: int) -> Table:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         for _ in range(repeat):
-            cmd = [exe, "simulate", str(paper), "--out", str(out), "--force"]
-            rows.setdefault("whole command", []).append(_child(cmd))
+            args = ["simulate", str(paper), "--out", str(out), "--force"]
+            rows.setdefault("whole command", []).append(_child([exe, *args]))
+            one = [sys.executable, "-c", ONE_PROCESS, *args]
+            rows.setdefault("whole command, report in one process", []).append(_child(one))
             rows.setdefault("start + imports", []).append(_child([sys.executable, "-c", IMPORTS]))
             res = Path(tmp) / "parts.json"
             child = [sys.executable, __file__, "--parts-child", str(Path(tmp) / "parts"), str(res)]
@@ -155,9 +168,13 @@ def command_table(repeat: int) -> Table:
     for col in ("part", "wall s", "CPU s"):
         table.add_column(col, justify="right")
     med = {k: [statistics.median(x[j] for x in v) for j in (0, 1)] for k, v in rows.items()}
-    parts = [name for name in rows if name != "whole command"]
-    for name in ["whole command", *parts]:
+    wholes = ["whole command", "whole command, report in one process"]
+    parts = [name for name in rows if name not in wholes]
+    for name in [*wholes, *parts]:
         table.add_row(name, f"{med[name][0]:.3f}", f"{med[name][1]:.3f}")
+    pairs = list(zip(rows[wholes[0]], rows[wholes[1]], strict=True))
+    ratio = [statistics.median(a[j] / b[j] for a, b in pairs) for j in (0, 1)]
+    table.add_row("whole / one process (median of pairs)", f"{ratio[0]:.2f}", f"{ratio[1]:.2f}")
     total = [sum(med[p][j] for p in parts) for j in (0, 1)]
     table.add_row("sum of parts", f"{total[0]:.3f}", f"{total[1]:.3f}")
     rest = [med["whole command"][j] - total[j] for j in (0, 1)]

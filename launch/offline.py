@@ -32,27 +32,45 @@ def simulate(ns: argparse.Namespace) -> int:
 
     from zenform.law.simulate import reference_sensing
     from zenform.law.simulate import simulate as run
+    from zenform.outputs.drawing import ReportWorkers
     from zenform.outputs.results import prepare_out, write_results
 
     sc = load_scenario(ns.scenario, ns.overrides)
     prepare_out(ns.out, ns.force)  # before the run: its results only, never an earlier run's
     warn_all(sc.warnings)
-    with progress_bar() as bar:
-        task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
+    # forked before any thread (the progress bar's) starts: they build the
+    # report's frame on the other core while the loop runs (zenform/outputs/drawing.py)
+    workers = None if ns.no_report else ReportWorkers.start(sc)
+    try:
+        with progress_bar() as bar:
+            task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
 
-        def tick(k: int, total: int) -> None:
-            bar.update(task, completed=k, info=f"t={k * sc.dt:.1f} s")
+            def tick(k: int, total: int) -> None:
+                bar.update(task, completed=k, info=f"t={k * sc.dt:.1f} s")
 
-        sensing, unmodelled = reference_sensing(sc)
-        warn_all([f"simulate: {note}" for note in unmodelled])
-        tr = run(sc, log_every=ns.log_every, pair_finder=ns.pairs, progress=tick, sensing=sensing)
-    series = None
-    if sensing is not None:  # the poses the robots sent, for the pose rates
-        series = [
-            (np.asarray(s, dtype=float) * sc.dt, np.arange(1, len(s) + 1))
-            for s in sensing.sent_steps
-        ]
-    metrics = write_results(ns.out, tr, sc, report=not ns.no_report, pose_series=series)
+            sensing, unmodelled = reference_sensing(sc)
+            warn_all([f"simulate: {note}" for note in unmodelled])
+            tr = run(
+                sc, log_every=ns.log_every, pair_finder=ns.pairs, progress=tick, sensing=sensing
+            )
+        series = None
+        if sensing is not None:  # the poses the robots sent, for the pose rates
+            series = [
+                (np.asarray(s, dtype=float) * sc.dt, np.arange(1, len(s) + 1))
+                for s in sensing.sent_steps
+            ]
+        metrics = write_results(
+            ns.out,
+            tr,
+            sc,
+            report=not ns.no_report,
+            pose_series=series,
+            warn=lambda w: warn_all([w]),
+            workers=workers,
+        )
+    finally:
+        if workers is not None:
+            workers.close()  # a failed or interrupted run leaves no worker behind
     if ns.rrd:
         from zenform.outputs.rerun_log import RerunLogger, new_recording_id
 

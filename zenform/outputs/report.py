@@ -13,8 +13,6 @@ latency, m) pose ages (on worldsim's clock) and their figures.
 from __future__ import annotations
 
 import math
-import struct
-import zlib
 from collections.abc import Container, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,6 +30,7 @@ from zenform.law.kinematics import FloatArray, wrap_angle
 from zenform.law.simulate import Trajectory
 from zenform.outputs.metrics import robot_distances
 from zenform.outputs.palette import robot_rgb
+from zenform.outputs.png import save_png
 
 FIGSIZE = (18.0, 20.0)  # inches
 DPI = 90  # → 1620 × 1800 pixels
@@ -64,9 +63,8 @@ LATENCY_TITLES = (
 
 INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
 LATENCY_INFO_LABEL = "latency info"
+TICKS_AHEAD = 12  # major ticks per axis made with the frame (Report)
 DIST_BINS = 60  # bars drawn per latency distribution at most
-
-PNG_LEVEL = 3  # zlib level of report.png (png_bytes)
 
 _LW = 0.8  # data line width (points)
 _LW_REF = 0.6  # desired-signal line width
@@ -524,6 +522,13 @@ class Report:
         _time_axes(axes[10], PANEL_TITLES[10], "distance [m]")
         axes[11].set_label(INFO_LABEL)
         axes[11].axis("off")
+        for ax in axes[:11]:
+            # the draw makes a tick (a deep copy of the first: five artists) for
+            # each one it lacks, a fifth of its time; made here, the frame pays
+            # for them, which report workers build while the run is simulated
+            # (drawing.py). A tick the draw does not need is not drawn.
+            ax.xaxis.get_major_ticks(TICKS_AHEAD)
+            ax.yaxis.get_major_ticks(TICKS_AHEAD)
 
     def add_trajectory(self, tr: Trajectory, only: Container[int] | None = None) -> None:
         """Panels (a)–(k) from tr's K ≥ 1 samples of self.n robots (build_figure's tr);
@@ -641,58 +646,13 @@ def build_figure(
     return report.add_metrics(metrics, latency)
 
 
-def _chunk(kind: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-
-def png_bytes(rgba: np.ndarray, dpi: float = DPI, level: int = PNG_LEVEL) -> bytes:
-    """An (H, W, 4) uint8 image as a PNG: RGB when every pixel is opaque (a figure
-    on its white face), else RGBA; rows unfiltered, then deflated at `level`.
-
-    What savefig would write, pixel for pixel, in a third of its time and smaller
-    (PIL tries five filters on every row: 90 ms for 590 kB of the paper's report;
-    unfiltered rows deflated at level 3: 25 ms for 550 kB). Its Software and
-    pHYs chunks are written as matplotlib's are.
-    """
-    h, w = rgba.shape[:2]
-    px = rgba[..., :3] if bool((rgba[..., 3] == 255).all()) else rgba
-    c = px.shape[2]
-    rows = np.empty((h, 1 + w * c), dtype=np.uint8)
-    rows[:, 0] = 0  # filter type 0 (None) on every row
-    rows[:, 1:] = px.reshape(h, w * c)
-    ppm = round(dpi / 0.0254)  # pixels per metre
-    software = f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/"
-    return b"".join(
-        [
-            b"\x89PNG\r\n\x1a\n",
-            _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2 if c == 3 else 6, 0, 0, 0)),
-            _chunk(b"tEXt", b"Software\x00" + software.encode("latin-1")),
-            _chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1)),
-            _chunk(b"IDAT", zlib.compress(rows, level)),
-            _chunk(b"IEND", b""),
-        ]
-    )
-
-
-def save_png(rgba: np.ndarray, path: str | Path, dpi: float = DPI) -> Path:
-    """png_bytes(rgba) written to `path` atomically: a reader never sees half an
-    image, and a failed write leaves none."""
-    path = Path(path)
-    data = png_bytes(rgba, dpi)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_bytes(data)
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+SOFTWARE = f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/"  # as savefig's
 
 
 def render_png(fig: Figure, path: str | Path) -> Path:
     """Draw `fig` on its Agg canvas and save it as a PNG at `path` (save_png)."""
     fig.canvas.draw()
-    return save_png(np.asarray(fig.canvas.buffer_rgba()), path, fig.dpi)
+    return save_png(np.asarray(fig.canvas.buffer_rgba()), path, fig.dpi, SOFTWARE)
 
 
 def write_report(

@@ -21,6 +21,7 @@ from zenform.law.simulate import Trajectory
 from zenform.outputs.metrics import PoseSeries, compute_metrics, pose_rates
 
 if TYPE_CHECKING:
+    from zenform.outputs.drawing import ReportWorkers
     from zenform.outputs.recording import RecordGap
 
 # The log a supervisor (launch/sweep.py) keeps inside the folder it hands a run:
@@ -90,19 +91,37 @@ def write_results(
     save_trajectory: bool = True,
     warn: Callable[[str], None] = print,
     pose_series: PoseSeries | None = None,
+    workers: ReportWorkers | None = None,
 ) -> dict[str, Any]:
     """Write the result folder; returns the metrics written. A latency.json
     already there (a distributed run) adds its panels to report.png.
     `pose_series` (per robot: times, poses sent by then) adds the pose rates
-    before and after the formation settled (metrics.pose_rates).
+    before and after the formation settled (metrics.pose_rates). `workers`
+    (started before the run) draw report.png in bands beside the metrics;
+    they are closed on return either way.
 
     trajectory.npz is written on a second thread meanwhile: its deflating and
-    CRCs run without the GIL, beside the metrics and the report.
+    CRCs run without the GIL, beside the metrics and the report (with workers,
+    once the metrics are done: it would slow them, and the workers wait for them).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if workers is not None:
+        if report:
+            workers.take(tr)  # they draw its panels while the metrics are computed
+        else:
+            workers.close()
+            workers = None
     (out / "scenario.toml").write_text(dump_scenario(sc))
-    saving = _Background(tr.save, out / "trajectory.npz") if save_trajectory else None
+    saving: _Background | None = None
+
+    def save() -> None:  # on a second thread: its deflating and CRCs run without the GIL
+        nonlocal saving
+        if save_trajectory:
+            saving = _Background(tr.save, out / "trajectory.npz")
+
+    if workers is None:
+        save()  # beside the metrics and the report
     try:
         metrics = compute_metrics(tr, sc)
         if extra_metrics:
@@ -111,11 +130,17 @@ def write_results(
             rates = pose_rates(pose_series, metrics["settle_time_s"], metrics["duration_s"])
             metrics.update(rates)
         write_json(out / "metrics.json", metrics)
-        if report:
+        if report and workers is not None:
+            workers.finish(metrics, read_latency(out, warn))
+            save()  # while the workers draw: the metrics had the GIL to themselves
+            workers.draw(out / "report.png", warn)
+        elif report:
             from zenform.outputs.report import write_report  # matplotlib only when drawing
 
             write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
     except BaseException:
+        if workers is not None:
+            workers.close()
         if saving is not None:
             saving.join(reraise=False)  # this error is the one to tell
         raise

@@ -1,0 +1,184 @@
+"""report.png drawn in bands by forked workers (zenform/outputs/drawing.py):
+the same file as drawn in one process, a fallback that still writes it, and
+no worker left behind. Workers are refused in a process that has imported
+matplotlib, so they are started here in fresh interpreters."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from zenform.config.scenario import dump_scenario, parse_scenario
+from zenform.law.simulate import simulate
+from zenform.outputs.drawing import (
+    BANDS,
+    ReportWorkers,
+    WorkerError,
+    ink_rows,
+    panels_of,
+    receive,
+    send,
+    stack_bands,
+)
+from zenform.outputs.metrics import compute_metrics
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# A fresh interpreter: the scenario at argv[1] run, then its report drawn by
+# workers into argv[2]. argv[3] "kill": the workers are killed before drawing.
+CHILD = textwrap.dedent(
+    """
+    import os, signal, sys, json
+    from pathlib import Path
+    from zenform.config.scenario import load_scenario
+    from zenform.law.simulate import simulate
+    from zenform.outputs.drawing import ReportWorkers
+    from zenform.outputs.results import write_results
+
+    sc = load_scenario(Path(sys.argv[1]))
+    workers = ReportWorkers.start(sc)
+    assert workers is not None, "no workers in a fresh interpreter"
+    pid = workers._pid
+    tr = simulate(sc)
+    if sys.argv[3] == "kill":
+        os.killpg(pid, signal.SIGKILL)
+    warnings = []
+    write_results(sys.argv[2], tr, sc, workers=workers, warn=warnings.append)
+    try:
+        os.killpg(pid, 0)
+        left = True
+    except ProcessLookupError:
+        left = False
+    print(json.dumps({"warnings": warnings, "left": left}))
+    """
+)
+
+
+def tiny_scenario(tmp_path: Path) -> Path:
+    raw = {
+        "scenario": {"name": "tiny", "duration": 6.0, "dt": 0.02, "seed": 3},
+        "control": {"c1": 0.1, "c2": 0.5, "t_u": 1.0},
+        "leader": {"pose": [0.0, 0.0, 0.0], "segments": [{"duration": 6.0, "v": 0.2, "w": 0.1}]},
+        "robots": {
+            "radius": 0.3,
+            "range": 1.2,
+            "displacements": [[0.0, 1.5], [0.0, -1.5], [-1.5, 0.0]],
+            "poses": [[-3.0, 1.0, 0.0], [-3.0, -1.0, 0.5], [-4.0, 0.0, -1.0]],
+        },
+        "obstacles": [{"position": [-1.5, 0.0], "radius": 0.3, "range": 1.2}],
+    }
+    path = tmp_path / "tiny.toml"
+    path.write_text(dump_scenario(parse_scenario(raw)))
+    return path
+
+
+def run_child(scenario: Path, out: Path, mode: str) -> dict:
+    import json
+
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, str(scenario), str(out), mode],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.splitlines()[-1])
+
+
+def one_process_png(scenario: Path, out: Path) -> bytes:
+    from zenform.config.scenario import load_scenario
+    from zenform.outputs.report import write_report
+
+    sc = load_scenario(scenario)
+    tr = simulate(sc)
+    return write_report(tr, sc, out, compute_metrics(tr, sc)).read_bytes()
+
+
+def test_workers_write_the_one_process_report_byte_for_byte(tmp_path):
+    scenario = tiny_scenario(tmp_path)
+    told = run_child(scenario, tmp_path / "run", "draw")
+    assert told == {"warnings": [], "left": False}  # drawn by the workers, who are gone
+    drawn = (tmp_path / "run" / "report.png").read_bytes()
+    assert drawn == one_process_png(scenario, tmp_path / "one.png")
+
+
+def test_dead_workers_fall_back_to_the_same_report_and_say_so(tmp_path):
+    scenario = tiny_scenario(tmp_path)
+    told = run_child(scenario, tmp_path / "run", "kill")
+    assert len(told["warnings"]) == 1 and "drawn in one process" in told["warnings"][0]
+    assert not told["left"]
+    drawn = (tmp_path / "run" / "report.png").read_bytes()
+    assert drawn == one_process_png(scenario, tmp_path / "one.png")
+
+
+def test_no_workers_where_matplotlib_is_loaded_already():
+    import matplotlib  # noqa: F401  (the test process has drawn reports)
+
+    assert ReportWorkers.start(paper()) is None
+
+
+def paper():
+    from zenform.config.scenario import load_scenario
+
+    return load_scenario(ROOT / "scenarios" / "paper.toml")
+
+
+def test_bands_cover_every_panel_once():
+    for rows, bands in BANDS.items():
+        panels = [i for band in bands for i in sorted(panels_of(band))]
+        assert panels == list(range(3 * rows))
+
+
+def image(h: int, painted: list[tuple[int, int]]) -> np.ndarray:
+    im = np.full((h, 4, 4), 255, dtype=np.uint8)
+    for a, b in painted:
+        im[a:b, :, :3] = 7
+    return im
+
+
+def test_stacked_bands_are_the_one_pass_image():
+    whole = image(20, [(2, 5), (9, 10), (12, 18)])
+    top, bottom = image(20, [(2, 5), (9, 10)]), image(20, [(12, 18)])
+    bands = []
+    for im in (top, bottom):
+        first, last = ink_rows(im)
+        bands.append((first, im[first : last + 1]))
+    assert np.array_equal(stack_bands(whole.shape, bands), whole)
+
+
+def test_bands_whose_ink_meets_are_refused():
+    top, bottom = image(20, [(2, 12)]), image(20, [(10, 18)])
+    bands = [(2, top[2:12]), (10, bottom[10:18])]
+    with pytest.raises(WorkerError, match="band 0 paints down to row 11, band 1 from 10"):
+        stack_bands(top.shape, bands)
+    with pytest.raises(WorkerError, match="band 1 is blank"):
+        stack_bands(top.shape, [(2, top[2:12]), (0, top[:0])])
+    assert ink_rows(image(5, [])) is None
+
+
+def test_arrays_cross_the_pipe_whole():
+    sc = paper()
+    tr = simulate(sc, steps=300)
+    r, w = os.pipe()
+    got: list[object] = []
+    reader = threading.Thread(target=lambda: got.append(receive(r)))
+    reader.start()
+    try:
+        send(w, (tr, {"a": 1}))
+    finally:
+        os.close(w)
+        reader.join(timeout=30)
+        os.close(r)
+    back, extra = got[0]
+    assert extra == {"a": 1}
+    for f in tr.FIELDS:
+        a, b = getattr(back, f), getattr(tr, f)
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), f

@@ -1,0 +1,301 @@
+"""report.png drawn by worker processes forked before the run.
+
+`zenform simulate` spent as long drawing its report as simulating (README,
+Performance): matplotlib's import, the figure's frame, then one draw of twelve
+panels whose cost is their ticks and text. One worker forked before the loop
+imports matplotlib and builds the scenario's part of the figure (`Report(sc)`)
+on the other core while the loop runs, then forks one copy of itself per
+further band of rows (the frame is built once). After the loop each draws its
+rows of panels, and the parent stacks their bands of pixels into one image.
+
+Where the bands' ink does not meet (no artist of one band reaches into the
+pixel rows of another) the stacked image is the one-pass image pixel for pixel,
+since each pixel was painted by the artists of one band only, on the same white
+face. Where it would meet, or a worker fails, this process draws the report
+itself (`write_report`) and says why through `warn`: report.png is the same
+whichever way it was made (tests/test_drawing.py).
+
+POSIX only (os.fork); `ReportWorkers.start` returns None where it is missing,
+on one core, and in a process that has imported matplotlib already.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import signal
+import struct
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from zenform.config.scenario import Scenario
+from zenform.law.simulate import Trajectory
+from zenform.outputs.png import save_png
+
+# The panel rows each worker draws (of the report's 4, or 5 with latency), top
+# to bottom; each row is three axes. Row 0 carries the suptitle. Measured on
+# the paper's report: rows 0-1 draw in about the time of rows 2-3 (their text
+# cell and 105 distance lines).
+BANDS = {4: ((0, 1), (2, 3)), 5: ((0, 1), (2, 3, 4))}
+
+_LEN = struct.Struct("<Q")
+_WHITE = 255  # the figure's face: every channel of an unpainted pixel
+
+
+class WorkerError(RuntimeError):
+    """A report worker failed or could not hand over its band."""
+
+
+def _write_all(fd: int, data: bytes | memoryview) -> None:
+    view = memoryview(data).cast("B")
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def _read_exactly(fd: int, n: int) -> bytearray:
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        k = os.readv(fd, [view[got:]])
+        if k == 0:
+            raise WorkerError(f"pipe closed after {got} of {n} bytes")
+        got += k
+    return buf
+
+
+def send(fd: int, obj: Any) -> None:
+    """obj pickled with its arrays' memory written as it is (pickle 5, out of band)."""
+    buffers: list[pickle.PickleBuffer] = []
+    head = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+    raws = [b.raw() for b in buffers]
+    _write_all(fd, _LEN.pack(len(raws)) + b"".join(_LEN.pack(r.nbytes) for r in raws))
+    _write_all(fd, _LEN.pack(len(head)))
+    _write_all(fd, head)
+    for r in raws:
+        _write_all(fd, r)
+
+
+def receive(fd: int) -> Any:
+    """What `send` wrote on the other end of the pipe."""
+    (count,) = _LEN.unpack(_read_exactly(fd, _LEN.size))
+    sizes = struct.unpack(f"<{count}Q", _read_exactly(fd, _LEN.size * count)) if count else ()
+    (n_head,) = _LEN.unpack(_read_exactly(fd, _LEN.size))
+    head = _read_exactly(fd, n_head)
+    return pickle.loads(head, buffers=[_read_exactly(fd, s) for s in sizes])
+
+
+def panels_of(rows: Sequence[int]) -> frozenset[int]:
+    """The Report axes indices of these panel rows (three per row)."""
+    return frozenset(3 * r + c for r in rows for c in range(3))
+
+
+def ink_rows(rgba: np.ndarray) -> tuple[int, int] | None:
+    """First and last pixel row holding anything but the white face; None if blank."""
+    painted = np.flatnonzero((rgba[..., :3] != _WHITE).any(axis=(1, 2)))
+    return None if painted.size == 0 else (int(painted[0]), int(painted[-1]))
+
+
+def stack_bands(shape: Sequence[int], bands: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:
+    """One image of `shape` from bands of the same figure, top to bottom: each
+    (first painted pixel row, its painted rows), on the white face.
+
+    Raises WorkerError where one band's ink reaches into the next one's rows
+    (the stacked image would differ from the one-pass image there).
+    """
+    out = np.full(tuple(shape), _WHITE, dtype=np.uint8)
+    end = 0
+    for i, (top, rows) in enumerate(bands):
+        if len(rows) == 0:
+            raise WorkerError(f"band {i} is blank")
+        if top < end:
+            raise WorkerError(f"band {i - 1} paints down to row {end - 1}, band {i} from {top}")
+        out[top : top + len(rows)] = rows
+        end = top + len(rows)
+    return out
+
+
+def _draw_band(report: Any, band: Sequence[int], rfd: int, wfd: int) -> None:
+    """One band: (trajectory), (metrics, latency) in; its painted rows out."""
+    from zenform.outputs.report import SOFTWARE
+
+    only = panels_of(band)
+    tr = receive(rfd)
+    if tr is None:  # the report is not wanted after all
+        return
+    report.add_trajectory(tr, only=only)
+    metrics, latency = receive(rfd)
+    report.add_metrics(metrics, latency, only=only)
+    report.show_only(only)
+    report.fig.canvas.draw()
+    rgba = np.asarray(report.fig.canvas.buffer_rgba())
+    ink = ink_rows(rgba)
+    top, rows = (0, rgba[:0]) if ink is None else (ink[0], rgba[ink[0] : ink[1] + 1])
+    send(wfd, ("ok", rgba.shape, top, np.ascontiguousarray(rows), report.fig.dpi, SOFTWARE))
+
+
+def _serve(sc: Scenario, rows: int, pipes: Sequence[tuple[int, int]]) -> NoReturn:
+    """The lead worker: the frame once, then a forked copy per further band;
+    each draws its band (pipes[i]: its input and output fds)."""
+    status, mine, kids = 1, 0, []
+    try:
+        from zenform.outputs.report import Report
+
+        # no text is measured or drawn before the copies fork: the fonts
+        # FreeType opens would be shared with them (see ReportWorkers.start)
+        report = Report(sc, rows=rows)
+        for i in range(1, len(pipes)):
+            pid = os.fork()
+            if pid == 0:
+                mine, kids = i, []
+                break
+            kids.append(pid)
+        for j, fds in enumerate(pipes):
+            if j != mine:  # only its own pipe stays open: EOF reaches the others
+                for fd in fds:
+                    os.close(fd)
+        _draw_band(report, BANDS[rows][mine], *pipes[mine])
+        status = 0
+    except BaseException as exc:  # told to the parent, which draws the report itself
+        with contextlib.suppress(BaseException):  # else the parent has gone: none to tell
+            send(pipes[mine][1], ("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        for pid in kids:  # the lead reaps its copies (the parent kills the group)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
+        os._exit(status)  # never the parent's atexit handlers, buffers or finalizers
+
+
+class ReportWorkers:
+    """Workers drawing one report of `sc` in bands (`BANDS[rows]`), one process
+    group led by the worker the parent forked.
+
+    Start them before the run (`start`), hand them the trajectory as soon as it
+    exists (`take`) and the metrics (`finish`), then `draw(path)` writes
+    report.png. `close()` (or the
+    context manager) kills and reaps whatever is left: no worker outlives it.
+    """
+
+    def __init__(self, sc: Scenario, rows: int = 4) -> None:
+        self.sc = sc
+        self.rows = rows
+        self._pid: int | None = None
+        self._fds: list[tuple[int, int]] = []  # per band: to it, from it
+        self._taken: Trajectory | None = None
+        self._finished: tuple[Mapping[str, Any] | None, Mapping[str, Any] | None] | None = None
+        self._failed: BaseException | None = None
+        sys.stdout.flush()  # a forked child must not write the parent's buffers again
+        sys.stderr.flush()
+        theirs: list[tuple[int, int]] = []
+        try:
+            for _ in BANDS[rows]:
+                to_r, to_w = os.pipe()
+                from_r, from_w = os.pipe()
+                theirs.append((to_r, from_w))
+                self._fds.append((to_w, from_r))
+            pid = os.fork()
+            if pid == 0:
+                os.setpgid(0, 0)  # close() kills the lead and its copies together
+                for fds in self._fds:
+                    for fd in fds:
+                        os.close(fd)
+                _serve(sc, rows, theirs)
+            self._pid = pid
+            # as the child does, whichever runs first (EACCES: the child has done it)
+            with contextlib.suppress(PermissionError, ProcessLookupError):
+                os.setpgid(pid, pid)
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            for fds in theirs:
+                for fd in fds:
+                    os.close(fd)
+
+    @classmethod
+    def start(cls, sc: Scenario, rows: int = 4) -> ReportWorkers | None:
+        """Workers for this scenario's report, or None where they cannot help."""
+        if not hasattr(os, "fork") or (os.cpu_count() or 1) < 2:
+            return None  # one core: a worker would only take turns with the loop
+        if "matplotlib" in sys.modules:
+            # a process that has drawn may hold fonts open (FreeType reads them
+            # through file offsets the forked workers would share: glyphs read
+            # amiss, seen as FT_Load_Glyph errors); it also gains no import
+            return None
+        return cls(sc, rows)
+
+    def take(self, tr: Trajectory) -> None:
+        """Hand every band's worker the trajectory (they draw its panels meanwhile)."""
+        if self._taken is not None:
+            raise ValueError("take() was called already")
+        self._taken = tr
+        for to_w, _ in self._fds:
+            with contextlib.suppress(OSError):  # a dead worker: draw() finds out, falls back
+                send(to_w, tr)
+
+    def finish(self, metrics: Mapping[str, Any] | None, latency: Mapping[str, Any] | None) -> None:
+        """Hand every worker the metrics (and a run's latency.json): they draw now."""
+        tr = self._taken
+        if tr is None:
+            raise ValueError("take(tr) first")
+        self._finished = (metrics, latency)
+        try:
+            rows = 5 if latency else 4
+            if rows != self.rows or tr.pose.shape[0] == 0 or tr.pose.shape[1] != self.sc.n_robots:
+                raise WorkerError(f"started for {self.rows} rows of {self.sc.n_robots} robots")
+            for to_w, _ in self._fds:
+                send(to_w, (metrics, latency))
+        except (WorkerError, OSError) as exc:
+            self._failed = exc  # draw() tells it and draws here
+
+    def draw(self, path: str | Path, warn: Callable[[str], None] = print) -> Path:
+        """report.png at `path` from the workers' bands, or drawn here if they failed."""
+        tr, finished = self._taken, self._finished
+        if tr is None or finished is None:
+            raise ValueError("take(tr) and finish(metrics, latency) first")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            if self._failed is not None:
+                raise self._failed
+            bands = []
+            for _, from_r in self._fds:
+                reply = receive(from_r)
+                if reply[0] != "ok":
+                    raise WorkerError(reply[1])
+                bands.append(reply[1:])
+            shape, dpi, software = bands[0][0], bands[0][3], bands[0][4]
+            image = stack_bands(shape, [(top, rows_) for _, top, rows_, _, _ in bands])
+            return save_png(image, path, dpi, software)
+        except (WorkerError, OSError, EOFError, pickle.UnpicklingError) as exc:
+            from zenform.outputs.report import write_report
+
+            warn(f"report: drawn in one process (the workers': {exc})")
+            return write_report(tr, self.sc, path, *finished)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Kill and reap the workers (a report not drawn is simply not wanted)."""
+        for fds in self._fds:
+            for fd in fds:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._fds = []
+        if self._pid is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self._pid, signal.SIGKILL)  # done or not, nothing more is wanted
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self._pid, 0)
+            self._pid = None
+
+    def __enter__(self) -> ReportWorkers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
