@@ -15,7 +15,16 @@ from zenform.config.errors import ScenarioError
 from zenform.config.scenario import parse_scenario
 from zenform.config.settings import RunSettings
 from zenform.law.kinematics import V_BOUND, integrate_unicycle
-from zenform.law.reckoning import UNHEARD, Sample, arc, estimate, should_send, usable
+from zenform.law.reckoning import (
+    UNHEARD,
+    ReferenceSensing,
+    Sample,
+    arc,
+    estimate,
+    near,
+    should_send,
+    usable,
+)
 from zenform.law.simulate import Trajectory, reference_sensing, simulate
 from zenform.nodes.inproc import run_inproc
 from zenform.outputs.recording import load_record
@@ -102,6 +111,10 @@ CASES = {
     "delay, dead reckoning": ({"predict": "dead_reckoning"}, 0.05),
     "send-on-delta, dead reckoning": ({"predict": "dead_reckoning", "publish_delta": 0.02}, 0.0),
     "send-on-delta, held poses": ({"publish_delta": 0.02}, 0.0),
+    "send-on-delta near neighbours, dead reckoning": (
+        {"predict": "dead_reckoning", "publish_delta": 0.02, "publish_near": True},
+        0.0,
+    ),
     "both, delay, short heartbeat": (
         {"predict": "dead_reckoning", "publish_delta": 0.02, "heartbeat": 0.5},
         0.1,
@@ -133,6 +146,35 @@ def test_distributed_lockstep_equals_the_reference_with_the_options_on(tmp_path,
     if sc.agent.on_delta:
         assert sum(sent) < 0.5 * sc.n_robots * sc.n_steps
         assert lat["lost_total"] == 0  # skipped steps are not losses
+
+
+def test_near_is_apf_range_plus_delta_plus_a_step_of_both_speeds():
+    # reach 1.2 + delta 0.02 + (1 + 3) m/s x 0.01 s = 1.26 m
+    kw = {"reach": 1.2, "delta": 0.02, "dt": 0.01}
+    assert near(0.0, 0.0, 1.0, [(1.259, 0.0, -3.0)], **kw)
+    assert not near(0.0, 0.0, 1.0, [(1.261, 0.0, -3.0)], **kw)
+    assert not near(0.0, 0.0, 1.0, [(0.0, 1.25, 0.0)], **kw)  # 1.23 m with a still neighbour
+    assert near(0.0, 0.0, 1.0, [(9.0, 9.0, 0.0), (0.3, -1.1, 0.0)], **kw)
+    assert not near(0.0, 0.0, 1.0, [], **kw)
+
+
+def test_publishing_near_neighbours_sends_every_step_only_while_they_are_near():
+    def run(publish_near: bool) -> list[list[int]]:
+        hear = ReferenceSensing(
+            2, 0.01, 0, predict=True, publish_delta=0.02, heartbeat=1.0,
+            publish_near=publish_near, reach=1.2,
+        )  # fmt: skip
+        for k in range(40):  # two still robots 1 m apart, then robot 1 jumps 4 m away
+            x1 = 1.0 if k < 20 else 5.0
+            hear.publish(k, np.array([[0.0, 0.0, 0.0], [x1, 0.0, 0.0]]))
+            hear.drove(np.zeros(2), np.zeros(2))
+        return hear.sent_steps
+
+    assert run(False) == [[0], [0, 20]]  # still: the first pose, then the jump
+    near_0, near_1 = run(True)
+    # each hears the other from step 1 (poses sent before the step) until robot 1's
+    # pose from 5 m is heard at step 21
+    assert near_0 == list(range(21)) and near_1 == list(range(21))
 
 
 def test_lockstep_with_both_options_is_deterministic(tmp_path):
@@ -186,6 +228,7 @@ def test_what_the_reference_cannot_model_is_said():
         ("publish_delta", -1, "a distance >= 0"),
         ("heartbeat", 0, "a period > 0"),
         ("publish_delta", "far", "a finite number"),
+        ("publish_near", "yes", "true or false"),
     ],
 )
 def test_a_bad_agent_option_is_named_with_its_value(key, value, expected):

@@ -4,6 +4,7 @@
 predict = "dead_reckoning"   # "none" (default, the paper's law) | "dead_reckoning"
 publish_delta = 0.02         # m; 0 (default) = publish the pose every tick
 heartbeat = 1.0              # s; send-on-delta publishes at least this often
+publish_near = true          # send-on-delta sends every tick while a neighbour may be in APF range
 
 What each does, and how the reference simulator models it, is
 docs/reckoning.md; the functions are zenform.law.reckoning.
@@ -19,7 +20,7 @@ from typing import Any
 from zenform.config.errors import check_keys, fail
 
 PREDICTS = ("none", "dead_reckoning")
-_KEYS = {"predict", "publish_delta", "heartbeat"}
+_KEYS = {"predict", "publish_delta", "heartbeat", "publish_near"}
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,9 @@ class SensingConfig:
     predict: str = "none"
     publish_delta: float = 0.0  # m
     heartbeat: float = 1.0  # s; also how far ahead a dead-reckoned estimate may run
+    # with send-on-delta: every tick while a neighbour may be within APF range
+    # (zenform.law.reckoning.near), on delta only beyond it
+    publish_near: bool = False
 
     @property
     def dead_reckoning(self) -> bool:
@@ -66,4 +70,7 @@ def parse_sensing(raw: Any) -> SensingConfig:
     heartbeat = _number(raw.get("heartbeat", 1.0), "agent.heartbeat")
     if heartbeat <= 0:
         raise fail("agent.heartbeat", heartbeat, "a period > 0 (s)")
-    return SensingConfig(predict, delta, heartbeat)
+    near = raw.get("publish_near", False)
+    if not isinstance(near, bool):
+        raise fail("agent.publish_near", near, "true or false")
+    return SensingConfig(predict, delta, heartbeat, near)

@@ -7,7 +7,8 @@ with `predict = "dead_reckoning"` moves that sample along the exact unicycle
 arc to its own present; with "none" it uses the sample where it is. A sender
 with `publish_delta` > 0 publishes only when the receivers' estimate of it
 (the same model they use) would be more than `publish_delta` off, and at least
-every `heartbeat` s.
+every `heartbeat` s; with `publish_near` also at every tick while a neighbour
+may be within APF range, where a pose's error changes the law's output.
 
 These pure functions are the single definition used by the distributed agent
 (zenform.nodes.agent) and by the reference simulator (zenform.law.simulate,
@@ -17,6 +18,7 @@ through `ReferenceSensing`), so both answer the same question.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,6 +94,30 @@ def should_send(
     return (x - ex) ** 2 + (y - ey) ** 2 > delta * delta
 
 
+def near(
+    x: float,
+    y: float,
+    v: float,
+    others: Iterable[tuple[float, float, float]],
+    *,
+    reach: float,
+    delta: float,
+    dt: float,
+) -> bool:
+    """`publish_near`: may a neighbour be within APF range of this robot at (x, y)
+    before its next pose? others: each neighbour as believed (x, y) with the
+    speed its pose carries. A neighbour believed within reach (the largest R)
+    + delta (how far off the sender's own belief of it may be) + one step of
+    both robots' speeds is near. Squared distances, so that the reference and
+    the agents decide alike to the last bit (docs/reckoning.md)."""
+    for ox, oy, ov in others:
+        lim = reach + delta + (abs(v) + abs(ov)) * dt
+        dx, dy = ox - x, oy - y
+        if dx * dx + dy * dy < lim * lim:
+            return True
+    return False
+
+
 def usable(step: int, now_step: int, delay_steps: int, on_delta: bool) -> bool:
     """Lockstep: may a pose of `step` be used at `now_step`? It is delivered
     `delay_steps` after it was sent; with send-on-delta nobody waits for a pose
@@ -119,10 +145,13 @@ class ReferenceSensing:
         predict: bool,
         publish_delta: float,
         heartbeat: float,
+        publish_near: bool = False,
+        reach: float = 0.0,
     ) -> None:
         self.n, self.dt, self.delay = n, dt, delay_steps
         self.predict, self.delta, self.heartbeat = predict, publish_delta, heartbeat
         self.on_delta = publish_delta > 0
+        self.near, self.reach = publish_near and self.on_delta, reach  # reach: the largest R
         self._last: list[Sample | None] = [None] * n  # the newest pose each robot sent
         self._sent: list[list[tuple[int, Sample]]] = [[] for _ in range(n)]  # (step, pose)
         self._cmd = np.zeros((n, 2))  # the command each robot drove over the last step
@@ -136,10 +165,20 @@ class ReferenceSensing:
     def publish(self, k: int, pose: FloatArray) -> None:
         """Step k's poses: each robot sends its pose if send-on-delta says so."""
         t = k * self.dt
+        heard = self._heard(k) if self.near else []
         for j in range(self.n):
             x, y, th = float(pose[j, 0]), float(pose[j, 1]), float(pose[j, 2])
             last = self._last[j]
-            if not should_send(
+            close = self.near and near(
+                x,
+                y,
+                float(self._cmd[j, 0]),
+                (h for i, h in heard if i != j),
+                reach=self.reach,
+                delta=self.delta,
+                dt=self.dt,
+            )
+            if not close and not should_send(
                 last, x, y, t, delta=self.delta, heartbeat=self.heartbeat, predict=self.predict
             ):
                 continue
@@ -148,23 +187,31 @@ class ReferenceSensing:
             self._sent[j].append((k, s))
             self.sent_steps[j].append(k)
 
+    def _newest(self, j: int, k: int) -> Sample | None:
+        """Robot j's newest pose usable at step k (older ones are never needed again)."""
+        sent = self._sent[j]
+        for idx in range(len(sent) - 1, -1, -1):
+            if usable(sent[idx][0], k, self.delay, self.on_delta):
+                if idx > 0:
+                    del sent[:idx]
+                return sent[0][1]
+        return None
+
+    def _heard(self, k: int) -> list[tuple[int, tuple[float, float, float]]]:
+        """Each robot heard of by step k: (j, (believed x, y, the speed its pose carries))."""
+        t = k * self.dt
+        out = []
+        for j in range(self.n):
+            s = self._newest(j, k)
+            if s is not None:
+                out.append((j, (*estimate(s, t, self.predict, self.heartbeat), s.v)))
+        return out
+
     def bodies(self, k: int) -> FloatArray:
         """(n, 2) the positions the receivers use at step k."""
         out = np.full((self.n, 2), UNHEARD)
-        t = k * self.dt
-        for j in range(self.n):
-            sent = self._sent[j]
-            # the newest usable pose; older ones are never needed again
-            use = None
-            for idx in range(len(sent) - 1, -1, -1):
-                if usable(sent[idx][0], k, self.delay, self.on_delta):
-                    use = idx
-                    break
-            if use is None:
-                continue
-            if use > 0:
-                del sent[:use]
-            out[j] = estimate(sent[0][1], t, self.predict, self.heartbeat)
+        for j, (x, y, _) in self._heard(k):
+            out[j] = (x, y)
         return out
 
     def drove(self, v: FloatArray, w: FloatArray) -> None:

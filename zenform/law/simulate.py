@@ -107,6 +107,8 @@ def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]
         predict=a.dead_reckoning,
         publish_delta=a.publish_delta,
         heartbeat=a.heartbeat,
+        publish_near=a.publish_near,
+        reach=float(np.max(sc.range)),
     )
     return sensing, notes
 

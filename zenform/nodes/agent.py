@@ -25,7 +25,7 @@ from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.law.control import Body1, FreezeState1, control_step1, repulsion1
 from zenform.law.kinematics import FloatArray
-from zenform.law.reckoning import Sample, estimate, should_send
+from zenform.law.reckoning import Sample, estimate, near, should_send
 from zenform.nodes.clocksync import ClockOffset, measure
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.interest import Cell, interest_of
@@ -148,6 +148,7 @@ class AgentNode:
         self.grid = interest_of(sc)  # None: hear every robot
         # [agent]: dead reckoning and send-on-delta (docs/reckoning.md)
         self.sense = sc.agent
+        self._reach = max(float(R) for R in sc.range)  # publish_near: the largest APF range
         self._published: Sample | None = None  # the last pose this agent sent
         # lockstep, send-on-delta: each neighbour's pose before its newest, for a
         # step whose own poses may or may not be in yet (zenform.law.reckoning.usable)
@@ -306,7 +307,7 @@ class AgentNode:
             )
             t = step * self.sc.dt
             sense = self.sense
-            if should_send(
+            if self._near(step, x, y, t) or should_send(
                 self._published,
                 x,
                 y,
@@ -687,6 +688,18 @@ class AgentNode:
             obstacles = [(x, y, r, R) for x, y, r, R in self.obstacles.tolist()]
             self._pairs_cache = (ids, radii, obstacles)
         return self._pairs_cache[1], self._pairs_cache[2]
+
+    def _near(self, step: int, x: float, y: float, t: float) -> bool:
+        """publish_near: may a neighbour, as this robot believes it at t, be within
+        APF range before the next pose (zenform.law.reckoning.near)?"""
+        sense = self.sense
+        if not (sense.publish_near and sense.on_delta):
+            return False
+        lockstep = self.settings.mode == "lockstep"
+        heard = self._usable(step) if lockstep else self.neighbours_now()
+        others = ((*self._neighbour_xy(j, p, t), p.v) for j, p in heard.items())
+        v = self.last_cmd[0]
+        return near(x, y, v, others, reach=self._reach, delta=sense.publish_delta, dt=self.sc.dt)
 
     def neighbours_now(self) -> dict[int, Pose]:
         """The newest pose heard of each neighbour."""
