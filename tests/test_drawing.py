@@ -32,7 +32,8 @@ from zenform.outputs.metrics import compute_metrics
 ROOT = Path(__file__).resolve().parent.parent
 
 # A fresh interpreter: the scenario at argv[1] run, then its report drawn by
-# workers into argv[2]. argv[3] "kill": the workers are killed before drawing.
+# workers into argv[2]. argv[3] "kill": the workers are killed before drawing;
+# "stop": they are stopped (SIGSTOP), and the parent gives up on them after 2 s.
 CHILD = textwrap.dedent(
     """
     import os, signal, sys, json
@@ -43,12 +44,14 @@ CHILD = textwrap.dedent(
     from zenform.outputs.results import write_results
 
     sc = load_scenario(Path(sys.argv[1]))
-    workers = ReportWorkers.start(sc)
+    workers = ReportWorkers.start(sc, patience=2.0)
     assert workers is not None, "no workers in a fresh interpreter"
     pid = workers._pid
     tr = simulate(sc)
     if sys.argv[3] == "kill":
         os.killpg(pid, signal.SIGKILL)
+    if sys.argv[3] == "stop":
+        os.killpg(pid, signal.SIGSTOP)
     warnings = []
     write_results(sys.argv[2], tr, sc, workers=workers, warn=warnings.append)
     try:
@@ -115,6 +118,15 @@ def test_dead_workers_fall_back_to_the_same_report_and_say_so(tmp_path):
     told = run_child(scenario, tmp_path / "run", "kill")
     assert len(told["warnings"]) == 1 and "drawn in one process" in told["warnings"][0]
     assert not told["left"]
+    drawn = (tmp_path / "run" / "report.png").read_bytes()
+    assert drawn == one_process_png(scenario, tmp_path / "one.png")
+
+
+def test_stopped_workers_are_given_up_on_and_killed(tmp_path):
+    scenario = tiny_scenario(tmp_path)
+    told = run_child(scenario, tmp_path / "run", "stop")
+    assert len(told["warnings"]) == 1 and "no answer in time" in told["warnings"][0]
+    assert not told["left"]  # killed and reaped although stopped
     drawn = (tmp_path / "run" / "report.png").read_bytes()
     assert drawn == one_process_png(scenario, tmp_path / "one.png")
 

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from launch.cli import build_parser
 from launch.proc import NODE_NICE, Child, autogroup_nice, may_take_nice
+from tests.conftest import ROOT
 from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
 
 _REPORT = (
@@ -108,6 +111,7 @@ def test_a_node_child_runs_ahead_of_the_machines_other_work(tmp_path):
 
 _SIX = f"""
 import sys
+import time
 from launch.proc import Child, autogroup_nice
 cs = [Child(str(i), [sys.executable, "-c", "import time; time.sleep(20)"], nice={NODE_NICE})
       for i in range(6)]
@@ -156,3 +160,58 @@ def test_run_and_agents_default_to_the_node_priority_and_take_another():
     assert p.parse_args(["run", "x.toml"]).nice == NODE_NICE
     args = ["agents", "x.toml", "-e", "tcp/127.0.0.1:7447", "--robots", "0-1", "--nice", "0"]
     assert p.parse_args(args).nice == 0
+
+
+# A node that ignores its parent-death SIGTERM, as one whose stop hangs would.
+_DEAF_NODE = """
+import signal, time
+from zenform.nodes.program import stop_on_signals
+stop_on_signals(deadline=1.0)
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+print("ready", flush=True)
+time.sleep(60)
+"""
+# The launcher's part: start it with the parent-death signal, say its pid, wait.
+_LAUNCHER = """
+import subprocess, sys, time
+from launch.proc import die_with_parent
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1]], preexec_fn=die_with_parent())
+print(child.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal: Linux")
+def test_a_node_whose_stop_hangs_is_gone_soon_after_its_launcher_dies():
+    launcher = subprocess.Popen(
+        [sys.executable, "-c", _LAUNCHER, _DEAF_NODE], stdout=subprocess.PIPE, text=True, cwd=ROOT
+    )
+    pid = 0
+    try:
+        assert launcher.stdout is not None
+        pid = int(launcher.stdout.readline())
+        assert launcher.stdout.readline().strip() == "ready"
+        launcher.kill()  # SIGKILL: the node's SIGTERM comes, and is ignored
+        launcher.wait(timeout=10)
+        deadline = time.monotonic() + 15.0
+        while _running(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(pid), "the node outlived its launcher by 15 s"
+    finally:
+        launcher.kill()
+        if pid and _running(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_a_node_started_by_hand_does_not_watch_its_parent():
+    from zenform.nodes.program import watch_parent
+
+    assert not watch_parent(1.0)  # pytest was not started with a parent-death signal

@@ -307,7 +307,8 @@ class AgentNode:
             )
             t = step * self.sc.dt
             sense = self.sense
-            if self._near(step, x, y, t) or should_send(
+            fresh = self._published is None or t > self._published.t  # not a step resent
+            if (fresh and self._near(step, x, y, t)) or should_send(
                 self._published,
                 x,
                 y,

@@ -10,10 +10,13 @@ Zenoh flags (and `--secure`), and runs a node's start/serve/close skeleton.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
+import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
@@ -167,8 +170,15 @@ def parse_robots(text: str, n: int) -> list[int]:
     return sorted(set(out))
 
 
-def stop_on_signals() -> threading.Event:
-    """An Event set by SIGINT or SIGTERM (a second SIGINT exits at once)."""
+# How long a node may take to stop after its launcher died (worldsim's stop grace,
+# 20 s, plus writing its results) before it exits regardless (watch_parent).
+STOP_DEADLINE = 30.0
+_PR_GET_PDEATHSIG = 2
+
+
+def stop_on_signals(deadline: float = STOP_DEADLINE) -> threading.Event:
+    """An Event set by SIGINT or SIGTERM (a second SIGINT exits at once); and,
+    in a process started with a parent-death signal, watch_parent(deadline)."""
     stop = threading.Event()
 
     def handler(signum: int, frame: object) -> None:
@@ -178,7 +188,35 @@ def stop_on_signals() -> threading.Event:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    watch_parent(deadline)
     return stop
+
+
+def watch_parent(deadline: float) -> bool:
+    """A node the launcher started with a parent-death signal (launch/proc.py)
+    is gone within `deadline` s of the launcher's death, even if its orderly stop
+    hangs: the signal's handler runs only when the main thread gets back to
+    Python, and a SIGKILLed launcher's children were seen still waiting in a
+    futex 40 s on (tests/test_hardening.py). A thread sees the parent change and
+    ends the process then; what worldsim recorded is on disk (`zenform report`
+    rebuilds the results). Returns whether it watches (Linux, signal set)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    sig = ctypes.c_int(0)
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    if prctl(_PR_GET_PDEATHSIG, ctypes.byref(sig), 0, 0, 0) != 0 or sig.value == 0:
+        return False  # started by hand or by docker: its parent is not a launcher
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        time.sleep(deadline)
+        os.write(2, f"still stopping {deadline:g} s after the launcher died: exit\n".encode())
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    return True
 
 
 def node_config(ns: argparse.Namespace, identity: str) -> ZenohConfig:

@@ -24,9 +24,11 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import select
 import signal
 import struct
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -44,6 +46,10 @@ from zenform.outputs.png import save_png
 BANDS = {4: ((0, 1), (2, 3)), 5: ((0, 1), (2, 3, 4))}
 
 _LEN = struct.Struct("<Q")
+# How long the parent waits on a worker's pipe before drawing the report itself
+# (a band takes under a second on the paper's report; a stopped or wedged
+# worker must not hang the command).
+PATIENCE = 60.0
 _WHITE = 255  # the figure's face: every channel of an unpainted pixel
 
 
@@ -51,17 +57,31 @@ class WorkerError(RuntimeError):
     """A report worker failed or could not hand over its band."""
 
 
-def _write_all(fd: int, data: bytes | memoryview) -> None:
+def _ready(fd: int, event: int, deadline: float | None) -> None:
+    """Wait until fd is ready for `event` (select.POLLIN / POLLOUT); a deadline
+    (time.monotonic) passed raises WorkerError: a worker that hangs is given up."""
+    if deadline is None:
+        return
+    poller = select.poll()
+    poller.register(fd, event)
+    left = deadline - time.monotonic()
+    if left <= 0 or not poller.poll(left * 1000.0):
+        raise WorkerError("no answer in time (a stopped or wedged worker)")
+
+
+def _write_all(fd: int, data: bytes | memoryview, deadline: float | None) -> None:
     view = memoryview(data).cast("B")
     while view:
+        _ready(fd, select.POLLOUT, deadline)
         view = view[os.write(fd, view) :]
 
 
-def _read_exactly(fd: int, n: int) -> bytearray:
+def _read_exactly(fd: int, n: int, deadline: float | None) -> bytearray:
     buf = bytearray(n)
     view = memoryview(buf)
     got = 0
     while got < n:
+        _ready(fd, select.POLLIN, deadline)
         k = os.readv(fd, [view[got:]])
         if k == 0:
             raise WorkerError(f"pipe closed after {got} of {n} bytes")
@@ -69,25 +89,25 @@ def _read_exactly(fd: int, n: int) -> bytearray:
     return buf
 
 
-def send(fd: int, obj: Any) -> None:
+def send(fd: int, obj: Any, deadline: float | None = None) -> None:
     """obj pickled with its arrays' memory written as it is (pickle 5, out of band)."""
     buffers: list[pickle.PickleBuffer] = []
     head = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
     raws = [b.raw() for b in buffers]
-    _write_all(fd, _LEN.pack(len(raws)) + b"".join(_LEN.pack(r.nbytes) for r in raws))
-    _write_all(fd, _LEN.pack(len(head)))
-    _write_all(fd, head)
+    sizes = _LEN.pack(len(raws)) + b"".join(_LEN.pack(r.nbytes) for r in raws)
+    _write_all(fd, sizes + _LEN.pack(len(head)), deadline)
+    _write_all(fd, head, deadline)
     for r in raws:
-        _write_all(fd, r)
+        _write_all(fd, r, deadline)
 
 
-def receive(fd: int) -> Any:
-    """What `send` wrote on the other end of the pipe."""
-    (count,) = _LEN.unpack(_read_exactly(fd, _LEN.size))
-    sizes = struct.unpack(f"<{count}Q", _read_exactly(fd, _LEN.size * count)) if count else ()
-    (n_head,) = _LEN.unpack(_read_exactly(fd, _LEN.size))
-    head = _read_exactly(fd, n_head)
-    return pickle.loads(head, buffers=[_read_exactly(fd, s) for s in sizes])
+def receive(fd: int, deadline: float | None = None) -> Any:
+    """What `send` wrote on the other end of the pipe (by `deadline`, if given)."""
+    (count,) = _LEN.unpack(_read_exactly(fd, _LEN.size, deadline))
+    raw = _read_exactly(fd, _LEN.size * (count + 1), deadline)
+    *sizes, n_head = struct.unpack(f"<{count + 1}Q", raw)
+    head = _read_exactly(fd, n_head, deadline)
+    return pickle.loads(head, buffers=[_read_exactly(fd, s, deadline) for s in sizes])
 
 
 def panels_of(rows: Sequence[int]) -> frozenset[int]:
@@ -165,6 +185,9 @@ def _serve(sc: Scenario, rows: int, pipes: Sequence[tuple[int, int]]) -> NoRetur
         with contextlib.suppress(BaseException):  # else the parent has gone: none to tell
             send(pipes[mine][1], ("error", f"{type(exc).__name__}: {exc}"))
     finally:
+        for fd in pipes[mine]:  # a parent still writing to it gets EPIPE, not a wait
+            with contextlib.suppress(OSError):
+                os.close(fd)
         for pid in kids:  # the lead reaps its copies (the parent kills the group)
             with contextlib.suppress(ChildProcessError):
                 os.waitpid(pid, 0)
@@ -177,13 +200,15 @@ class ReportWorkers:
 
     Start them before the run (`start`), hand them the trajectory as soon as it
     exists (`take`) and the metrics (`finish`), then `draw(path)` writes
-    report.png. `close()` (or the
-    context manager) kills and reaps whatever is left: no worker outlives it.
+    report.png. `close()` (or the context manager) reaps them, killing what
+    does not exit by itself: no worker outlives it. The parent waits at most
+    PATIENCE s on a worker before drawing the report itself.
     """
 
-    def __init__(self, sc: Scenario, rows: int = 4) -> None:
+    def __init__(self, sc: Scenario, rows: int = 4, patience: float = PATIENCE) -> None:
         self.sc = sc
         self.rows = rows
+        self.patience = patience
         self._pid: int | None = None
         self._fds: list[tuple[int, int]] = []  # per band: to it, from it
         self._taken: Trajectory | None = None
@@ -199,14 +224,19 @@ class ReportWorkers:
                 theirs.append((to_r, from_w))
                 self._fds.append((to_w, from_r))
             pid = os.fork()
-            if pid == 0:
-                os.setpgid(0, 0)  # close() kills the lead and its copies together
-                for fds in self._fds:
-                    for fd in fds:
-                        os.close(fd)
-                _serve(sc, rows, theirs)
+            if pid == 0:  # the lead worker: whatever happens, it never returns from here
+                try:
+                    # Ctrl-C is the parent's to handle: it closes the workers
+                    signal.signal(signal.SIGINT, signal.SIG_IGN)
+                    os.setpgid(0, 0)  # close() kills the lead and its copies together
+                    for fds in self._fds:
+                        for fd in fds:
+                            os.close(fd)
+                    _serve(sc, rows, theirs)
+                finally:
+                    os._exit(1)
             self._pid = pid
-            # as the child does, whichever runs first (EACCES: the child has done it)
+            # as the child does, whichever runs first: both calls succeed
             with contextlib.suppress(PermissionError, ProcessLookupError):
                 os.setpgid(pid, pid)
         except BaseException:
@@ -218,7 +248,7 @@ class ReportWorkers:
                     os.close(fd)
 
     @classmethod
-    def start(cls, sc: Scenario, rows: int = 4) -> ReportWorkers | None:
+    def start(cls, sc: Scenario, rows: int = 4, patience: float = PATIENCE) -> ReportWorkers | None:
         """Workers for this scenario's report, or None where they cannot help."""
         if not hasattr(os, "fork") or (os.cpu_count() or 1) < 2:
             return None  # one core: a worker would only take turns with the loop
@@ -227,16 +257,20 @@ class ReportWorkers:
             # through file offsets the forked workers would share: glyphs read
             # amiss, seen as FT_Load_Glyph errors); it also gains no import
             return None
-        return cls(sc, rows)
+        return cls(sc, rows, patience)
 
     def take(self, tr: Trajectory) -> None:
         """Hand every band's worker the trajectory (they draw its panels meanwhile)."""
         if self._taken is not None:
             raise ValueError("take() was called already")
         self._taken = tr
+        deadline = time.monotonic() + self.patience
         for to_w, _ in self._fds:
-            with contextlib.suppress(OSError):  # a dead worker: draw() finds out, falls back
-                send(to_w, tr)
+            try:
+                send(to_w, tr, deadline)
+            except (OSError, WorkerError) as exc:  # a dead or wedged worker: draw() falls back
+                self._failed = exc
+                return
 
     def finish(self, metrics: Mapping[str, Any] | None, latency: Mapping[str, Any] | None) -> None:
         """Hand every worker the metrics (and a run's latency.json): they draw now."""
@@ -248,8 +282,9 @@ class ReportWorkers:
             rows = 5 if latency else 4
             if rows != self.rows or tr.pose.shape[0] == 0 or tr.pose.shape[1] != self.sc.n_robots:
                 raise WorkerError(f"started for {self.rows} rows of {self.sc.n_robots} robots")
+            deadline = time.monotonic() + self.patience
             for to_w, _ in self._fds:
-                send(to_w, (metrics, latency))
+                send(to_w, (metrics, latency), deadline)
         except (WorkerError, OSError) as exc:
             self._failed = exc  # draw() tells it and draws here
 
@@ -263,36 +298,50 @@ class ReportWorkers:
         try:
             if self._failed is not None:
                 raise self._failed
+            deadline = time.monotonic() + self.patience
             bands = []
             for _, from_r in self._fds:
-                reply = receive(from_r)
+                reply = receive(from_r, deadline)
                 if reply[0] != "ok":
                     raise WorkerError(reply[1])
                 bands.append(reply[1:])
             shape, dpi, software = bands[0][0], bands[0][3], bands[0][4]
             image = stack_bands(shape, [(top, rows_) for _, top, rows_, _, _ in bands])
-            return save_png(image, path, dpi, software)
         except (WorkerError, OSError, EOFError, pickle.UnpicklingError) as exc:
             from zenform.outputs.report import write_report
 
+            self.close()  # no copy left drawing on the other core meanwhile
             warn(f"report: drawn in one process (the workers': {exc})")
             return write_report(tr, self.sc, path, *finished)
         finally:
             self.close()
+        return save_png(image, path, dpi, software)
 
-    def close(self) -> None:
-        """Kill and reap the workers (a report not drawn is simply not wanted)."""
+    def close(self, grace: float = 2.0) -> None:
+        """Reap the workers: they exit by themselves once their pipes close (the
+        lead after reaping its copies); whatever is left after `grace` s is killed."""
         for fds in self._fds:
             for fd in fds:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._fds = []
-        if self._pid is not None:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(self._pid, signal.SIGKILL)  # done or not, nothing more is wanted
-            with contextlib.suppress(ChildProcessError):
-                os.waitpid(self._pid, 0)
-            self._pid = None
+        if self._pid is None:
+            return
+        pid, self._pid = self._pid, None
+        end = time.monotonic() + grace
+        try:
+            while os.waitpid(pid, os.WNOHANG) == (0, 0):
+                if time.monotonic() > end:
+                    break
+                time.sleep(0.005)
+            else:
+                return  # it exited by itself and is reaped
+        except ChildProcessError:
+            return  # reaped already
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pid, signal.SIGKILL)  # a worker that would not stop
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, 0)
 
     def __enter__(self) -> ReportWorkers:
         return self

@@ -483,7 +483,8 @@ class Report:
         self.n = sc.n_robots if n is None else n
         self.rows = rows
         self.k: int | None = None
-        self.fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
+        # white whatever a matplotlibrc says: report workers stack bands on it (drawing.py)
+        self.fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI, facecolor="white")
         FigureCanvasAgg(self.fig)
         grid = dict(GRID)
         grid["top"] = 1.0 - (1.0 - GRID["top"]) * 4 / rows  # the suptitle keeps its height

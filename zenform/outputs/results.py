@@ -7,6 +7,7 @@ scenario can be compared file by file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -141,6 +142,9 @@ def write_results(
     except BaseException:
         if workers is not None:
             workers.close()
+        if saving is None and save_trajectory:  # the metrics failed before it started
+            with contextlib.suppress(Exception):
+                tr.save(out / "trajectory.npz")  # the recorded data is never lost
         if saving is not None:
             saving.join(reraise=False)  # this error is the one to tell
         raise
