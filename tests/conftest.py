@@ -63,3 +63,12 @@ def finish_run(p: subprocess.Popen[bytes], timeout: float) -> tuple[int, str]:
         out, _ = p.communicate(timeout=10)
         pytest.fail(f"zenform run did not finish in {timeout} s:\n{out.decode()[-3000:]}")
     return p.returncode, out.decode()
+
+
+def pid_running(pid: int) -> bool:
+    """True while pid runs (a zombie counts as gone: it runs no code)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

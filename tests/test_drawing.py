@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import ROOT, small_raw
 from zenform.config.scenario import dump_scenario, parse_scenario
 from zenform.law.simulate import simulate
 from zenform.outputs.drawing import (
@@ -28,8 +29,6 @@ from zenform.outputs.drawing import (
     stack_bands,
 )
 from zenform.outputs.metrics import compute_metrics
-
-ROOT = Path(__file__).resolve().parent.parent
 
 # A fresh interpreter: the scenario at argv[1] run, then its report drawn by
 # workers into argv[2]. argv[3] "kill": the workers are killed before drawing;
@@ -65,18 +64,7 @@ CHILD = textwrap.dedent(
 
 
 def tiny_scenario(tmp_path: Path) -> Path:
-    raw = {
-        "scenario": {"name": "tiny", "duration": 6.0, "dt": 0.02, "seed": 3},
-        "control": {"c1": 0.1, "c2": 0.5, "t_u": 1.0},
-        "leader": {"pose": [0.0, 0.0, 0.0], "segments": [{"duration": 6.0, "v": 0.2, "w": 0.1}]},
-        "robots": {
-            "radius": 0.3,
-            "range": 1.2,
-            "displacements": [[0.0, 1.5], [0.0, -1.5], [-1.5, 0.0]],
-            "poses": [[-3.0, 1.0, 0.0], [-3.0, -1.0, 0.5], [-4.0, 0.0, -1.0]],
-        },
-        "obstacles": [{"position": [-1.5, 0.0], "radius": 0.3, "range": 1.2}],
-    }
+    raw = small_raw(n=3, duration=6.0, dt=0.02, obstacles=[[-2.0, 0.0]])
     path = tmp_path / "tiny.toml"
     path.write_text(dump_scenario(parse_scenario(raw)))
     return path
@@ -113,20 +101,16 @@ def test_workers_write_the_one_process_report_byte_for_byte(tmp_path):
     assert drawn == one_process_png(scenario, tmp_path / "one.png")
 
 
-def test_dead_workers_fall_back_to_the_same_report_and_say_so(tmp_path):
+@pytest.mark.parametrize(
+    ("mode", "why"),
+    [("kill", "Broken pipe"), ("stop", "no answer in time")],  # dead; stopped, given up on
+)
+def test_failed_workers_fall_back_to_the_same_report_and_say_so(tmp_path, mode, why):
     scenario = tiny_scenario(tmp_path)
-    told = run_child(scenario, tmp_path / "run", "kill")
-    assert len(told["warnings"]) == 1 and "drawn in one process" in told["warnings"][0]
-    assert not told["left"]
-    drawn = (tmp_path / "run" / "report.png").read_bytes()
-    assert drawn == one_process_png(scenario, tmp_path / "one.png")
-
-
-def test_stopped_workers_are_given_up_on_and_killed(tmp_path):
-    scenario = tiny_scenario(tmp_path)
-    told = run_child(scenario, tmp_path / "run", "stop")
-    assert len(told["warnings"]) == 1 and "no answer in time" in told["warnings"][0]
-    assert not told["left"]  # killed and reaped although stopped
+    told = run_child(scenario, tmp_path / "run", mode)
+    assert len(told["warnings"]) == 1, told
+    assert "drawn in one process" in told["warnings"][0] and why in told["warnings"][0]
+    assert not told["left"]  # killed and reaped, stopped or not
     drawn = (tmp_path / "run" / "report.png").read_bytes()
     assert drawn == one_process_png(scenario, tmp_path / "one.png")
 

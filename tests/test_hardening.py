@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from tests.conftest import ROOT, small_raw
+from tests.conftest import ROOT, pid_running, small_raw
 
 
 def _scenario(tmp_path: Path, n: int = 2, duration: float = 5.0, **extra: object) -> Path:
@@ -145,15 +145,6 @@ def _wait_for_pids(out: Path, timeout: float = 30.0) -> dict[str, int]:
     pytest.fail(f"no {out / 'pids.json'} after {timeout} s")
 
 
-def _alive(pid: int) -> bool:
-    """True while pid runs (a zombie counts as gone: it runs no code)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def _kill_pids(pids: dict[str, int]) -> None:
     for pid in pids.values():
         with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -249,15 +240,15 @@ def test_sigkill_of_the_launcher_leaves_no_child_running(tmp_path: Path) -> None
         pids = _wait_for_pids(out)
         assert set(pids) == {"worldsim", "leader", "agent-0", "agent-1"}
         time.sleep(2.0)  # the run under way
-        assert all(_alive(pid) for pid in pids.values())
+        assert all(pid_running(pid) for pid in pids.values())
         os.kill(p.pid, signal.SIGKILL)  # the launcher only: no chance to stop its children
         p.communicate(timeout=10)
         # the parent-death SIGTERM starts each child's orderly wind-down: worldsim
         # may take its stop grace (20 s, zenform.nodes.runloop.serve) to write results
         deadline = time.monotonic() + 40.0
-        while any(_alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
+        while any(pid_running(pid) for pid in pids.values()) and time.monotonic() < deadline:
             time.sleep(0.1)
-        alive = {name: pid for name, pid in pids.items() if _alive(pid)}
+        alive = {name: pid for name, pid in pids.items() if pid_running(pid)}
         assert not alive, f"children outlived their launcher by 40 s: {_what_they_do(alive, out)}"
     finally:
         _kill_pids(pids)

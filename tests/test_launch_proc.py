@@ -14,7 +14,7 @@ import pytest
 
 from launch.cli import build_parser
 from launch.proc import NODE_NICE, Child, autogroup_nice, may_take_nice
-from tests.conftest import ROOT
+from tests.conftest import ROOT, pid_running
 from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
 
 _REPORT = (
@@ -181,14 +181,6 @@ time.sleep(60)
 """
 
 
-def _running(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal: Linux")
 def test_a_node_whose_stop_hangs_is_gone_soon_after_its_launcher_dies():
     launcher = subprocess.Popen(
@@ -202,12 +194,12 @@ def test_a_node_whose_stop_hangs_is_gone_soon_after_its_launcher_dies():
         launcher.kill()  # SIGKILL: the node's SIGTERM comes, and is ignored
         launcher.wait(timeout=10)
         deadline = time.monotonic() + 15.0
-        while _running(pid) and time.monotonic() < deadline:
+        while pid_running(pid) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not _running(pid), "the node outlived its launcher by 15 s"
+        assert not pid_running(pid), "the node outlived its launcher by 15 s"
     finally:
         launcher.kill()
-        if pid and _running(pid):
+        if pid and pid_running(pid):
             os.kill(pid, signal.SIGKILL)
 
 

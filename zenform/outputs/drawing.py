@@ -200,7 +200,7 @@ class ReportWorkers:
 
     Start them before the run (`start`), hand them the trajectory as soon as it
     exists (`take`) and the metrics (`finish`), then `draw(path)` writes
-    report.png. `close()` (or the context manager) reaps them, killing what
+    report.png. `close()` reaps them, killing what
     does not exit by itself: no worker outlives it. The parent waits at most
     PATIENCE s on a worker before drawing the report itself.
     """
@@ -342,9 +342,3 @@ class ReportWorkers:
             os.killpg(pid, signal.SIGKILL)  # a worker that would not stop
         with contextlib.suppress(ChildProcessError):
             os.waitpid(pid, 0)
-
-    def __enter__(self) -> ReportWorkers:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
