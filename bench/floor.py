@@ -92,6 +92,7 @@ LATENCY_SKIP = 0.5  # s of latencies dropped at the window's start (loops settli
 TAIL = 0.3  # s every process runs past the window, so the parent samples it alive
 WARMUP = 2.0  # s between "everyone connected" and wall0 (declarations propagate)
 KIND_POSE, KIND_CMD, KIND_ODOM = 1, 2, 8  # the message type field, as in zenform's wire
+KIND_LEADER, KIND_CLOCK = 3, 4
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 # The Zenoh runtime zenform's node processes run with, copied because the floor
 # never imports zenform: zenform/transport/zenoh_bus.py ONE_THREAD_RUNTIME
@@ -385,6 +386,198 @@ def role_agent(a: argparse.Namespace) -> None:
         )
 
 
+# ----------------------------------------------------------------------------- lockstep
+
+
+def _lockstep_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    # zenform's lockstep settings (launch/main.py): lossless, and sent at once
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
+    )
+
+
+def wait_set(i: int, n: int, interest: bool, reach: float) -> list[int]:
+    """The robots whose step-k pose agent i waits for: every other robot, or with
+    interest those within `reach` on the (static) ring, as zenform's _wait_set."""
+    xi, yi, _ = position(i, n)
+    out = []
+    for j in range(n):
+        xj, yj, _ = position(j, n)
+        if j != i and (not interest or math.hypot(xj - xi, yj - yi) < reach):
+            out.append(j)
+    return out
+
+
+def role_world_lockstep(a: argparse.Namespace) -> None:
+    """Step k: every robot's odometry and the clock out; step k + 1 once every
+    command and the leader's state of step k are in (zenform's _lockstep_advance)."""
+    n, dt = a.n, 1.0 / a.hz
+    lock = threading.Lock()
+    got: dict[int, int] = {}  # step → commands and leader states in
+    advanced = threading.Event()
+    state = {"k": 0, "stop": math.inf, "steps": 0, "t_first": 0.0, "t_last": 0.0}
+
+    with zenoh.open(_client_config(a.endpoint)) as session:
+        pubs = [_lockstep_publisher(session, f"{a.ns}/robot/{i}/odom") for i in range(n)]
+        clock_pub = _lockstep_publisher(session, f"{a.ns}/world/clock")
+        poses = [position(i, n) for i in range(n)]
+
+        def publish(k: int) -> None:
+            now = time.time()
+            for i, pub in enumerate(pubs):
+                x, y, th = poses[i]
+                pub.put(msgpack.packb([1, KIND_ODOM, i, k, k * dt, now, x, y, th]))
+            clock_pub.put(msgpack.packb([1, KIND_CLOCK, -1, k, k * dt, now, True]))
+
+        def on_in(sample: zenoh.Sample) -> None:
+            msg = msgpack.unpackb(sample.payload.to_bytes())
+            with lock:
+                k = state["k"]
+                if msg[3] != k:
+                    return
+                got[k] = got.get(k, 0) + 1
+                if got[k] < n + 1:  # n commands and the leader's state
+                    return
+                del got[k]
+                now = time.time()
+                if now >= state["stop"]:
+                    advanced.set()
+                    return
+                if state["steps"] == 0:
+                    state["t_first"] = now
+                state["steps"] += 1
+                state["t_last"] = now
+                state["k"] = k + 1
+                publish(k + 1)
+
+        subs = [
+            session.declare_subscriber(f"{a.ns}/robot/*/cmd", on_in),
+            session.declare_subscriber(f"{a.ns}/leader/state", on_in),
+        ]
+        _ready(a.dir, "world")
+        wall0 = _wait_go(a.go_timeout)
+        state["stop"] = wall0 + a.duration
+        _sleep_until(wall0)
+        with lock:
+            publish(0)
+        advanced.wait(a.duration + TAIL)
+        _sleep_until(wall0 + a.duration + TAIL)
+        for s in subs:
+            s.undeclare()
+        span = state["t_last"] - state["t_first"]
+        _write_json(
+            a.dir / "world.json",
+            {"steps": state["steps"], "span": span, "ticks": state["steps"], "missed": 0},
+        )
+
+
+def role_leader_lockstep(a: argparse.Namespace) -> None:
+    """On the clock of step k, the leader's state of step k (zenform's leader node)."""
+    with zenoh.open(_client_config(a.endpoint)) as session:
+        pub = _lockstep_publisher(session, f"{a.ns}/leader/state")
+
+        def on_clock(sample: zenoh.Sample) -> None:
+            k = msgpack.unpackb(sample.payload.to_bytes())[3]
+            pub.put(msgpack.packb([1, KIND_LEADER, -1, k, k * 0.01, time.time(), 0.0, 0.0, 0.0]))
+
+        sub = session.declare_subscriber(f"{a.ns}/world/clock", on_clock)
+        _ready(a.dir, "leader")
+        wall0 = _wait_go(a.go_timeout)
+        _sleep_until(wall0 + a.duration + TAIL)
+        sub.undeclare()
+
+
+def role_agent_lockstep(a: argparse.Namespace) -> None:
+    """On odometry k: the own pose of step k out; once the waited-for neighbours'
+    poses and the leader's state of step k are in, the command of step k out.
+
+    Where the work runs: as zenform's nodes, in the agent's own thread, woken by
+    the subscriber callbacks through an Event (the default); or with
+    `--in-callback` in the callback itself, no thread hop."""
+    i, n = a.i, a.n
+    x, y, th = position(i, n)
+    waited = set(wait_set(i, n, a.interest, a.reach))
+    need = len(waited) + 1  # the neighbours' poses and the leader's state
+    lock = threading.Lock()
+    inbox: deque[bytes] = deque()
+    woken = threading.Event()
+    heard: dict[int, int] = {}  # step → poses and leader states of that step in
+    st = {"odom": -1, "done": -1, "t_sense": 0.0, "steps": 0, "poses": 0}
+
+    with zenoh.open(_client_config(a.endpoint)) as session:
+        cx, cy = cell_of(x, y, a.cell)
+        pose_key = (
+            f"{a.ns}/cell/{cx}/{cy}/robot/{i}/pose" if a.interest else f"{a.ns}/robot/{i}/pose"
+        )
+        pose_pub = _lockstep_publisher(session, pose_key)
+        cmd_pub = _lockstep_publisher(session, f"{a.ns}/robot/{i}/cmd")
+
+        def handle(raw: bytes) -> None:
+            msg = msgpack.unpackb(raw)
+            kind, k = msg[1], msg[3]
+            if kind == KIND_ODOM:
+                st["odom"], st["t_sense"] = k, msg[5]
+                pose_pub.put(msgpack.packb([1, KIND_POSE, i, k, k * 0.01, time.time(), x, y, th]))
+            elif kind == KIND_POSE:
+                if msg[2] == i:
+                    return
+                st["poses"] += 1
+                if msg[2] in waited:
+                    heard[k] = heard.get(k, 0) + 1
+            elif kind == KIND_LEADER:
+                heard[k] = heard.get(k, 0) + 1
+            k = st["odom"]
+            if k > st["done"] and heard.get(k, 0) >= need:
+                del heard[k]
+                st["done"] = k
+                st["steps"] += 1
+                cmd = [1, KIND_CMD, i, k, k * 0.01, time.time(), 0.0, 0.0, st["t_sense"]]
+                cmd_pub.put(msgpack.packb(cmd))
+
+        def on_in(sample: zenoh.Sample) -> None:
+            if a.in_callback:
+                with lock:
+                    handle(sample.payload.to_bytes())
+            else:
+                inbox.append(sample.payload.to_bytes())
+                woken.set()
+
+        keys = [f"{a.ns}/robot/{i}/odom", f"{a.ns}/leader/state"]
+        if a.interest:
+            keys += [
+                f"{a.ns}/cell/{ccx}/{ccy}/robot/*/pose"
+                for ccx, ccy in cells_in_reach(x, y, a.cell, a.reach)
+            ]
+        else:
+            keys.append(f"{a.ns}/robot/*/pose")
+        subs = [session.declare_subscriber(key, on_in) for key in keys]
+        _ready(a.dir, f"agent-{i}")
+        wall0 = _wait_go(a.go_timeout)
+        end = wall0 + a.duration + TAIL
+        while time.time() < end:
+            if a.in_callback:
+                time.sleep(0.05)
+                continue
+            woken.wait(0.05)
+            woken.clear()
+            while inbox:
+                handle(inbox.popleft())
+        for s in subs:
+            s.undeclare()
+        _write_json(
+            a.dir / f"agent-{i}.json",
+            {
+                "ticks": st["steps"],
+                "missed": 0,
+                "neighbour_poses": st["poses"],
+                "all_poses": st["poses"],
+                "odoms": st["steps"],
+                "subscriptions": len(subs) - 2,
+                "waited": len(waited),
+            },
+        )
+
+
 # ----------------------------------------------------------------------------- parent
 
 
@@ -460,6 +653,8 @@ def run_floor(
     odom_trigger: bool = False,
     nice: int = NODE_NICE,
     one_thread: bool = True,
+    lockstep: bool = False,
+    in_callback: bool = False,
 ) -> dict[str, float]:
     """One floor run: router, world and n agents for `duration` s at `hz`; the world
     and the agents at `nice` and, with `one_thread`, one Zenoh runtime thread each.
@@ -468,6 +663,9 @@ def run_floor(
     cpu_total_pct (all processes incl. the router, % of one core), rss_agent_mb_median
     / _max, poses_per_agent_tick (neighbour poses), msgs_per_s (pose deliveries incl.
     an agent's own echo, per s), and details (see the end of this function).
+    With `lockstep`, the world steps as fast as the commands come back (zenform's
+    lockstep; a leader process too) and steps_per_s is the row's figure; with
+    `in_callback` the lockstep agents work in their subscriber callbacks.
     """
     import numpy as np  # the parent only: the measured processes stay minimal
 
@@ -516,11 +714,15 @@ def run_floor(
             until = time.time() + ready_timeout
             start("router", ["--role", "router"])
             wait_ready(["router"], until)  # clients fail at once without their router
-            start("world", ["--role", "world"])
+            ls = "-lockstep" if lockstep else ""
+            start("world", ["--role", f"world{ls}"])
+            if lockstep:
+                start("leader", ["--role", "leader-lockstep"])
             agents = [f"agent-{i}" for i in range(n)]
             for i in range(n):
                 flags = ["--interest"] * interest + ["--odom-trigger"] * odom_trigger
-                start(agents[i], ["--role", "agent", "--i", str(i), *flags])
+                flags += ["--in-callback"] * in_callback
+                start(agents[i], ["--role", f"agent{ls}", "--i", str(i), *flags])
             wait_ready(list(procs), until)
             world_nice = os.getpriority(os.PRIO_PROCESS, procs["world"].pid)
 
@@ -561,7 +763,7 @@ def run_floor(
         c0, c1 = cpu0.get(m), cpu1.get(m)
         if c0 is not None and c1 is not None:
             cpu_pct[m] = 100.0 * (c1 - c0) / CLK_TCK / (w1 - w0)
-    lat = np.asarray(results["world"]["lat_ms"], dtype=float)
+    lat = np.asarray(results["world"].get("lat_ms", []), dtype=float)  # none in lockstep
     ag = [results[m] for m in agents]
     ticks = sum(r["ticks"] for r in ag)
     nan = float("nan")
@@ -593,12 +795,19 @@ def run_floor(
         "agent_ticks": float(ticks),
         "world_missed_pct": 100.0 * results["world"]["missed"] / max(1, results["world"]["ticks"]),
         "odom_per_agent_tick": sum(r["odoms"] for r in ag) / max(1, ticks),
-        "cmds_per_s": results["world"]["cmds"] / duration,
+        "cmds_per_s": results["world"].get("cmds", 0) / duration,
         "pose_subscriptions_mean": sum(r["subscriptions"] for r in ag) / n,
         "cpu_router_pct": cpu_pct.get("router", nan),
         "cpu_world_pct": cpu_pct.get("world", nan),
         "cpu_agent_pct_median": med([v for m, v in cpu_pct.items() if m.startswith("agent-")]),
         "rust_backtrace": float(bool(cenv.get("RUST_BACKTRACE", "0") not in ("", "0"))),
+        "lockstep": float(lockstep),
+        "in_callback": float(in_callback),
+        # lockstep: steps over the wall time between the first and the last
+        "steps_per_s": results["world"]["steps"] / results["world"]["span"]
+        if lockstep and results["world"].get("span", 0.0) > 0.0
+        else nan,
+        "waited_per_agent": sum(r.get("waited", 0) for r in ag) / n,
     }
 
 
@@ -612,7 +821,7 @@ def print_table(rows: list[tuple[str, dict[str, float]]], rust_backtrace: str) -
     t = Table(title=f"floor: bare zenoh-python, RUST_BACKTRACE {rust_backtrace}")
     for col in ("case", "N", "Hz", "p50 ms", "p99 ms", "max ms", "missed %", "CPU % total"):
         t.add_column(col, justify="right")
-    for col in ("RSS MB agent med (max)", "poses/agent/tick", "msgs/s"):
+    for col in ("RSS MB agent med (max)", "poses/agent/tick", "msgs/s", "steps/s"):
         t.add_column(col, justify="right")
     for case, r in rows:
         t.add_row(
@@ -627,6 +836,7 @@ def print_table(rows: list[tuple[str, dict[str, float]]], rust_backtrace: str) -
             f"{r['rss_agent_mb_median']:.1f} ({r['rss_agent_mb_max']:.1f})",
             f"{r['poses_per_agent_tick']:.2f}",
             f"{r['msgs_per_s']:.0f}",
+            "—" if math.isnan(r["steps_per_s"]) else f"{r['steps_per_s']:.0f}",
         )
     # a pipe or a log file gets the whole table rather than 80 columns
     Console(width=None if sys.stdout.isatty() else 150).print(t)
@@ -644,6 +854,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reach", type=float, default=3.2, help="interest radius, m (3.2)")
     p.add_argument(
         "--odom-trigger", action="store_true", help="agents act on their odometry's arrival"
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="lockstep: the world steps once every command is in (zenform's --run-mode "
+        "lockstep); the table's figure is steps/s",
+    )
+    p.add_argument(
+        "--in-callback",
+        action="store_true",
+        help="lockstep agents work in their subscriber callbacks, not their own thread",
     )
     p.add_argument(
         "--no-rust-backtrace",
@@ -665,7 +886,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     # the children's own arguments (internal)
     hidden = argparse.SUPPRESS
-    p.add_argument("--role", choices=["router", "world", "agent"], default=None, help=hidden)
+    roles = ["router", "world", "agent", "world-lockstep", "leader-lockstep", "agent-lockstep"]
+    p.add_argument("--role", choices=roles, default=None, help=hidden)
     p.add_argument("--i", type=int, default=0, help=hidden)
     p.add_argument("--dir", type=Path, default=None, help=hidden)
     p.add_argument("--endpoint", default="", help=hidden)
@@ -675,12 +897,15 @@ def main(argv: list[str] | None = None) -> int:
 
     if a.role is not None:
         zenoh.init_log_from_env_or("error")
-        roles: dict[str, Callable[[argparse.Namespace], None]] = {
+        run: dict[str, Callable[[argparse.Namespace], None]] = {
             "router": role_router,
             "world": role_world,
             "agent": role_agent,
+            "world-lockstep": role_world_lockstep,
+            "leader-lockstep": role_leader_lockstep,
+            "agent-lockstep": role_agent_lockstep,
         }
-        roles[a.role](a)
+        run[a.role](a)
         return 0
 
     env = child_env(None, rust_backtrace=False if a.no_rust_backtrace else None)
@@ -699,8 +924,12 @@ def main(argv: list[str] | None = None) -> int:
             odom_trigger=a.odom_trigger,
             nice=a.nice,
             one_thread=not a.default_runtime,
+            lockstep=a.lockstep,
+            in_callback=a.in_callback,
         )
         trig = ", odom" if a.odom_trigger else ""
+        trig += ", lockstep" if a.lockstep else ""
+        trig += " in callbacks" if a.in_callback else ""
         rows.append(("interest" + trig if interest else "all-to-all" + trig, r))
     print_table(rows, f"= {rb}" if rb is not None else "unset")
     if a.json is not None:

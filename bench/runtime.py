@@ -78,6 +78,7 @@ REALTIME_GOALS: dict[tuple[int, float], tuple[float, float, float | None]] = {
 GOAL_STEPS_PER_S = 250.0
 GOAL_RSS_MB = 50.0
 GOAL_N = 15
+FLOOR_LOCKSTEP_S = 8.0  # wall s of a floor lockstep row (it steps as fast as it can)
 
 err = Console(stderr=True)
 
@@ -132,7 +133,9 @@ class Case:
     rate: float | None  # Hz (realtime); None in lockstep
     dt: float
     duration: float  # s of simulation
-    trigger: str = "timer"  # realtime agents: on their own timer, or on their odometry
+    # realtime agents: on their own timer ("timer"), or on their odometry ("odom");
+    # lockstep floor agents: in their own thread ("thread"), or in callbacks ("callback")
+    trigger: str = "timer"
     interest: bool = True
     # zenform's publications: "batch" (Zenoh may batch, the launcher's realtime
     # default) or "express" (each sent at once: --no-batch)
@@ -155,6 +158,9 @@ class Case:
             return "lockstep in-memory"
         if self.transport.startswith("floor"):
             pattern = "interest" if self.transport == "floor" else "all-to-all"
+            if self.mode == "lockstep":
+                where = "agent thread" if self.trigger == "thread" else "in callbacks"
+                return f"floor, lockstep, {pattern}, {where}"
             return f"floor, {pattern}, {self.trigger}"
         if self.mode == "realtime":
             pattern = "interest" if self.interest else "all-to-all"
@@ -512,18 +518,22 @@ def run_floor_case(case: Case) -> Row:
     import floor  # bench/ is on sys.path: this script's own folder
 
     row = Row(case)
-    assert case.rate is not None
+    lockstep = case.mode == "lockstep"
     try:
         r = floor.run_floor(
             case.n,
-            case.rate,
-            case.duration,
+            1.0 / case.dt,
+            FLOOR_LOCKSTEP_S if lockstep else case.duration,
             interest=case.transport == "floor",
             odom_trigger=case.trigger == "odom",
+            lockstep=lockstep,
+            in_callback=case.trigger == "callback",
         )
     except Exception as exc:  # a failed floor run is a row that says why
         row.reason = f"{type(exc).__name__}: {exc}"
         return row
+    if lockstep:
+        row.steps_per_s = r["steps_per_s"]
     row.sense_act_ms = {"p50": r["p50_ms"], "p99": r["p99_ms"], "max": r["max_ms"]}
     row.missed_pct, row.cpu_total = r["missed_pct"], r["cpu_total_pct"]
     row.cpu_agent_median = r.get("cpu_agent_pct_median")
@@ -621,6 +631,9 @@ steps/s: lockstep steps / (run_finished − run_started) wall s.
 floor: bench/floor.py, the same processes and messages in bare zenoh-python with a minimal agent
   (interest: zenform's cell keys; odom/timer: the agents' trigger), run right after the zenform
   row it follows, so the two compare on the same machine state.
+  Floor lockstep rows (world, leader, agents, each step's odometry → poses → commands
+  chain, lossless and express as zenform's lockstep): "agent thread" wakes the agent's own
+  thread per message as zenform's nodes do, "in callbacks" works in the subscriber callbacks.
 Goals: N=15 at 100 Hz p99 ≤ 5 ms, < 0.1 % missed, total CPU ≤ 100 %; N=30 at 100 Hz p99 ≤ 10 ms,
   < 1 % missed; N=50 at 50 Hz p99 ≤ 20 ms, < 1 % missed; lockstep (Zenoh) N=15 ≥ 250 steps/s;
   RSS ≤ 50 MB for every agent process (checked on the max column).
@@ -689,6 +702,9 @@ def main() -> int:
                     cases.append(Case(n, "realtime", "floor-all", r, 1.0 / r, duration, trig))
     for n in [] if args.no_lockstep else lock_ns:
         cases.append(Case(n, "lockstep", "zenoh", None, 0.01, steps * 0.01))
+        if not args.no_floor:  # the floor's lockstep: its agents as zenform's, then in callbacks
+            for where in ("thread", "callback"):
+                cases.append(Case(n, "lockstep", "floor", None, 0.01, steps * 0.01, where))
         if not args.no_memory:
             cases.append(Case(n, "lockstep", "memory", None, 0.01, steps * 0.01))
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())

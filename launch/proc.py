@@ -84,8 +84,11 @@ def die_with_parent(nice: int = 0) -> Callable[[], None] | None:
     run stop_children) would leave them all running: the kernel's parent-death
     signal stops them instead, and SIGTERM lets worldsim write what it recorded.
     The signal follows the *thread* that started the child: the launcher and the
-    sweep start children from their main thread. A nonzero `nice` also sets the
-    child's priority (raise_priority). None off Linux.
+    sweep start children from their main thread. It can come more than once:
+    when that thread is gone while others of the launcher live on, the kernel
+    hands the child to one of them and signals it again when that one dies
+    (zenform.nodes.program.stop_on_signals takes every repeat). A nonzero `nice`
+    also sets the child's priority (raise_priority). None off Linux.
     """
     if not sys.platform.startswith("linux"):
         return None

@@ -207,3 +207,33 @@ def test_a_node_started_by_hand_does_not_watch_its_parent():
     from zenform.nodes.program import watch_parent
 
     assert not watch_parent(1.0)  # pytest was not started with a parent-death signal
+
+
+# A signal that lands while the main thread holds the stop Event's lock: what a
+# repeated parent-death signal did inside the handler's own stop.set() (the
+# launcher's threads die one by one, and each death signals the node again).
+_SIGNAL_IN_THE_LOCK = """
+import signal, time
+from zenform.nodes.program import stop_on_signals
+stop = stop_on_signals(deadline=60.0)
+with stop._cond:  # as Event.set / Event.wait hold it
+    signal.raise_signal(signal.SIGTERM)
+    signal.raise_signal(signal.SIGTERM)
+assert stop.wait(5.0), "stop was never set"
+signal.raise_signal(signal.SIGTERM)  # a repeat afterwards changes nothing
+try:
+    signal.raise_signal(signal.SIGINT)  # a SIGINT after the first signal exits at once
+except KeyboardInterrupt:
+    print("stopped", flush=True)
+"""
+
+
+def test_a_stop_signal_inside_the_stop_events_lock_does_not_hang():
+    out = subprocess.run(
+        [sys.executable, "-c", _SIGNAL_IN_THE_LOCK],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=30,
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "stopped", out.stderr

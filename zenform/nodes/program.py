@@ -10,6 +10,7 @@ Zenoh flags (and `--secure`), and runs a node's start/serve/close skeleton.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import logging
 import os
@@ -178,14 +179,33 @@ _PR_GET_PDEATHSIG = 2
 
 def stop_on_signals(deadline: float = STOP_DEADLINE) -> threading.Event:
     """An Event set by SIGINT or SIGTERM (a second SIGINT exits at once); and,
-    in a process started with a parent-death signal, watch_parent(deadline)."""
+    in a process started with a parent-death signal, watch_parent(deadline).
+
+    The handler takes no lock: it runs in the main thread between two bytecodes,
+    also inside an earlier call of itself or inside the Event's own methods
+    (the launcher's stop.wait()), where Event.set would wait forever for the
+    lock its own thread holds. A SIGKILLed launcher's parent-death signal
+    comes once per launcher thread that dies (the kernel hands the child to
+    the next live one and signals it again), and such a repeat deadlocked
+    nodes that way (tests/test_launch_proc.py). So the handler only writes to
+    a pipe, and a thread sets the Event."""
     stop = threading.Event()
+    seen: list[int] = []  # list.append takes no lock
+    r, w = os.pipe()
+    os.set_blocking(w, False)
 
     def handler(signum: int, frame: object) -> None:
-        if stop.is_set() and signum == signal.SIGINT:
+        if seen and signum == signal.SIGINT:
             raise KeyboardInterrupt
+        seen.append(signum)
+        with contextlib.suppress(OSError):  # full: a byte is waiting already
+            os.write(w, b"s")
+
+    def waker() -> None:
+        os.read(r, 1)
         stop.set()
 
+    threading.Thread(target=waker, name="stop-signal", daemon=True).start()
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     watch_parent(deadline)
@@ -195,11 +215,13 @@ def stop_on_signals(deadline: float = STOP_DEADLINE) -> threading.Event:
 def watch_parent(deadline: float) -> bool:
     """A node the launcher started with a parent-death signal (launch/proc.py)
     is gone within `deadline` s of the launcher's death, even if its orderly stop
-    hangs: the signal's handler runs only when the main thread gets back to
-    Python, and a SIGKILLed launcher's children were seen still waiting in a
-    futex 40 s on (tests/test_hardening.py). A thread sees the parent change and
-    ends the process then; what worldsim recorded is on disk (`zenform report`
-    rebuilds the results). Returns whether it watches (Linux, signal set)."""
+    hangs: a backstop. The hang CI saw (a SIGKILLed launcher's children still in
+    a futex 40 s on, tests/test_hardening.py) was the stop handler waiting for a
+    lock its own thread held, fixed in stop_on_signals; this covers whatever
+    else could hang a stop, such as a Python call that never returns to the
+    interpreter. A thread sees the parent change and ends the process then;
+    what worldsim recorded is on disk (`zenform report` rebuilds the results).
+    Returns whether it watches (Linux, signal set)."""
     if not sys.platform.startswith("linux"):
         return False
     sig = ctypes.c_int(0)
