@@ -303,6 +303,9 @@ def test_a_flood_overflowing_the_realtime_rings_is_counted(tmp_path):
 def test_counted_pose_loss_matches_the_injected_loss(tmp_path):
     raw = small_raw(n=4, duration=3.0)
     raw["network"] = {"kinds": {"neighbour_pose": {"loss": 0.2}}}
+    # every pose routed to every agent (interest routes only the near ones:
+    # tests/test_interest.py counts its losses)
+    raw["runtime"] = {"interest": False}
     sc = parse_scenario(raw)
     world, agents, _ = _lockstep(sc, tmp_path)
     lat = json.loads((tmp_path / "latency.json").read_text())

@@ -494,6 +494,44 @@ def test_lockstep_is_seeded_like_realtime() -> None:
         a.deliveries_steps("leader", None, 0.0)
 
 
+def test_a_lockstep_step_gets_its_own_numbers_whoever_came_before() -> None:
+    """Indexed by step, a message's fate does not depend on which earlier
+    messages this receiver heard (spatial interest routes a neighbour's poses
+    only while it is near), Gilbert–Elliott state included; in arrival order
+    it does."""
+    cfg = parse_network(
+        {"delay": 0.03, "jitter": 0.02, "jitter_dist": "uniform", "loss": 0.1,
+         "duplicate": 0.1, "reorder": 0.2, "burst": {"p_enter": 0.1, "p_exit": 0.3}}
+    )  # fmt: skip
+    every = Impairment(cfg, 5, 2)
+    full = [every.deliveries_steps("neighbour_pose", 4, 0.01, k) for k in range(2000)]
+    heard = [k for k in range(2000) if (k // 37) % 3 != 1]  # gaps of 37 steps and more
+    some = Impairment(cfg, 5, 2)
+    assert [some.deliveries_steps("neighbour_pose", 4, 0.01, k) for k in heard] == [
+        full[k] for k in heard
+    ]
+    in_order = Impairment(cfg, 5, 2)
+    assert [in_order.deliveries_steps("neighbour_pose", 4, 0.01) for _ in heard] != [
+        full[k] for k in heard
+    ]
+    # with every message there, step order and arrival order are the same draws
+    seq = Impairment(cfg, 5, 2)
+    assert [seq.deliveries_steps("neighbour_pose", 4, 0.01) for _ in range(2000)] == full
+
+
+def test_max_hold_bounds_every_delay() -> None:
+    p = parse_network({"delay": 0.05, "jitter": 0.02, "jitter_dist": "uniform", "reorder": 0.3})
+    hold = p.max_hold("neighbour_pose")
+    assert hold == pytest.approx(0.05 + 0.02 + 0.02)
+    imp = Impairment(p, 1, 0)
+    delays = [d for _ in range(5000) for d in imp.deliveries("neighbour_pose", 3)]
+    assert max(delays) <= hold and max(delays) > hold - 0.005
+    for dist in ("normal", "exponential", "pareto"):  # no bound
+        assert parse_network({"jitter": 0.01, "jitter_dist": dist}).max_hold("leader") == math.inf
+    links = parse_network({"links": [{"from": 1, "to": 2, "delay": 0.3}]})
+    assert links.max_hold("neighbour_pose") == 0.3 and links.max_hold("leader") == 0.0
+
+
 # --- perfect networks ------------------------------------------------------------------
 
 

@@ -60,7 +60,69 @@ def test_interest_follows_the_scenario() -> None:
     off = parse_scenario({**small_raw(), "runtime": {"interest": False}})
     assert interest_of(off) is None
     delayed = parse_scenario({**small_raw(), "network": {"delay": 0.05}})
-    assert interest_of(delayed) is None  # a delayed pose is not bounded by the margin
+    assert interest_of(delayed) is None  # unlimited bases: how far a late pose is off is unbounded
+
+
+def _impaired(network: dict, v_max: float | None = 2.0):
+    raw = small_raw()
+    if v_max is not None:
+        raw["control"] = {**raw.get("control", {}), "v_max": v_max}
+    return interest_of(parse_scenario({**raw, "network": network}))
+
+
+def test_interest_under_impairment_widens_its_margin_by_the_hold() -> None:
+    base = _impaired({})
+    assert base is not None and base.hold == 0.0
+    pose = {"kinds": {"neighbour_pose": {"delay": 0.1, "jitter": 0.02, "jitter_dist": "uniform"}}}
+    g = _impaired(pose)
+    assert g is not None and g.hold == pytest.approx(0.12)
+    assert g.reach == pytest.approx(base.reach + 2 * 2.0 * 0.12)
+    assert g.wait == pytest.approx(base.wait + 2.0 * 0.12)
+    # losses, duplicates and late commands or leader states move no pose: the margin stays
+    kinds = {"neighbour_pose": {"loss": 0.3, "duplicate": 0.1}, "command": {"delay": 0.2}}
+    lossy = _impaired({"kinds": {**kinds, "leader": {"loss": 0.5, "delay": 0.3}}})
+    assert lossy is not None and lossy.reach == base.reach
+    assert _impaired(pose, v_max=None) is None  # no speed bound
+    normal = {"kinds": {"neighbour_pose": {"delay": 0.1, "jitter": 0.01}}}
+    assert _impaired(normal) is None  # no bound on the hold
+    assert _impaired({"kinds": {"own_pose": {"loss": 0.1}}}) is None  # the own position jumps
+
+
+def test_lockstep_with_interest_equals_without_under_impairment(paper_short, tmp_path):
+    """Bases at 2 m/s, neighbour poses late, jittered, reordered, lost and
+    duplicated: the widened margin keeps interest exact, and each step's
+    impairment draws do not depend on which earlier poses were routed."""
+    net = {
+        "delay": 0.1,
+        "jitter": 0.03,
+        "jitter_dist": "uniform",
+        "loss": 0.2,
+        "duplicate": 0.05,
+        "reorder": 0.1,
+        "burst": {"p_enter": 0.02, "p_exit": 0.5},
+    }
+    raw = {**paper_short, "control": {**paper_short["control"], "v_max": 2.0}}
+    raw["scenario"] = {**raw["scenario"], "duration": 8.0}
+    raw["network"] = {"kinds": {"neighbour_pose": net}}
+    on = parse_scenario(raw)
+    off = parse_scenario({**raw, "runtime": {"interest": False}})
+    assert interest_of(on) is not None
+    with_interest, lat = _lockstep(on, tmp_path / "on")
+    without, lat_off = _lockstep(off, tmp_path / "off")
+    _equal(with_interest, without)
+    assert with_interest.frozen.any()  # robots were inside each other's APF ranges
+    assert lat["in_range_unheard_total"] == 0
+    agents = lat["agents"].values()
+    assert all(a["interest"] for a in agents) and sum(a["redeclares"] for a in agents) > 15
+    # impairment did its work, and a pose lost on a link is lost with or without
+    # interest (the same draws), which counts no loss for steps it did not route
+    assert lat["lost_total"] > 0
+    for i, a in lat["agents"].items():
+        b = lat_off["agents"][i]["lost"]
+        links = [k for k in a["lost"] if "_from_" in k]
+        assert all(a["lost"][k] <= b.get(k, 0) for k in links), (i, a["lost"], b)
+    ages = [a["pose_age_sim_ms"]["p50"] for a in [*agents, *lat_off["agents"].values()]]
+    assert min(ages) >= 100.0
 
 
 def _lockstep(sc, out: Path) -> tuple[Trajectory, dict]:
@@ -100,6 +162,7 @@ def test_lockstep_with_interest_equals_without_and_the_reference(paper_short, tm
     agents = lat["agents"].values()
     assert all(a["interest"] for a in agents)
     assert sum(a["redeclares"] for a in agents) > 15  # cells were handed over as robots moved
+    assert lat["lost_total"] == 0  # a robot out of reach for a while is no loss
 
 
 def test_robots_crossing_many_cells_fast_stay_exact(paper_short, tmp_path):

@@ -50,9 +50,9 @@ def test_realtime_converges_without_collisions(tmp_path):
 
 @pytest.mark.parametrize(
     ("mode", "network", "deferred"),
-    [("realtime", None, True), ("lockstep", None, False), ("realtime", {"delay": 0.05}, False)],
+    [("realtime", None, True), ("lockstep", None, False), ("realtime", {"delay": 0.05}, True)],
 )
-def test_agent_reads_its_inputs_at_its_ticks_only_in_unimpaired_realtime(mode, network, deferred):
+def test_agent_reads_its_inputs_at_its_ticks_in_realtime(mode, network, deferred):
     raw = small_raw(n=3, duration=5.0)
     # the plain pose key (interest: test_interest.py), on its own timer: deferred inputs
     raw["runtime"] = {"interest": False, "trigger": "timer"}
@@ -77,10 +77,14 @@ def test_agent_reads_its_inputs_at_its_ticks_only_in_unimpaired_realtime(mode, n
     # deferred: waiting in the bus until the agent's next poll, not in its inbox
     assert len(agent.inbox) == (0 if deferred else 1)
     agent.poll(0.02)
-    if network:  # held by the injected delay, counted from the stamped arrival
+    if network:  # held by the injected delay, counted from the tick that took it in
         assert 0 not in agent.neighbours
-        clock[0] = 0.1
-        agent.poll(0.1)
+        clock[0] = 0.06
+        agent.poll(0.06)  # 0.02 + 0.05 is more than half a period on
+        assert 0 not in agent.neighbours
+        clock[0] = 0.066
+        agent.poll(0.066)  # within half a period: released at this tick
+        assert agent.neighbours[0].msg.x == 1.0
     assert agent.neighbours[0].msg.x == 1.0
 
 

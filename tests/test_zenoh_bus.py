@@ -75,7 +75,11 @@ def clients(router: str) -> Iterator[Callable[..., ZenohBus]]:
 
 @pytest.fixture
 def pair(clients: Callable[..., ZenohBus]) -> tuple[ZenohBus, ZenohBus]:
-    return clients(), clients()
+    """Two lossless clients: these tests are about routing, and with congestion
+    "drop" a machine too busy to drain Zenoh's queue in time loses a burst of
+    puts (the wildcard test lost some of its four in a `make test`; the drop tests
+    below ask for it)."""
+    return clients(congestion="block"), clients(congestion="block")
 
 
 # ------------------------------------------------------------------ pub/sub

@@ -72,6 +72,16 @@ class LinkParams:
             and (self.reorder == 0.0 or self.reorder_gap == 0.0)
         )
 
+    @property
+    def max_hold(self) -> float:
+        """The longest a copy can be held, s: delay, the jitter's bound (inf for
+        the unbounded "normal", "exponential" and "pareto"), the reorder gap."""
+        jitter = 0.0
+        if self.jitter > 0.0:
+            jitter = self.jitter if self.jitter_dist == "uniform" else math.inf
+        gap = self.reorder_gap if self.reorder > 0.0 else 0.0
+        return self.delay + jitter + gap
+
 
 PERFECT = LinkParams()
 _FIELDS = {f.name for f in fields(LinkParams)}
@@ -150,6 +160,18 @@ class NetworkConfig:
     def is_perfect(self) -> bool:
         """True if every stream into every process is perfect."""
         return all(self.is_perfect_for(r) for r in (None, *self.receivers()))
+
+    def streams(self, kind: str) -> list[LinkParams]:
+        """The parameters of every distinct stream of `kind` into any process."""
+        out = []
+        for r in (None, *self.receivers()):
+            for sender in (None, *self.senders_with_links(r)):
+                out.append(self.params(kind, r, sender))
+        return out
+
+    def max_hold(self, kind: str) -> float:
+        """The longest any message of `kind` can be held (LinkParams.max_hold), s."""
+        return max(p.max_hold for p in self.streams(kind))
 
 
 # --- parsing ------------------------------------------------------------------------

@@ -79,7 +79,7 @@ _N_UNIFORM, _N_NORMAL = 7, 2
 
 
 class _Stream:
-    __slots__ = ("bad", "normals", "p", "pos", "rng", "uniforms")
+    __slots__ = ("bad", "base", "normals", "p", "pos", "rng", "uniforms")
 
     def __init__(self, p: LinkParams, rng: np.random.Generator | None) -> None:
         self.p = p
@@ -87,18 +87,35 @@ class _Stream:
         self.bad = False  # Gilbert–Elliott state; every stream starts good
         self.uniforms: list[list[float]] = []
         self.normals: list[list[float]] = []
-        self.pos = 0
+        self.pos = 0  # in the block
+        self.base = 0  # the index of the block's first message
 
     def draw(self) -> tuple[list[float], list[float]]:
         """The next message's random numbers (drawn in blocks; the sequence is fixed)."""
         if self.pos == len(self.uniforms):
             assert self.rng is not None
+            self.base += len(self.uniforms)
             self.uniforms = self.rng.random((_BLOCK, _N_UNIFORM)).tolist()
             self.normals = self.rng.standard_normal((_BLOCK, _N_NORMAL)).tolist()
             self.pos = 0
         k = self.pos
         self.pos += 1
         return self.uniforms[k], self.normals[k]
+
+    def skip_to(self, index: int) -> None:
+        """Make message `index` of the sequence the next one drawn, passing over
+        the messages before it as if they had come (their Gilbert–Elliott
+        transitions included); an index already passed changes nothing."""
+        p = self.p
+        while self.base + self.pos < index:
+            if self.pos == len(self.uniforms):
+                self.draw()
+                self.pos = 0
+                continue
+            u0 = self.uniforms[self.pos][0]
+            if p.burst_p_enter > 0.0:
+                self.bad = u0 >= p.burst_p_exit if self.bad else u0 < p.burst_p_enter
+            self.pos += 1
 
 
 def _delay(p: LinkParams, u: float, z: float, u_reorder: float) -> float:
@@ -156,16 +173,22 @@ class Impairment:
             s = self._streams[(kind, sender)] = _Stream(p, rng)
         return s
 
-    def deliveries(self, kind: str, sender: int | None) -> list[float]:
+    def deliveries(self, kind: str, sender: int | None, index: int | None = None) -> list[float]:
         """Delays (s) after which copies of this message are delivered.
 
         [] = lost, [d] = delivered once, [d1, d2] = duplicated (the model is
-        time-invariant: the receipt time does not enter).
+        time-invariant: the receipt time does not enter). With `index` (lockstep:
+        the message's step) the message gets the index-th numbers of its stream,
+        the earlier ones passed over if they never came: what happens to a
+        message does not depend on which earlier ones this receiver heard
+        (spatial interest routes a neighbour's poses only while it is near).
         """
         s = self._stream(kind, sender)
         p = s.p
         if s.rng is None:
             return [0.0]
+        if index is not None:
+            s.skip_to(index)
         u, z = s.draw()
         if p.burst_p_enter > 0.0:  # one Gilbert–Elliott transition per message
             s.bad = u[0] >= p.burst_p_exit if s.bad else u[0] < p.burst_p_enter
@@ -176,15 +199,18 @@ class Impairment:
             out.append(_delay(p, u[6], z[1], u[4]))
         return out
 
-    def deliveries_steps(self, kind: str, sender: int | None, dt: float) -> list[int]:
+    def deliveries_steps(
+        self, kind: str, sender: int | None, dt: float, step: int | None = None
+    ) -> list[int]:
         """`deliveries` for lockstep mode: delays rounded up to whole steps of `dt` (s).
 
         0 means "handled in the step it arrives"; draws come from the same
-        stream as `deliveries`.
+        stream as `deliveries`, the `step`-th message's (see there) if given.
         """
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt!r}: expected a number > 0")
-        return [max(0, math.ceil(d / dt - LOCKSTEP_EPS)) for d in self.deliveries(kind, sender)]
+        delays = self.deliveries(kind, sender, step)
+        return [max(0, math.ceil(d / dt - LOCKSTEP_EPS)) for d in delays]
 
 
 # --- the queue ----------------------------------------------------------------------

@@ -26,6 +26,11 @@ class NetFilter:
         self.queue: Any = DelayQueue()
         self.lost = 0
         self.copies = 0
+        # realtime, inputs taken in at ticks (stamped with the tick, up to a period
+        # after they arrived): a copy due within `slack` of a tick goes at that tick,
+        # so its age when used is its delay plus up to a period, as when stamped on
+        # arrival (zenform.nodes.agent sets half its control period)
+        self.slack = 0.0
 
     def admit(
         self, kind: str, sender: int | None, item: Any, step: int, arrival: float
@@ -33,7 +38,9 @@ class NetFilter:
         if self.perfect:
             return [item]
         if self.mode == "lockstep":
-            delays: list[Any] = self.imp.deliveries_steps(kind, sender, self.dt)
+            # the step's own numbers: a pose that was never routed here (spatial
+            # interest) does not shift what happens to the next (impair.deliveries)
+            delays: list[Any] = self.imp.deliveries_steps(kind, sender, self.dt, max(0, step))
             at: float = step
         else:
             delays = self.imp.deliveries(kind, sender)
@@ -48,4 +55,4 @@ class NetFilter:
     def due(self, now: float, step: int) -> list[Any]:
         if self.perfect or not len(self.queue):
             return []
-        return self.queue.pop_due(step if self.mode == "lockstep" else now)
+        return self.queue.pop_due(step if self.mode == "lockstep" else now + self.slack)

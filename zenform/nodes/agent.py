@@ -165,6 +165,8 @@ class AgentNode:
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
         self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
+        # lockstep, interest: robot → the steps it was routed here again after a gap
+        self._rerouted: dict[int, list[int]] = {}
         # lockstep: the robots alive as worldsim's start said (None: it did not say)
         self._present: frozenset[int] | None = None
 
@@ -390,13 +392,25 @@ class AgentNode:
             if not 0 <= msg.robot < self.sc.n_robots:
                 self.drops.count("unknown_robot")
                 return
-            self.arrived[msg.robot] = max(self.arrived.get(msg.robot, -1), msg.step)
+            before = self.arrived.get(msg.robot, -1)
+            self.arrived[msg.robot] = max(before, msg.step)
             if self.faults:
                 lockstep = self.settings.mode == "lockstep"
                 t = msg.step * self.sc.dt if lockstep else self._run_time(now)
                 if partitioned(self.faults, t, self.i, msg.robot):
                     self.drops.count("partition")  # the scripted partition: not heard
                     return
+            if self.grid is not None and self.settings.mode == "lockstep":
+                if 0 <= before < msg.step - 1:
+                    # routed here again after steps it was out of reach: lockstep
+                    # loses nothing in transport, so the gap is no loss
+                    self._rerouted.setdefault(msg.robot, []).append(msg.step)
+                # where it was heard, on arrival: the lockstep wait set follows what
+                # arrived (the same in every run), not what impairment let through
+                h = self._hist.setdefault(msg.robot, {})
+                h[msg.step] = (msg.x, msg.y)
+                for s in [s for s in h if s < msg.step - 2]:
+                    del h[s]
             item = ("pose", msg)
             self._deliver(self.net.admit("neighbour_pose", msg.robot, item, msg.step, now), now)
         elif kind == "leader":
@@ -423,10 +437,13 @@ class AgentNode:
             # timeout); one that leaves later is in self.dead
             self._present = robots_of_mask(msg.params.get("alive"))
             self.net.mode = self.settings.mode
-            # an impaired network delays from the true arrival: keep its stamps
+            # realtime: inputs wait in rings for the tick, impaired or not (an
+            # impaired one's hold then counts from that tick: README, "Latency")
             realtime = self.settings.mode == "realtime"
-            if realtime and self.net.perfect and not self._inputs_deferred:
+            if realtime and not self._inputs_deferred:
                 self._subscribe_inputs(deferred=True)
+                if not self.on_odom:  # its poses wait in rings for its ticks
+                    self.net.slack = 0.5 * self.control_period()
         elif msg.command == "stop":
             self._stop(now)
 
@@ -437,6 +454,11 @@ class AgentNode:
             # one message per step and sender: a gap is a loss (send-on-delta
             # poses skip steps by design)
             if lockstep and not (kind == "pose" and self.sense.on_delta):
+                backs = self._rerouted.get(msg.robot) if kind == "pose" else None
+                if backs and msg.step >= backs[0]:
+                    back = max(s for s in backs if s <= msg.step)
+                    backs[:] = [s for s in backs if s > msg.step]
+                    self.gaps.restart(kind, msg.robot, back)
                 self.gaps.see(kind, NO_ROBOT if kind != "pose" else msg.robot, msg.step)
             if kind == "odom":
                 if self.odom is None or msg.step >= self.odom.msg.step:
@@ -449,11 +471,6 @@ class AgentNode:
                     self.neighbours[msg.robot] = _Heard(msg, now)
                     if old is not None and old.msg.step < msg.step:
                         self._prev[msg.robot] = old.msg
-                if self.grid is not None and self.settings.mode == "lockstep":
-                    h = self._hist.setdefault(msg.robot, {})
-                    h[msg.step] = (msg.x, msg.y)
-                    for s in [s for s in h if s < msg.step - 2]:
-                        del h[s]
             elif kind == "leader" and (self.leader is None or msg.step >= self.leader.msg.step):
                 self.leader = _Heard(msg, now)
 
@@ -575,9 +592,10 @@ class AgentNode:
             return
         o = self.odom.msg
         r = float(self.sc.range[self.i])
+        # a pose the network held (up to grid.hold) is that much older than ours
         if (msg.x - o.x) ** 2 + (msg.y - o.y) ** 2 < r * r and abs(
             msg.t - o.t
-        ) <= 2.0 / self.rate():
+        ) <= 2.0 / self.rate() + self.grid.hold:
             self.stats.in_range_unheard += 1
 
     def _forget_far(self, t: float) -> None:
@@ -585,7 +603,7 @@ class AgentNode:
         periods whose last pose is beyond `wait` has left our cells; forget it
         (a dead one stays where it stopped, a body to avoid)."""
         assert self.grid is not None and self.odom is not None
-        o, w2, gap = self.odom.msg, self.grid.wait**2, 2.0 / self.rate()
+        o, w2, gap = self.odom.msg, self.grid.wait**2, 2.0 / self.rate() + self.grid.hold
         for j in list(self.neighbours):
             p = self.neighbours[j].msg
             far = (p.x - o.x) ** 2 + (p.y - o.y) ** 2 >= w2

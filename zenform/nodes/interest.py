@@ -34,6 +34,9 @@ class InterestGrid:
     reach: float
     wait: float
     range: float  # R, the largest APF range among the robots
+    # the longest an impaired network holds a neighbour's pose, s (its margin
+    # share is in reach and wait already): how old a pose heard in time can be
+    hold: float = 0.0
 
     def cell_of(self, x: float, y: float) -> Cell:
         return math.floor(x / self.cell), math.floor(y / self.cell)
@@ -56,15 +59,30 @@ class InterestGrid:
 def interest_of(sc: Scenario) -> InterestGrid | None:
     """The scenario's interest grid, or None: every agent hears every robot.
 
-    None when [runtime].interest is off, when neighbour poses are impaired
-    ([network]): a delayed pose is judged by where the robot was, which the
-    margin does not bound, and with send-on-delta ([agent] publish_delta)."""
+    None when [runtime].interest is off and with send-on-delta ([agent]
+    publish_delta). Under [network] impairment (docs/interest.md, "Under
+    impairment"): lost, duplicated, delayed commands and leader states change
+    nothing here; neighbour poses held up to H s widen the margin by 2·v_max·H,
+    so it needs the bases' bound `control.v_max` and a bounded H (no normal,
+    exponential or pareto jitter); an impaired own pose (odometry) turns it off,
+    as the own position it follows may then jump by any amount."""
     rt = sc.runtime
     # send-on-delta: a robot in a cell newly subscribed to may not speak for a
     # heartbeat, so it would go unheard (docs/reckoning.md)
-    if not rt.interest or not sc.network.is_perfect or sc.agent.on_delta:
+    if not rt.interest or sc.agent.on_delta:
         return None
+    net, hold, extra = sc.network, 0.0, 0.0
+    if not net.is_perfect:
+        if not all(p.is_perfect for p in net.streams("own_pose")):
+            return None
+        hold = net.max_hold("neighbour_pose")
+        if hold > 0.0:
+            v_max = sc.control.v_max
+            if not (math.isfinite(hold) and math.isfinite(v_max)):
+                return None  # a delayed pose is then judged by where its robot was, unbounded
+            extra = 2.0 * v_max * hold
     big_r = float(sc.range.max())
-    reach = big_r + rt.interest_margin
+    margin = rt.interest_margin + extra
+    reach = big_r + margin
     cell = rt.interest_cell if rt.interest_cell is not None else reach / 2.0
-    return InterestGrid(cell=cell, reach=reach, wait=big_r + rt.interest_margin / 2.0, range=big_r)
+    return InterestGrid(cell=cell, reach=reach, wait=big_r + margin / 2.0, range=big_r, hold=hold)

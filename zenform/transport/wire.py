@@ -949,6 +949,14 @@ class GapCounter:
             if last is not None and step > last + 1:
                 self.lost[k] = self.lost.get(k, 0) + step - last - 1
 
+    def restart(self, kind: str, sender: int, step: int) -> None:
+        """The link starts afresh at `step`: the steps before it were never sent
+        here (spatial interest routes a pose only while it is near); a later
+        message still counts the steps from `step` on that it skips."""
+        k = (kind, sender)
+        if self._last.get(k, step - 1) < step - 1:
+            self._last[k] = step - 1
+
     def per_kind(self) -> dict[str, int]:
         """Lost messages per kind, 0 for a kind heard without loss."""
         out: dict[str, int] = {kind: 0 for kind, _ in self._last}
