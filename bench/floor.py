@@ -473,12 +473,13 @@ def role_world_lockstep(a: argparse.Namespace) -> None:
 
 def role_leader_lockstep(a: argparse.Namespace) -> None:
     """On the clock of step k, the leader's state of step k (zenform's leader node)."""
+    dt = 1.0 / a.hz
     with zenoh.open(_client_config(a.endpoint)) as session:
         pub = _lockstep_publisher(session, f"{a.ns}/leader/state")
 
         def on_clock(sample: zenoh.Sample) -> None:
             k = msgpack.unpackb(sample.payload.to_bytes())[3]
-            pub.put(msgpack.packb([1, KIND_LEADER, -1, k, k * 0.01, time.time(), 0.0, 0.0, 0.0]))
+            pub.put(msgpack.packb([1, KIND_LEADER, -1, k, k * dt, time.time(), 0.0, 0.0, 0.0]))
 
         sub = session.declare_subscriber(f"{a.ns}/world/clock", on_clock)
         _ready(a.dir, "leader")
@@ -494,7 +495,7 @@ def role_agent_lockstep(a: argparse.Namespace) -> None:
     Where the work runs: as zenform's nodes, in the agent's own thread, woken by
     the subscriber callbacks through an Event (the default); or with
     `--in-callback` in the callback itself, no thread hop."""
-    i, n = a.i, a.n
+    i, n, dt = a.i, a.n, 1.0 / a.hz
     x, y, th = position(i, n)
     waited = set(wait_set(i, n, a.interest, a.reach))
     need = len(waited) + 1  # the neighbours' poses and the leader's state
@@ -517,7 +518,7 @@ def role_agent_lockstep(a: argparse.Namespace) -> None:
             kind, k = msg[1], msg[3]
             if kind == KIND_ODOM:
                 st["odom"], st["t_sense"] = k, msg[5]
-                pose_pub.put(msgpack.packb([1, KIND_POSE, i, k, k * 0.01, time.time(), x, y, th]))
+                pose_pub.put(msgpack.packb([1, KIND_POSE, i, k, k * dt, time.time(), x, y, th]))
             elif kind == KIND_POSE:
                 if msg[2] == i:
                     return
@@ -531,7 +532,7 @@ def role_agent_lockstep(a: argparse.Namespace) -> None:
                 del heard[k]
                 st["done"] = k
                 st["steps"] += 1
-                cmd = [1, KIND_CMD, i, k, k * 0.01, time.time(), 0.0, 0.0, st["t_sense"]]
+                cmd = [1, KIND_CMD, i, k, k * dt, time.time(), 0.0, 0.0, st["t_sense"]]
                 cmd_pub.put(msgpack.packb(cmd))
 
         def on_in(sample: zenoh.Sample) -> None:

@@ -362,7 +362,9 @@ def test_hostile_messages_on_a_real_run(tmp_path):
         deadline = time.monotonic() + 60
         while bus is None and time.monotonic() < deadline and proc.poll() is None:
             try:
-                bus = open_bus(conf, connect_timeout=2.0)
+                # lossless: what is asserted is what the run does with the forged
+                # messages, which "drop" loses on a machine too busy to drain the queue
+                bus = open_bus(conf, connect_timeout=2.0, congestion="block")
             except Exception:
                 time.sleep(0.2)
         assert bus is not None, "could not reach the run's router"

@@ -159,7 +159,7 @@ class NetworkConfig:
     @property
     def is_perfect(self) -> bool:
         """True if every stream into every process is perfect."""
-        return all(self.is_perfect_for(r) for r in (None, *self.receivers()))
+        return all(p.is_perfect for kind in KINDS for p in self.streams(kind))
 
     def streams(self, kind: str) -> list[LinkParams]:
         """The parameters of every distinct stream of `kind` into any process."""

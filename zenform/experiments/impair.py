@@ -90,14 +90,17 @@ class _Stream:
         self.pos = 0  # in the block
         self.base = 0  # the index of the block's first message
 
+    def _refill(self) -> None:
+        assert self.rng is not None
+        self.base += len(self.uniforms)
+        self.uniforms = self.rng.random((_BLOCK, _N_UNIFORM)).tolist()
+        self.normals = self.rng.standard_normal((_BLOCK, _N_NORMAL)).tolist()
+        self.pos = 0
+
     def draw(self) -> tuple[list[float], list[float]]:
         """The next message's random numbers (drawn in blocks; the sequence is fixed)."""
         if self.pos == len(self.uniforms):
-            assert self.rng is not None
-            self.base += len(self.uniforms)
-            self.uniforms = self.rng.random((_BLOCK, _N_UNIFORM)).tolist()
-            self.normals = self.rng.standard_normal((_BLOCK, _N_NORMAL)).tolist()
-            self.pos = 0
+            self._refill()
         k = self.pos
         self.pos += 1
         return self.uniforms[k], self.normals[k]
@@ -109,13 +112,12 @@ class _Stream:
         p = self.p
         while self.base + self.pos < index:
             if self.pos == len(self.uniforms):
-                self.draw()
-                self.pos = 0
-                continue
-            u0 = self.uniforms[self.pos][0]
+                self._refill()
+            end = min(len(self.uniforms), index - self.base)
             if p.burst_p_enter > 0.0:
-                self.bad = u0 >= p.burst_p_exit if self.bad else u0 < p.burst_p_enter
-            self.pos += 1
+                for u in self.uniforms[self.pos : end]:
+                    self.bad = u[0] >= p.burst_p_exit if self.bad else u[0] < p.burst_p_enter
+            self.pos = end
 
 
 def _delay(p: LinkParams, u: float, z: float, u_reorder: float) -> float:

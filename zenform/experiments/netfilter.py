@@ -40,7 +40,7 @@ class NetFilter:
         if self.mode == "lockstep":
             # the step's own numbers: a pose that was never routed here (spatial
             # interest) does not shift what happens to the next (impair.deliveries)
-            delays: list[Any] = self.imp.deliveries_steps(kind, sender, self.dt, max(0, step))
+            delays: list[Any] = self.imp.deliveries_steps(kind, sender, self.dt, step)
             at: float = step
         else:
             delays = self.imp.deliveries(kind, sender)

@@ -165,8 +165,6 @@ class AgentNode:
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
         self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
-        # lockstep, interest: robot → the steps it was routed here again after a gap
-        self._rerouted: dict[int, list[int]] = {}
         # lockstep: the robots alive as worldsim's start said (None: it did not say)
         self._present: frozenset[int] | None = None
 
@@ -404,7 +402,7 @@ class AgentNode:
                 if 0 <= before < msg.step - 1:
                     # routed here again after steps it was out of reach: lockstep
                     # loses nothing in transport, so the gap is no loss
-                    self._rerouted.setdefault(msg.robot, []).append(msg.step)
+                    self.gaps.resumes("pose", msg.robot, msg.step)
                 # where it was heard, on arrival: the lockstep wait set follows what
                 # arrived (the same in every run), not what impairment let through
                 h = self._hist.setdefault(msg.robot, {})
@@ -454,11 +452,6 @@ class AgentNode:
             # one message per step and sender: a gap is a loss (send-on-delta
             # poses skip steps by design)
             if lockstep and not (kind == "pose" and self.sense.on_delta):
-                backs = self._rerouted.get(msg.robot) if kind == "pose" else None
-                if backs and msg.step >= backs[0]:
-                    back = max(s for s in backs if s <= msg.step)
-                    backs[:] = [s for s in backs if s > msg.step]
-                    self.gaps.restart(kind, msg.robot, back)
                 self.gaps.see(kind, NO_ROBOT if kind != "pose" else msg.robot, msg.step)
             if kind == "odom":
                 if self.odom is None or msg.step >= self.odom.msg.step:

@@ -935,27 +935,35 @@ class GapCounter:
     lost, an older or repeated one counts nothing (the gap it fills was
     counted: reordering shows as loss). The first message of a link sets its
     start, so a receiver that joined late counts nothing it never expected.
+    `resumes` marks a step where the link starts afresh (see there).
     """
 
     def __init__(self) -> None:
         self._last: dict[tuple[str, int], int] = {}
         self.lost: dict[tuple[str, int], int] = {}
+        self._resumes: dict[tuple[str, int], list[int]] = {}
+
+    def resumes(self, kind: str, sender: int, step: int) -> None:
+        """The link starts afresh at `step`, whenever a message at or past it is
+        seen: the steps before it were never sent here (spatial interest routes a
+        pose only while it is near), those from it on still count. Marked on
+        arrival, seen after the impairment's hold, so several may be pending."""
+        self._resumes.setdefault((kind, sender), []).append(step)
 
     def see(self, kind: str, sender: int, step: int) -> None:
         k = (kind, sender)
         last = self._last.get(k)
+        if self._resumes:
+            marks = self._resumes.get(k)
+            if marks and step >= marks[0]:
+                start = max(s for s in marks if s <= step)
+                marks[:] = [s for s in marks if s > step]
+                if last is not None and last < start - 1:
+                    last = start - 1
         if last is None or step > last:
             self._last[k] = step
             if last is not None and step > last + 1:
                 self.lost[k] = self.lost.get(k, 0) + step - last - 1
-
-    def restart(self, kind: str, sender: int, step: int) -> None:
-        """The link starts afresh at `step`: the steps before it were never sent
-        here (spatial interest routes a pose only while it is near); a later
-        message still counts the steps from `step` on that it skips."""
-        k = (kind, sender)
-        if self._last.get(k, step - 1) < step - 1:
-            self._last[k] = step - 1
 
     def per_kind(self) -> dict[str, int]:
         """Lost messages per kind, 0 for a kind heard without loss."""
