@@ -778,6 +778,19 @@ def encode(msg: _Message, *, key: str | None = None) -> bytes:
     return data
 
 
+def encode_fields(cls: type[_Message], vals: list[Any], *, key: str | None = None) -> bytes:
+    """encode(cls(...)) from the field values in wire order (robot, step, t,
+    t_wall, *body, every optional field given), without building the message:
+    the hot publishers' path. Values that are not exactly the wire's types
+    and valid as they stand go through the message class and encode(), which
+    names what is wrong."""
+    lay = _FAST[cls]
+    if len(vals) == len(lay.names) and _fast_ok(vals, lay):
+        _check_key(cls, vals[0], key)
+        return msgpack.packb([WIRE_VERSION, cls.KIND, *vals], use_bin_type=True)
+    return encode(cls(**dict(zip(lay.names, vals, strict=True))), key=key)
+
+
 def _unpack(data: Any) -> Any:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise _fail("payload", data, "bytes", MALFORMED)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,7 @@ from zenform.transport.wire import (
     Pose,
     Telemetry,
     encode,
+    encode_fields,
     from_future,
     future_window,
     safe_decode,
@@ -53,6 +55,19 @@ from zenform.transport.wire import (
 )
 
 WAITING, RUNNING, DRAINING, DONE = "waiting", "running", "draining", "done"
+
+
+@dataclass(frozen=True)
+class _StepDone:
+    """Step k as it was integrated, until _record_step records it."""
+
+    step: int
+    t: float
+    pose: np.ndarray  # (n, 3) at step k
+    desired: np.ndarray
+    frozen: np.ndarray
+    cmd: np.ndarray  # (n, 2) the commands of the step (Physics.step_cmd)
+    held: np.ndarray  # (n, 2) the commands held at its start
 
 
 class WorldNode:
@@ -75,6 +90,7 @@ class WorldNode:
         run_token: str | None = None,
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
+        self._odom_keys = [keys.odom(i) for i in range(sc.n_robots)]
         self.run_token = run_token  # put in every control / status message (wire.py)
         self.out = Path(out)
         self.n = sc.n_robots
@@ -382,9 +398,10 @@ class WorldNode:
         for m in self.net.due(now, k):
             self._latch(m, now)
         self._watchdog(now)
-        self._advance(now)
-        if self.phase == RUNNING:
-            self._publish_step(now)
+        done = self._integrate_step()
+        if self.step < self.n_steps:
+            self._publish_step(now)  # the agents wait on it: bookkeeping after
+        self._record_step(done, now)
 
     def tick(self, now: float) -> None:
         """Realtime: physics up to the simulation time of `now`, then odometry.
@@ -400,24 +417,35 @@ class WorldNode:
         target = min(
             self.n_steps, int((now - self.wall0) * self.settings.speed / self.sc.dt + 1e-6)
         )
+        # every agent waits on this tick's odometry: the newest step's record
+        # (collisions, recorder, live view) is kept until it is out
+        done: _StepDone | None = None
         while self.step < target and self.phase == RUNNING:
+            if done is not None:
+                self._record_step(done, now)
             self._watchdog(now)
-            self._advance(now)
-        if self.phase != RUNNING:
-            return
-        self._watchdog(now)
-        t = self.step * self.sc.dt
-        for i in range(self.n):
-            if pose_feed_cut(self.faults, t, i):
-                continue  # the feed to this robot is cut: it hears nothing
-            x, y, th = self.physics.pose[i]
-            self.bus.publish(
-                self.keys.odom(i),
-                encode(Pose(robot=i, step=self.step, t=t, x=x, y=y, theta=th, t_wall=now)),
-            )
-        self.bus.publish(self.keys.clock(), encode(Clock(step=self.step, t=t, running=True)))
+            done = self._integrate_step()
+        if done is not None and self.step < self.n_steps:
+            self._publish_odometry(now)
+        if done is not None:
+            self._record_step(done, now)
+        if self.phase == RUNNING:
+            # the watchdog zeroes held commands, never a pose: it can wait too
+            self._watchdog(now)
         # step k is integrated at the next tick, once the commands answering this
         # odometry have had the step to arrive in (Physics: each from its arrival)
+
+    def _publish_odometry(self, now: float) -> None:
+        """Realtime: every robot's pose at the current step (its feed not cut), then the clock."""
+        k = self.step
+        t = k * self.sc.dt
+        keys = self._odom_keys
+        publish = self.bus.publish
+        for i, (x, y, th) in enumerate(self.physics.pose.tolist()):
+            if self.faults and pose_feed_cut(self.faults, t, i):
+                continue  # the feed to this robot is cut: it hears nothing
+            publish(keys[i], encode_fields(Pose, [i, k, t, now, x, y, th, 0.0, 0.0]))
+        publish(self.keys.clock(), encode(Clock(step=k, t=t, running=True)))
 
     def _watchdog(self, now: float) -> None:
         """The base's watchdog: a robot whose held command is stale stops."""
@@ -427,18 +455,34 @@ class WorldNode:
             self._event(self.step * self.sc.dt, "watchdog_stop", robot=i)
         ph.stop(stale)
 
-    def _advance(self, now: float) -> None:
-        """Record step k, detect collisions, integrate to k+1."""
+    def _integrate_step(self) -> _StepDone:
+        """Integrate step k to k+1; what step k's record needs is returned, for
+        _record_step once the new odometry is out."""
         k, t, ph = self.step, self.step * self.sc.dt, self.physics
-        for c in self.contacts.check(ph.pose):
+        at = t if self.settings.mode == "realtime" else None
+        cmd = ph.step_cmd(at)
+        # integrate() binds a new pose array and nothing latches or stops a robot
+        # before the record (tick, _lockstep_advance): these stay step k's values;
+        # only the held commands change in integrate (take_over)
+        done = _StepDone(k, t, ph.pose, ph.desired, ph.frozen, cmd, ph.cmd.copy())
+        ph.integrate(at)
+        self.step = k + 1
+        return done
+
+    def _record_step(self, done: _StepDone, now: float) -> None:
+        """Step k's collisions, fault edges, live view and recording; the end of the run."""
+        k, t = done.step, done.t
+        for c in self.contacts.check(done.pose):
             self._event(t, "collision", robot=c.robot, other=c.other, distance=c.distance)
         for at, kind, what in fault_edges(self.faults, k, self.sc.dt):
             self._event(at, kind, what=what)
-        self.view.frame(k, ph.pose, ph.desired, ph.frozen, ph.cmd, self.leader, self.tel_values)
-        cmd = ph.step_cmd(t if self.settings.mode == "realtime" else None)
-        self.recorder.append(t, ph.pose, ph.desired, cmd[:, 0], cmd[:, 1], ph.frozen, self.leader)
-        ph.integrate(t if self.settings.mode == "realtime" else None)
-        self.step = k + 1
+        self.view.frame(
+            k, done.pose, done.desired, done.frozen, done.held, self.leader, self.tel_values
+        )
+        cmd = done.cmd
+        self.recorder.append(
+            t, done.pose, done.desired, cmd[:, 0], cmd[:, 1], done.frozen, self.leader
+        )
         if self.status.due(now):
             self._publish_status()
         if self.step >= self.n_steps:
