@@ -274,21 +274,25 @@ def test_slot_claims_never_share_a_slot_and_free_slots_return(tmp_path):
     world.close()
 
 
-@pytest.mark.parametrize("trigger", ["odom", "timer"])
-def test_odometry_trigger_acts_on_arrival_the_timer_on_its_phase(tmp_path, trigger):
+@pytest.mark.parametrize(("trigger", "gather"), [("odom", 0.0), ("odom", 0.3), ("timer", 0.0)])
+def test_odometry_trigger_acts_on_arrival_the_timer_on_its_phase(tmp_path, trigger, gather):
     """In memory every node ticks exactly on its schedule, so sense→act is the
-    schedule's own delay: odometry-triggered, the agent acts once the step's
-    leader state is in too (the leader's phase, 0.05 of a period); on its own
-    timer, at its phase offset (0.15 + 0.5·i/N of a period)."""
+    schedule's own delay: odometry-triggered, the agent acts on the odometry at
+    once (gather 0, the default) or once the step's leader state is in too (the
+    leader's phase, 0.05 of a period); on its own timer, at its phase offset
+    (0.15 + 0.5·i/N of a period)."""
     raw = small_raw(n=4, duration=10.0, dt=0.02, obstacles=[[-2.0, 0.0]])
     raw["runtime"] = {"trigger": trigger}
     sc = parse_scenario(raw)
-    world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0), tmp_path)
+    world = run_inproc(sc, RunSettings(mode="realtime", speed=1.0, gather=gather), tmp_path)
     assert world.done and world.metrics["collisions"] == 0
     lat = json.loads((tmp_path / "latency.json").read_text())
     s = RunSettings()
     for i, a in lat["agents"].items():
-        phase = s.leader_phase if trigger == "odom" else s.agent_phase + s.agent_spread * int(i) / 4
+        if trigger == "odom":
+            phase = s.leader_phase if gather > 0 else 0.0
+        else:
+            phase = s.agent_phase + s.agent_spread * int(i) / 4
         want = phase * 20
         assert a["sense_act_ms"]["p50"] == pytest.approx(want, abs=0.05), (i, a["sense_act_ms"])
         assert a["missed_deadlines"] == 0 and a["computes"] >= 490  # one per 20 ms for 10 s

@@ -49,8 +49,10 @@ class RuntimeConfig:
     interest: bool = True
     interest_margin: float = 2.0
     interest_cell: float | None = None
-    # timer: measured cheaper on a saturated 2-core machine than odom (README, "Performance")
-    trigger: str = "timer"
+    # odom: on a loaded 2-core machine acting on the odometry's arrival (the
+    # poses waiting in rings, gather 0) kept sense→act and its tail well below
+    # the timer's (README, "The distributed runtime")
+    trigger: str = "odom"
 
     def clock(self, robot: int) -> AgentClock:
         """Robot `robot`'s own clock (its control rate: config.settings.agent_control_rate)."""
@@ -117,7 +119,7 @@ def parse_runtime(raw: Any, n_robots: int) -> RuntimeConfig:
         cell = _number(cell, "runtime.interest_cell")
         if cell <= 0:
             raise fail("runtime.interest_cell", cell, "a cell side > 0 (m)")
-    trigger = raw.get("trigger", "timer")
+    trigger = raw.get("trigger", "odom")
     if trigger not in TRIGGERS:
         raise fail("runtime.trigger", trigger, 'one of "odom", "timer"')
     return RuntimeConfig(rate, agents, interest, margin, cell, trigger)

@@ -52,9 +52,12 @@ class RunSettings:
     # they do not all wake at one instant and queue for the cores
     agent_spread: float = 0.5
     # odometry-triggered agents wait at most this much of a period after their
-    # odometry for the step's poses of the neighbours they expect, so each acts
-    # on one consistent instant when the machine keeps up (docs/interest.md)
-    gather: float = 0.3
+    # odometry for the step's leader state and the poses of the neighbours they
+    # expect (within the wait radius, docs/interest.md), so each acts on one
+    # consistent instant when the machine keeps up; 0, the default: they act on
+    # the odometry at once with what is in, and the poses wait in rings (no
+    # wake-up per pose: README, "The distributed runtime")
+    gather: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

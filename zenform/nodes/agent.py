@@ -215,7 +215,10 @@ class AgentNode:
         # an odometry-triggered agent is woken by its odometry: a callback, never deferred
         odom_ring = 0 if self.on_odom else own
         # an odometry-triggered agent gathers the step's neighbour poses: each wakes it
-        poses = 8 * (self.sc.n_robots + 2) if deferred and not self.on_odom else 0
+        # an odometry-triggered agent that gathers the step's neighbour poses (gather
+        # > 0) is woken by each; one that acts on its odometry at once reads them
+        # from rings, as the timer does
+        poses = 8 * (self.sc.n_robots + 2) if deferred and not self._gathers() else 0
         new = {
             "odom": self.bus.subscribe(k.odom(self.i), cb("odom", odom_ring), deferred=odom_ring),
             "leader": self.bus.subscribe(k.leader(), cb("leader", own), deferred=own),
@@ -236,6 +239,11 @@ class AgentNode:
             self._follow(*self._position(), force=True)
             for sub in old_cells.values():
                 sub.close()
+
+    def _gathers(self) -> bool:
+        """Odometry-triggered with gather > 0: the agent waits, after its odometry,
+        for the step's leader state and the poses of the neighbours it expects."""
+        return self.on_odom and self.settings.gather > 0
 
     def _pumped(self, kind: str) -> Any:
         """The callback of a deferred ring: bus.pump() runs it in this node's own
@@ -260,7 +268,7 @@ class AgentNode:
         want = self.grid.cells_around(x, y, FOLLOW_QUANTUM)
         if not force and want == self._cells.keys():
             return
-        ring = self._inputs_deferred and not self.on_odom
+        ring = self._inputs_deferred and not self._gathers()
         deferred = 8 * (self.sc.n_robots + 2) if ring else 0
         cb = self._pumped("pose") if deferred else self.inbox.callback("pose")
         for c in want - self._cells.keys():
