@@ -579,3 +579,19 @@ def test_fast_encode_equals_the_coercing_path(
     numpy_typed = Command(**kw, ref_x=np.float64(ref[0]), ref_y=ref[1], ref_theta=ref[2])
     assert encode(plain) == encode(numpy_typed)
     assert decode(encode(plain), Command) == plain
+
+
+def test_encode_fields_packs_what_encode_packs_and_names_a_bad_field() -> None:
+    """worldsim's odometry path: the field values in wire order give encode's bytes;
+    numpy scalars take the checked path (same bytes), a NaN is named."""
+    vals = [3, 12, 0.12, 1765800000.5, 1.0, -2.5, 0.3, 0.0, 0.0]
+    want = wire.encode(
+        wire.Pose(robot=3, step=12, t=0.12, t_wall=1765800000.5, x=1.0, y=-2.5, theta=0.3)
+    )
+    assert wire.encode_fields(wire.Pose, vals) == want
+    as_numpy = [*vals[:4], *np.array(vals[4:7]), 0.0, 0.0]
+    assert wire.encode_fields(wire.Pose, as_numpy) == want
+    with pytest.raises(wire.WireError, match=r"Pose\.y = nan"):
+        wire.encode_fields(wire.Pose, [*vals[:5], math.nan, *vals[6:]])
+    with pytest.raises(wire.WireError, match="does not match key"):
+        wire.encode_fields(wire.Pose, vals, key="zenform/run/robot/4/odom")
