@@ -214,7 +214,6 @@ class AgentNode:
         own = 8 if deferred else 0
         # an odometry-triggered agent is woken by its odometry: a callback, never deferred
         odom_ring = 0 if self.on_odom else own
-        # an odometry-triggered agent gathers the step's neighbour poses: each wakes it
         # an odometry-triggered agent that gathers the step's neighbour poses (gather
         # > 0) is woken by each; one that acts on its odometry at once reads them
         # from rings, as the timer does

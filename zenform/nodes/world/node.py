@@ -379,8 +379,7 @@ class WorldNode:
         for i in range(self.n):
             x, y, th = self.physics.odometry(i, frozen_feed=pose_feed_cut(self.faults, t, i))
             self.bus.publish(
-                self.keys.odom(i),
-                encode(Pose(robot=i, step=k, t=t, x=x, y=y, theta=th, t_wall=now)),
+                self._odom_keys[i], encode_fields(Pose, [i, k, t, now, x, y, th, 0.0, 0.0])
             )
         self.bus.publish(self.keys.clock(), encode(Clock(step=k, t=t, running=True)))
         self.step_since = now
