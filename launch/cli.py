@@ -98,6 +98,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     ns = build_parser(args[0] if args and args[0] in COMMANDS else None).parse_args(args)
+    ns.argv = args  # the command line, for a launcher that runs itself again (launch.proc)
     try:
         return COMMANDS[ns.command][1][1](ns)
     except (ScenarioError, ValueError) as exc:  # a bad flag or value: one line, no traceback

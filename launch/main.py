@@ -13,6 +13,7 @@ import contextlib
 import ipaddress
 import json
 import math
+import os
 import re
 import shutil
 import signal
@@ -25,7 +26,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from launch.proc import NODE_NICE, Child, python_module, stop_children
+from launch.proc import (
+    NODE_NICE,
+    OWN_SESSION_ENV,
+    Child,
+    in_own_session,
+    may_take_nice,
+    python_module,
+    raise_priority,
+    run_in_own_session,
+    stop_children,
+)
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario
@@ -235,9 +246,10 @@ def add_nice_arg(p: argparse.ArgumentParser) -> None:
         type=_nice,
         default=NODE_NICE,
         metavar="N",
-        help=f"the node processes' priority in realtime runs (default {NODE_NICE}: ahead "
-        "of the machine's other work, as robot controllers run; needs CAP_SYS_NICE "
-        "or an RLIMIT_NICE, else they run as the launcher does; 0: as the launcher)",
+        help=f"the node processes' priority in realtime runs, and run's own with its "
+        f"router (default {NODE_NICE}: ahead of the machine's other work, as robot "
+        "controllers run; needs CAP_SYS_NICE or an RLIMIT_NICE, else they run as the "
+        "launcher does; 0: as the launcher)",
     )
 
 
@@ -369,6 +381,14 @@ def run(ns: argparse.Namespace) -> int:
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
     check_agent_count(ns.robots, len(robots))
+    if settings.mode == "realtime" and ns.nice and may_take_nice(ns.nice):
+        # the router in this process routes every message: it runs at the nodes'
+        # priority, in a session of its own (launch.proc.run_in_own_session)
+        argv = getattr(ns, "argv", None)
+        if not in_own_session() and argv is not None and not os.environ.get(OWN_SESSION_ENV):
+            return run_in_own_session(argv, ns.nice)
+        if in_own_session():
+            raise_priority(ns.nice)
 
     secure = None
     if ns.secure is not None:

@@ -105,6 +105,47 @@ def die_with_parent(nice: int = 0) -> Callable[[], None] | None:
     return preexec
 
 
+# set in the launcher it re-runs in a session of its own (run_in_own_session)
+OWN_SESSION_ENV = "ZENFORM_OWN_SESSION"
+
+
+def in_own_session() -> bool:
+    """Whether this process leads its session: its autogroup is its own, so
+    raising that autogroup's nice raises nothing else (not a terminal's shell)."""
+    return os.getsid(0) == os.getpid()
+
+
+def run_in_own_session(argv: Sequence[str], nice: int) -> int:
+    """Run `python -m launch.cli ARGV` in a session of its own at `nice`, and
+    return its exit status; SIGINT and SIGTERM are passed on to it.
+
+    The launcher hosts the run's router, which every message crosses. Left in
+    the caller's session (a terminal's, make's), it runs at nice 0 while the
+    nodes it routes for run at `--nice`, each in its own session: when the
+    nodes keep the cores busy, the router gets what is left, and every message
+    waits for it (README, "This round: the router's priority")."""
+    env = {**os.environ, OWN_SESSION_ENV: "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launch.cli", *argv],
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+        preexec_fn=die_with_parent(nice),
+        env=env,
+    )
+
+    def forward(sig: int, _frame: object) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(sig)
+
+    previous = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        code = proc.wait()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return code if code >= 0 else 128 - code
+
+
 def python_module(module: str, args: Sequence[str]) -> list[str]:
     return [sys.executable, "-m", module, *args]
 

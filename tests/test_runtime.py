@@ -126,6 +126,56 @@ def test_ctrl_c_leaves_no_process_and_a_readable_recording(tmp_path: Path) -> No
     assert m["samples"] == tr.t.size  # worldsim wrote results from what it had
 
 
+def _parent(pid: int) -> int:
+    for ln in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if ln.startswith("PPid:"):
+            return int(ln.split()[1])
+    raise AssertionError(f"no PPid for {pid}")
+
+
+@pytest.mark.skipif(not may_take_nice(NODE_NICE), reason="may not raise a priority here")
+def test_a_launcher_started_from_a_shared_session_routes_at_the_nodes_priority(
+    tmp_path: Path,
+) -> None:
+    # as from a terminal or make: the launcher shares its caller's session (here
+    # pytest's; a process group of its own, to clean up). Its router must not stay
+    # at the caller's priority while the nodes run at --nice: it runs itself again
+    # in a session of its own, and Ctrl-C reaches it through the first.
+    f = tmp_path / "long.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=3, duration=600.0, dt=0.02)))
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "launch.cli", "run", str(f), "--out", str(out)]
+    p = subprocess.Popen(
+        [*argv, "--run-mode", "realtime", "--quiet", "--no-report"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        process_group=0,
+    )
+    inner = None
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list((out / "record").glob("chunk-*.npz")):
+            time.sleep(0.2)
+        pids = json.loads((out / "pids.json").read_text())
+        inner = _parent(pids["worldsim"])
+        assert inner != p.pid and _parent(inner) == p.pid
+        assert os.getsid(inner) == inner and os.getsid(p.pid) == os.getsid(0)
+        assert os.getpriority(os.PRIO_PROCESS, inner) == NODE_NICE
+        assert autogroup_nice(inner) in (None, NODE_NICE)
+        assert autogroup_nice(p.pid) == autogroup_nice(os.getpid())  # the caller's untouched
+        p.send_signal(signal.SIGINT)
+        code, log = _finish(p, 60)
+        assert code == 130, log
+        assert _no_process_left({**pids, "launcher": inner}) == []
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["samples"] > 0  # worldsim wrote results from what it had
+    finally:
+        for pid in (p.pid, inner):
+            if pid is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(pid, signal.SIGKILL)
+
+
 def test_malformed_messages_on_the_run_keys_are_counted_and_ignored(tmp_path: Path) -> None:
     port = free_tcp_port()
     f = tmp_path / "s.toml"
