@@ -17,6 +17,7 @@ from zenform.config.settings import RunSettings
 from zenform.law.kinematics import V_BOUND, integrate_unicycle
 from zenform.law.reckoning import (
     UNHEARD,
+    LawPredictor,
     ReferenceSensing,
     Sample,
     arc,
@@ -25,7 +26,7 @@ from zenform.law.reckoning import (
     should_send,
     usable,
 )
-from zenform.law.simulate import Trajectory, reference_sensing, simulate
+from zenform.law.simulate import Trajectory, law_model, reference_sensing, simulate
 from zenform.nodes.inproc import run_inproc
 from zenform.outputs.recording import load_record
 
@@ -115,6 +116,7 @@ CASES = {
         {"predict": "dead_reckoning", "publish_delta": 0.02, "publish_near": True},
         0.0,
     ),
+    "delay, the law run forward": ({"predict": "law"}, 0.05),
     "both, delay, short heartbeat": (
         {"predict": "dead_reckoning", "publish_delta": 0.02, "heartbeat": 0.5},
         0.1,
@@ -134,9 +136,15 @@ def test_distributed_lockstep_equals_the_reference_with_the_options_on(tmp_path,
     assert bad == 0 and world.step_timeouts == 0
     for f in Trajectory.FIELDS:
         assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f
-    # and the options changed the run: it is not the paper's
     paper = simulate(parse_scenario(_raw({})))
-    assert not np.allclose(ref.pose, paper.pose, atol=1e-6)
+    if sc.agent.law:
+        # the law run forward undoes the delay: the paper's undelayed run, while
+        # the same delay without it is another run
+        assert np.allclose(ref.pose, paper.pose, atol=1e-9, rtol=0)
+        late = parse_scenario(_raw({}, delay))
+        assert not np.allclose(simulate(late, sensing=reference_sensing(late)[0]).pose, paper.pose)
+    else:  # the options changed the run: it is not the paper's
+        assert not np.allclose(ref.pose, paper.pose, atol=1e-6)
     # the agents sent what the reference says they would
     lat = json.loads((tmp_path / "latency.json").read_text())
     sent = [lat["agents"][str(i)]["poses_sent"] for i in range(sc.n_robots)]
@@ -248,3 +256,95 @@ def test_the_reference_bounds_commands_as_worldsim_does(tmp_path):
     tr, _ = load_record(tmp_path)
     for f in Trajectory.FIELDS:
         assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f
+
+
+def test_law_prediction_needs_every_pose_and_says_so():
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(_raw({"predict": "law", "publish_delta": 0.02}))
+    assert "agent.publish_delta = 0.02" in str(e.value) and 'predict = "law"' in str(e.value)
+
+
+def _copy(sc, steps: int, hear=None) -> LawPredictor:
+    """A LawPredictor started at the scenario's poses, stepped to `steps`, told
+    what `hear` says there, then stepped 3 more."""
+    law = LawPredictor(law_model(sc), 10)
+    law.start(0, np.array(sc.poses, dtype=np.float64), np.ones(sc.n_robots, dtype=bool))
+    law.advance(steps)
+    if hear is not None:
+        hear(law)
+    law.advance(steps + 3)
+    return law
+
+
+def test_the_copy_moves_a_robot_by_how_far_it_was_heard_from_it():
+    sc = parse_scenario(_raw({"predict": "law"}, delay=0.05))
+    free = _copy(sc, 5)
+    # heard where the copy had it: nothing changes
+    same = _copy(sc, 5, lambda law: law.heard(4, 3, *law.at(3)[4]))
+    assert same.corrections == 0 and np.array_equal(same.now(), free.now())
+    # heard 0.1 m east of where the copy had it at step 3: its rows from step 3
+    # on move by that before the copy steps on
+    seen = {}
+
+    def off(law: LawPredictor) -> None:
+        x, y, th = law.at(3)[4]
+        law.heard(4, 3, x + 0.1, y, th)
+        seen.update(at3=law.at(3)[4], at5=law.at(5)[4])
+
+    moved = _copy(sc, 5, off)
+    assert moved.corrections == 1
+    assert seen["at3"] == pytest.approx(free.at(3)[4] + (0.1, 0, 0), abs=1e-12)
+    assert seen["at5"] == pytest.approx(free.at(5)[4] + (0.1, 0, 0), abs=1e-12)
+    assert not np.allclose(moved.now()[4], free.now()[4])
+    # the same pose again is not taken twice, nor one older than the last taken
+    moved.heard(4, 3, 0.0, 0.0, 0.0)
+    assert moved.corrections == 1
+
+
+def test_the_copy_holds_a_silent_robot_and_places_one_heard_for_the_first_time():
+    sc = parse_scenario(_raw({"predict": "law"}, delay=0.05))
+    free = _copy(sc, 5)
+    held = _copy(sc, 5, lambda law: law.hold(3, 1.0, 2.0, 0.5))
+    assert tuple(held.now()[3]) == (1.0, 2.0, 0.5) and not held.moving[3]
+    assert not np.allclose(free.now()[3], (1.0, 2.0, 0.5))
+    law = LawPredictor(law_model(sc), 10)
+    start = np.array(sc.poses, dtype=np.float64)
+    start[2] = UNHEARD
+    law.start(0, start, np.arange(5) != 2)
+    law.advance(4)
+    assert (law.now()[2, :2] == UNHEARD).all()  # not heard from: beyond every range
+    law.heard(2, 2, -1.0, -1.0, 0.0)  # placed there, and moved on by the law
+    assert tuple(law.at(2)[2]) == (-1.0, -1.0, 0.0) and law.moving[2]
+    assert law.corrections == 0
+    assert not np.allclose(law.advance(6)[2, :2], (-1.0, -1.0), atol=1e-6)
+
+
+def test_a_pose_of_a_step_the_copy_has_not_reached_is_taken_when_it_gets_there():
+    # realtime: a neighbour's clock a little ahead, or a delay of 0 (the reference
+    # hears step k's poses before stepping to k)
+    sc = parse_scenario(_raw({"predict": "law"}))
+    free = _copy(sc, 5)
+    law = LawPredictor(law_model(sc), 10)
+    law.start(0, np.array(sc.poses, dtype=np.float64), np.ones(5, dtype=bool))
+    law.advance(5)
+    law.heard(1, 7, -3.0, 1.0, 0.25)
+    assert law.corrections == 0 and np.array_equal(law.now(), free.at(5))
+    law.advance(6)
+    assert np.array_equal(law.at(6)[1], free.at(6)[1])  # not yet
+    law.advance(8)
+    assert law.corrections == 1
+    assert law.at(7)[1] == pytest.approx((-3.0, 1.0, 0.25), abs=1e-12)
+    assert np.array_equal(law.at(6)[1], free.at(6)[1])  # the past it did not see stays
+
+
+def test_realtime_agents_that_predict_with_the_law_report_their_copy(tmp_path):
+    raw = _raw({"predict": "law"}, delay=0.06, duration=2.0)
+    raw["scenario"]["dt"] = 0.02
+    world = run_inproc(parse_scenario(raw), RunSettings(mode="realtime"), tmp_path)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    for i in range(5):
+        law = lat["agents"][str(i)]["law"]
+        assert isinstance(law["corrections"], int), (i, law)
+        assert world.summaries[i]["law_corrections"] == law["corrections"]
+        if law["corrections"]:  # the copy is off by what realtime does not model
+            assert 0 < law["correction_rms_m"] <= law["correction_max_m"]

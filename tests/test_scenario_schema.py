@@ -145,3 +145,14 @@ def test_a_broken_scenario_fails_the_schema_and_the_parser(name):
     assert list(VALIDATOR.iter_errors(raw)), f"the schema accepts {name}"
     with pytest.raises(ScenarioError):
         parse_scenario(raw)
+
+
+def test_every_predict_the_parser_takes_the_schema_takes():
+    from zenform.config.sensing import PREDICTS
+
+    assert SCHEMA["properties"]["agent"]["properties"]["predict"]["enum"] == list(PREDICTS)
+    for predict in PREDICTS:
+        raw = _set(_full(), "agent.predict", predict)
+        raw["agent"]["publish_delta"] = 0.0  # predict = "law" needs every pose
+        assert [e.message for e in VALIDATOR.iter_errors(raw)] == []
+        assert parse_scenario(raw).agent.predict == predict

@@ -1,7 +1,7 @@
 """The `[agent]` section: how agents account for the age of what they hear, parsed once.
 
 [agent]
-predict = "dead_reckoning"   # "none" (default, the paper's law) | "dead_reckoning"
+predict = "dead_reckoning"   # "none" (default, the paper's law) | "dead_reckoning" | "law"
 publish_delta = 0.02         # m; 0 (default) = publish the pose every tick
 heartbeat = 1.0              # s; send-on-delta publishes at least this often
 publish_near = true          # send-on-delta sends every tick while a neighbour may be in APF range
@@ -19,7 +19,7 @@ from typing import Any
 
 from zenform.config.errors import check_keys, fail
 
-PREDICTS = ("none", "dead_reckoning")
+PREDICTS = ("none", "dead_reckoning", "law")
 _KEYS = {"predict", "publish_delta", "heartbeat", "publish_near"}
 
 
@@ -39,13 +39,18 @@ class SensingConfig:
         return self.predict == "dead_reckoning"
 
     @property
+    def law(self) -> bool:
+        """predict = "law": every robot's law run forward from the poses heard."""
+        return self.predict == "law"
+
+    @property
     def on_delta(self) -> bool:
         """True if poses are sent on delta (not every tick)."""
         return self.publish_delta > 0.0
 
     @property
     def is_paper(self) -> bool:
-        return not self.dead_reckoning and not self.on_delta
+        return self.predict == "none" and not self.on_delta
 
 
 def _number(v: Any, key: str) -> float:
@@ -63,7 +68,7 @@ def parse_sensing(raw: Any) -> SensingConfig:
     check_keys(raw, "agent", _KEYS)
     predict = raw.get("predict", "none")
     if predict not in PREDICTS:
-        raise fail("agent.predict", predict, 'one of "none", "dead_reckoning"')
+        raise fail("agent.predict", predict, 'one of "none", "dead_reckoning", "law"')
     delta = _number(raw.get("publish_delta", 0.0), "agent.publish_delta")
     if delta < 0:
         raise fail("agent.publish_delta", delta, "a distance >= 0 (m; 0: every tick)")
@@ -73,4 +78,8 @@ def parse_sensing(raw: Any) -> SensingConfig:
     near = raw.get("publish_near", False)
     if not isinstance(near, bool):
         raise fail("agent.publish_near", near, "true or false")
+    if predict == "law" and delta > 0:
+        # the law's prediction starts from one pose of every robot at one step:
+        # poses sent on delta are of different ages, with gaps (docs/reckoning.md)
+        raise fail("agent.publish_delta", delta, '0 with agent.predict = "law" (every tick)')
     return SensingConfig(predict, delta, heartbeat, near)

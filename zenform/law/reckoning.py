@@ -9,6 +9,9 @@ with `publish_delta` > 0 publishes only when the receivers' estimate of it
 (the same model they use) would be more than `publish_delta` off, and at least
 every `heartbeat` s; with `publish_near` also at every tick while a neighbour
 may be within APF range, where a pose's error changes the law's output.
+With `predict = "law"` a receiver does not hold a neighbour's last command:
+it runs the law itself, for every robot, from the poses it heard to its
+present (`LawPredictor`, docs/reckoning.md "predict = law").
 
 These pure functions are the single definition used by the distributed agent
 (zenform.nodes.agent) and by the reference simulator (zenform.law.simulate,
@@ -23,7 +26,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zenform.law.kinematics import STRAIGHT_EPS, FloatArray
+from zenform.law.control import (
+    BoolArray,
+    ControlParams,
+    FreezeState,
+    PairSet,
+    control_step,
+    repulsion,
+)
+from zenform.law.kinematics import STRAIGHT_EPS, V_BOUND, W_BOUND, FloatArray, integrate_unicycle
+from zenform.law.leader import LeaderPlan
 
 # A heartbeat "due" at exactly t_pub + heartbeat must not slip a step to float
 # rounding (k·dt − s·dt = 0.99999...).
@@ -147,6 +159,7 @@ class ReferenceSensing:
         heartbeat: float,
         publish_near: bool = False,
         reach: float = 0.0,
+        law: LawModel | None = None,
     ) -> None:
         self.n, self.dt, self.delay = n, dt, delay_steps
         self.predict, self.delta, self.heartbeat = predict, publish_delta, heartbeat
@@ -156,6 +169,9 @@ class ReferenceSensing:
         self._sent: list[list[tuple[int, Sample]]] = [[] for _ in range(n)]  # (step, pose)
         self._cmd = np.zeros((n, 2))  # the command each robot drove over the last step
         self.sent_steps: list[list[int]] = [[] for _ in range(n)]  # steps each robot sent at
+        # predict = "law": every robot's poses of the last delay_steps + 1 steps
+        self.law = None if law is None else LawPredictor(law, delay_steps + 2)
+        self._poses: dict[int, FloatArray] = {}
 
     @property
     def exact(self) -> bool:
@@ -164,6 +180,12 @@ class ReferenceSensing:
 
     def publish(self, k: int, pose: FloatArray) -> None:
         """Step k's poses: each robot sends its pose if send-on-delta says so."""
+        if self.law is not None:  # every pose is sent (publish_delta = 0)
+            self._poses[k] = np.array(pose, dtype=np.float64)
+            self._poses.pop(k - self.delay - 1, None)
+            for j in range(self.n):
+                self.sent_steps[j].append(k)
+            return
         t = k * self.dt
         heard = self._heard(k) if self.near else []
         for j in range(self.n):
@@ -209,6 +231,16 @@ class ReferenceSensing:
 
     def bodies(self, k: int) -> FloatArray:
         """(n, 2) the positions the receivers use at step k."""
+        if self.law is not None:
+            # every robot's copy starts where the scenario starts it; the newest
+            # poses heard are step k − D's (zenform.law.reckoning.LawPredictor)
+            law = self.law
+            if law.step < 0:
+                law.start(0, self._poses[0], np.ones(self.n, dtype=bool))
+            if k >= self.delay:
+                s = k - self.delay
+                law.heard_all((j, s, *p) for j, p in enumerate(self._poses[s].tolist()))
+            return law.advance(k)[:, :2]
         out = np.full((self.n, 2), UNHEARD)
         for j, (x, y, _) in self._heard(k):
             out[j] = (x, y)
@@ -218,3 +250,201 @@ class ReferenceSensing:
         """The commands of this step: what the next step's poses carry."""
         self._cmd[:, 0] = v
         self._cmd[:, 1] = w
+
+
+# --- predict = "law": every robot's law run forward from the poses heard -----
+
+
+@dataclass(frozen=True)
+class LawModel:
+    """The formation as every robot knows it from the scenario file: what running
+    the law for the others needs (docs/reckoning.md, "predict = law").
+
+    displacements (n, 2) m; obstacles (m, 2) centres; pairs: every robot
+    against every other body, as the reference's dense finder orders them.
+    """
+
+    dt: float
+    displacements: FloatArray
+    obstacles: FloatArray
+    pairs: PairSet
+    params: ControlParams
+    leader: LeaderPlan
+
+    @staticmethod
+    def build(
+        dt: float,
+        displacements: FloatArray,
+        obstacles: FloatArray,
+        body_r: FloatArray,
+        body_R: FloatArray,
+        params: ControlParams,
+        leader: LeaderPlan,
+    ) -> LawModel:
+        from zenform.law.pairs import DensePairs
+
+        n = displacements.shape[0]
+        pairs = DensePairs(n, body_r, body_R).pairs(np.empty((n, 2)))
+        return LawModel(dt, displacements, obstacles, pairs, params, leader)
+
+    @property
+    def n(self) -> int:
+        return int(self.displacements.shape[0])
+
+
+class LawPredictor:
+    """Where every robot is at step k, from poses heard at earlier steps.
+
+    A Smith predictor for the formation (docs/reckoning.md, "predict = law").
+    Under a delay of D steps, what robot j did over the last D steps it
+    decided from poses at least D steps old, which the receiver has heard too;
+    everything else the law needs is in the scenario file. So the receiver
+    keeps its own copy of the whole formation, started where the scenario
+    starts every robot and stepped by the law once per step of the run, and
+    corrects a robot's copy whenever it hears that robot: by how far the pose
+    heard is from where the copy had it at that pose's step. With the model
+    right (one fixed delay, every robot predicting alike), every correction is
+    0 and the copy is where the robots are. The copy keeps every robot's
+    Assumption 2 state too (not on the wire).
+
+    `window` steps of the copy are kept, to compare poses that old against.
+    """
+
+    def __init__(self, model: LawModel, window: int) -> None:
+        self.model, self.window = model, max(2, window)
+        n = model.n
+        self.step = -1  # the step the copy is at (-1: not started)
+        self._poses = np.full((self.window, n, 3), UNHEARD)  # ring, by step % window
+        self._state = FreezeState.initial(n)  # Assumption 2, entering `step`
+        self.moving = np.zeros(n, dtype=bool)  # rows the law steps (others are held)
+        self._applied = np.full(n, -1)  # the newest step a robot was corrected at
+        self._pending: dict[int, tuple[int, int, float, float, float]] = {}  # by robot
+        self._lead: tuple[int, list[list[float]], list[float], list[float]] = (0, [], [], [])
+        # poses heard that were not where the copy had them, and how far (m)
+        self.corrections = 0
+        self.correction_sq = 0.0  # the sum of their squared distances
+        self.correction_max = 0.0
+        self._bodies = np.empty((n + model.obstacles.shape[0], 2))
+        self._bodies[n:] = model.obstacles
+
+    def start(self, k0: int, poses: FloatArray, moving: BoolArray) -> None:
+        """Begin the copy at step k0 with robots at poses (n, 3); rows not moving
+        stay where they are (not heard from: at UNHEARD)."""
+        self.step = k0
+        self._poses[k0 % self.window] = poses
+        self.moving = np.array(moving, dtype=bool)
+        self._applied[:] = -1
+        self._pending.clear()
+
+    def now(self) -> FloatArray:
+        """(n, 3) the copy's poses at its step."""
+        return self._poses[self.step % self.window]
+
+    def at(self, k: int) -> FloatArray:
+        """(n, 3) the copy's poses at step k, one of the last `window` steps."""
+        if not self.step - self.window < k <= self.step:
+            raise ValueError(f"step {k}: expected one of the last {self.window} up to {self.step}")
+        return self._poses[k % self.window].copy()
+
+    def heard(self, j: int, k: int, x: float, y: float, theta: float) -> None:
+        """Robot j's pose of step k, as heard (`heard_all` of one)."""
+        self.heard_all([(j, k, x, y, theta)])
+
+    def heard_all(self, poses: Iterable[tuple[int, int, float, float, float]]) -> None:
+        """Poses heard, each (j, step k, x, y, θ): the copy moves j's rows from
+        step k on by how far they were off (a robot heard for the first time is
+        placed there). A pose of a step the copy has not reached yet is taken
+        when it gets there. Poses older than the window, or than one already
+        taken of the same robot, change nothing."""
+        if self.step < 0:
+            return
+        oldest = self.step - self.window + 1
+        for p in poses:  # one per robot: its newest
+            j = p[0]
+            fresh = p[1] > self._applied[j] and p[1] >= oldest
+            if fresh and (j not in self._pending or p[1] > self._pending[j][1]):
+                self._pending[j] = p
+        self._take()
+
+    def _take(self) -> None:
+        """Apply the pending poses of steps the copy has reached."""
+        take = [p for p in self._pending.values() if p[1] <= self.step]
+        if not take:
+            return
+        for p in take:
+            del self._pending[p[0]]
+        w = self.window
+        js = np.array([p[0] for p in take])
+        ks = np.array([p[1] for p in take])
+        self._applied[js] = ks
+        heard = np.array([p[2:] for p in take], dtype=np.float64)
+        # each ring slot's step, and which of them are at or after each pose's step
+        slot_step = self.step - (self.step - np.arange(w)) % w
+        later = slot_step[:, None] >= ks[None, :]  # (window, poses)
+        new = ~self.moving[js]
+        err = heard - self._poses[ks % w, js]
+        if new.any():  # placed where heard, standing, up to now
+            for c in np.flatnonzero(new):
+                self._poses[later[:, c], js[c]] = heard[c]
+            self.moving[js[new]] = True
+            err[new] = 0.0
+        off = err.any(axis=1)
+        if off.any():
+            self.corrections += int(off.sum())
+            d2 = err[off, 0] ** 2 + err[off, 1] ** 2
+            self.correction_sq += float(d2.sum())
+            self.correction_max = max(self.correction_max, math.sqrt(float(d2.max())))
+            shift = np.zeros((w, self.model.n, 3))
+            shift[:, js[off]] = later[:, off, None] * err[off][None]
+            self._poses += shift
+
+    def hold(self, j: int, x: float, y: float, theta: float) -> None:
+        """Robot j is held at (x, y, θ) from now on (silent too long, or gone)."""
+        self.moving[j] = False
+        self._poses[self.step % self.window, j] = (x, y, theta)
+
+    def _leader(self, s: int) -> tuple[float, float, float, float, float]:
+        """The leader's pose and speeds at step s, in closed form (the same
+        numbers as the reference's vectorised plan, zenform/law/leader.py),
+        computed 256 steps at a time."""
+        k0, lp, lv, lw = self._lead
+        if not k0 <= s < k0 + len(lv):
+            pose, v, w = self.model.leader.states(np.arange(s, s + 256) * self.model.dt)
+            k0, lp, lv, lw = self._lead = (s, pose.tolist(), v.tolist(), w.tolist())
+        i = s - k0
+        return lp[i][0], lp[i][1], lp[i][2], lv[i], lw[i]
+
+    def advance(self, k: int) -> FloatArray:
+        """(n, 3) the copy stepped by the law up to step k (never backwards)."""
+        md = self.model
+        n, dt = md.n, md.dt
+        if k <= self.step:
+            return self.now().copy()
+        pose = self.now().copy()
+        state = self._state
+        bodies = self._bodies
+        live = np.empty((n, 3))
+        moving, still = self.moving, not self.moving.all()
+        for s in range(self.step, k):
+            l_x, l_y, l_th, v_l, w_l = self._leader(s)
+            # one step of zenform.law.simulate's loop, operation for operation
+            live[:, 0] = l_x + md.displacements[:, 0]
+            live[:, 1] = l_y + md.displacements[:, 1]
+            live[:, 2] = l_th
+            bodies[:n] = pose[:, :2]
+            grad, inside, _ = repulsion(pose[:, :2], bodies, md.pairs)
+            out, state = control_step(pose, live, v_l, w_l, grad, inside, state, s * dt, md.params)
+            v, w = out.v, out.w
+            if np.dot(v, v) > V_BOUND**2 or np.dot(w, w) > W_BOUND**2:
+                v, w = np.clip(v, -V_BOUND, V_BOUND), np.clip(w, -W_BOUND, W_BOUND)
+            if still:
+                v, w = np.where(moving, v, 0.0), np.where(moving, w, 0.0)
+            pose = integrate_unicycle(pose, v, w, dt)
+            self._poses[(s + 1) % self.window] = pose
+            self.step = s + 1
+            if self._pending:  # poses of the step just reached, heard before it was
+                self._take()
+                pose = self.now().copy()
+                still = not moving.all()
+        self._state = state
+        return pose

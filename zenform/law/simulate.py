@@ -22,7 +22,7 @@ from zenform.config.network import KINDS, LINK_KIND, LOCKSTEP_EPS, PERFECT, Link
 from zenform.config.scenario import Scenario
 from zenform.law.control import FreezeState, control_step, repulsion
 from zenform.law.kinematics import V_BOUND, W_BOUND, FloatArray, integrate_unicycle
-from zenform.law.reckoning import ReferenceSensing
+from zenform.law.reckoning import LawModel, ReferenceSensing
 
 Progress = Callable[[int, int], None]
 
@@ -109,8 +109,22 @@ def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]
         heartbeat=a.heartbeat,
         publish_near=a.publish_near,
         reach=float(np.max(sc.range)),
+        law=law_model(sc) if a.law else None,
     )
     return sensing, notes
+
+
+def law_model(sc: Scenario) -> LawModel:
+    """What predict = "law" knows of the formation: the scenario's."""
+    return LawModel.build(
+        sc.dt,
+        sc.displacements,
+        sc.obstacles,
+        sc.body_radius(),
+        sc.body_range(),
+        sc.control,
+        sc.leader,
+    )
 
 
 def replace_delay(p: LinkParams) -> LinkParams:

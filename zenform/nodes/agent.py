@@ -14,6 +14,7 @@ noted, never used to forget it).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,7 +26,8 @@ from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.law.control import Body1, FreezeState1, control_step1, repulsion1
 from zenform.law.kinematics import FloatArray
-from zenform.law.reckoning import Sample, estimate, near, should_send
+from zenform.law.reckoning import UNHEARD, LawPredictor, Sample, estimate, near, should_send
+from zenform.law.simulate import law_model
 from zenform.nodes.clocksync import ClockOffset, measure
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.interest import Cell, interest_of
@@ -150,6 +152,10 @@ class AgentNode:
         self.sense = sc.agent
         self._reach = max(float(R) for R in sc.range)  # publish_near: the largest APF range
         self._published: Sample | None = None  # the last pose this agent sent
+        # predict = "law": this agent's copy of the formation, stepped by the law
+        # and corrected by the poses heard; the robots placed in it from the start
+        self._law = LawPredictor(law_model(sc), self._law_cap() + 2) if self.sense.law else None
+        self._placed: set[int] = set()
         # lockstep, send-on-delta: each neighbour's pose before its newest, for a
         # step whose own poses may or may not be in yet (zenform.law.reckoning.usable)
         self._prev: dict[int, Pose] = {}
@@ -743,6 +749,48 @@ class AgentNode:
         s = Sample(p.x, p.y, p.theta, p.t, p.v, p.w)
         return estimate(s, t_run, True, self.sense.heartbeat)
 
+    def _law_cap(self) -> int:
+        """predict = "law": a pose older than one heartbeat (in steps) is not run
+        forward; its robot has stopped speaking and is held where it spoke."""
+        return max(1, round(self.sense.heartbeat / self.sc.dt))
+
+    def _law_positions(self, step: int, heard: dict[int, Pose]) -> dict[int, tuple[float, float]]:
+        """predict = "law": each other robot's position at `step`, from this
+        agent's copy of the formation corrected by the poses heard
+        (zenform.law.reckoning.LawPredictor, docs/reckoning.md). The copy starts
+        where the scenario starts every robot at step 0, as the reference's."""
+        law = self._law
+        assert law is not None
+        sc, n, cap = self.sc, self.sc.n_robots, self._law_cap()
+        if law.step < 0:
+            start = np.full((n, 3), UNHEARD)
+            if step <= cap:  # from the start: every robot present where it starts
+                present = self._present
+                self._placed = {
+                    j
+                    for j in range(n)
+                    if j != self.i and j not in self.dead and (present is None or j in present)
+                }
+                for j in (*self._placed, self.i):
+                    start[j] = sc.poses[j]
+                law.start(0, start, start[:, 0] != UNHEARD)
+            else:  # joined late: from now, each robot where it is heard
+                law.start(step, start, np.zeros(n, dtype=bool))
+        for j, p in heard.items():
+            if j in self.dead or step - p.step > cap:  # stopped speaking: held
+                law.hold(j, p.x, p.y, p.theta)
+            else:
+                law.heard(j, p.step, p.x, p.y, p.theta)
+        if step > cap:  # placed at the start but never heard: not there
+            for j in [j for j in self._placed if j not in heard]:
+                law.hold(j, UNHEARD, UNHEARD, 0.0)
+                self._placed.discard(j)
+        poses = law.advance(step).tolist()
+        if self.odom is not None:  # our own pose, as worldsim measured it
+            o = self.odom.msg
+            law.heard(self.i, o.step, o.x, o.y, o.theta)
+        return {j: (poses[j][0], poses[j][1]) for j in (*heard, *self._placed)}
+
     def compute(self, step: int, t: float, now: float) -> Command:
         """Run the control law on what is known now and send the command."""
         assert self.odom is not None and self.leader is not None and self.obstacles is not None
@@ -750,13 +798,19 @@ class AgentNode:
         lockstep = self.settings.mode == "lockstep"
         t_run = step * self.sc.dt if lockstep else self._run_time(now)
         heard = self._usable(step) if lockstep and self.sense.on_delta else self.neighbours_now()
-        ids = tuple(sorted(heard))
+        law = self._law_positions(step, heard) if self._law is not None else None
+        ids = tuple(sorted(heard if law is None else law))
         radii, obstacles = self._pairs(ids)
         bodies: list[Body1] = []
         oldest = 0.0
         for j, (r, R) in zip(ids, radii, strict=True):
+            if law is not None:
+                bodies.append((*law[j], r, R))
+                if j not in heard:
+                    continue  # placed from the start poses: nothing heard, no age
             p = heard[j]
-            bodies.append((*self._neighbour_xy(j, p, t_run), r, R))
+            if law is None:
+                bodies.append((*self._neighbour_xy(j, p, t_run), r, R))
             self.stats.pose_age_sim.add(t - p.t)
             if p.t_wall is not None:
                 age = now + self.offset.offset - p.t_wall  # both on worldsim's clock
@@ -845,6 +899,12 @@ class AgentNode:
             for q in ("p50", "p99", "max"):
                 if h[q] is not None:
                     values[f"{name}_{q}"] = float(h[q])
+        if self._law is not None:  # how far the poses heard were from its copy
+            law = self._law
+            values["law_corrections"] = law.corrections
+            if law.corrections:
+                values["law_correction_rms_m"] = math.sqrt(law.correction_sq / law.corrections)
+                values["law_correction_max_m"] = law.correction_max
         values["ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
         values.update(self.offset.summary())
         for reason, n in sorted(self.drops.snapshot().items()):

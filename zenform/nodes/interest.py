@@ -59,8 +59,8 @@ class InterestGrid:
 def interest_of(sc: Scenario) -> InterestGrid | None:
     """The scenario's interest grid, or None: every agent hears every robot.
 
-    None when [runtime].interest is off and with send-on-delta ([agent]
-    publish_delta). Under [network] impairment (docs/interest.md, "Under
+    None when [runtime].interest is off, with send-on-delta ([agent]
+    publish_delta) and with predict = "law". Under [network] impairment (docs/interest.md, "Under
     impairment"): lost, duplicated, delayed commands and leader states change
     nothing here; neighbour poses held up to H s widen the margin by 2·v_max·H,
     so it needs the bases' bound `control.v_max` and a bounded H (no normal,
@@ -69,8 +69,8 @@ def interest_of(sc: Scenario) -> InterestGrid | None:
     rt = sc.runtime
     # send-on-delta: a robot in a cell newly subscribed to may not speak for a
     # heartbeat, so it would go unheard (docs/reckoning.md)
-    if not rt.interest or sc.agent.on_delta:
-        return None
+    if not rt.interest or sc.agent.on_delta or sc.agent.law:
+        return None  # predict = "law" runs every robot's law: it hears every robot
     net, hold, extra = sc.network, 0.0, 0.0
     if not net.is_perfect:
         if not all(p.is_perfect for p in net.streams("own_pose")):

@@ -89,6 +89,12 @@ class Latency:
                 "in_range_unheard": s.get("in_range_unheard"),
                 "redeclares": s.get("redeclares"),
                 "poses_sent": s.get("poses_sent"),
+                # predict = "law": poses heard away from the agent's copy, and how far
+                "law": {
+                    "corrections": s.get("law_corrections"),
+                    "correction_rms_m": s.get("law_correction_rms_m"),
+                    "correction_max_m": s.get("law_correction_max_m"),
+                },
                 # worldsim's wall clock minus the agent's, and the bound of its error
                 "clock": {
                     "measured": s.get("clock_measured"),
