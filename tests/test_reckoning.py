@@ -346,5 +346,8 @@ def test_realtime_agents_that_predict_with_the_law_report_their_copy(tmp_path):
         law = lat["agents"][str(i)]["law"]
         assert isinstance(law["corrections"], int), (i, law)
         assert world.summaries[i]["law_corrections"] == law["corrections"]
-        if law["corrections"]:  # the copy is off by what realtime does not model
+        if law["corrections"]:
             assert 0 < law["correction_rms_m"] <= law["correction_max_m"]
+    # the copy is off by what realtime does not model: commands act when they
+    # reach worldsim, not at the step of the pose they were computed from
+    assert any(lat["agents"][str(i)]["law"]["corrections"] for i in range(5))

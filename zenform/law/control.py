@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from zenform.law.kinematics import FloatArray, count_nonzero, wrap_angle
+from zenform.law.kinematics import V_BOUND, W_BOUND, FloatArray, count_nonzero, wrap_angle
 
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.intp]
@@ -307,6 +307,34 @@ def control_step(
     return out, state
 
 
+def formation_step(
+    pose: FloatArray,
+    bodies: FloatArray,
+    pairs: PairSet,
+    live: FloatArray,
+    v_l: float,
+    w_l: float,
+    state: FreezeState,
+    t: float,
+    p: ControlParams,
+) -> tuple[ControlOutput, FreezeState, FloatArray, FloatArray]:
+    """One step of the centralized loop for n robots at time t: the APF of
+    `bodies` (robots first, then obstacles) on `pairs`, Assumption 2 and eq 18,
+    then the bases' bound (kinematics.V_BOUND, as worldsim's). Returns the
+    output, the new state and the bounded commands v, w.
+
+    The reference simulator (zenform.law.simulate) and predict = "law"'s copy
+    of the formation (zenform.law.reckoning.LawPredictor) both step by it."""
+    grad, inside, _ = repulsion(pose[:, :2], bodies, pairs)
+    out, state = control_step(pose, live, v_l, w_l, grad, inside, state, t, p)
+    # a no-op for the paper's runs, which stay far below the bound; Σv² ≤ bound²
+    # is the cheap check that no |v| exceeds it (clip leaves the values within it)
+    v, w = out.v, out.w
+    if np.dot(v, v) > V_BOUND**2 or np.dot(w, w) > W_BOUND**2:
+        v, w = np.clip(v, -V_BOUND, V_BOUND), np.clip(w, -W_BOUND, W_BOUND)
+    return out, state, v, w
+
+
 __all__ = [
     "ControlOutput",
     "ControlParams",
@@ -318,6 +346,7 @@ __all__ = [
     "control_law",
     "control_step",
     "excitation",
+    "formation_step",
     "freeze_step",
     "repulsion",
 ]

@@ -26,15 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zenform.law.control import (
-    BoolArray,
-    ControlParams,
-    FreezeState,
-    PairSet,
-    control_step,
-    repulsion,
-)
-from zenform.law.kinematics import STRAIGHT_EPS, V_BOUND, W_BOUND, FloatArray, integrate_unicycle
+from zenform.law.control import BoolArray, ControlParams, FreezeState, PairSet, formation_step
+from zenform.law.kinematics import STRAIGHT_EPS, FloatArray, integrate_unicycle
 from zenform.law.leader import LeaderPlan
 
 # A heartbeat "due" at exactly t_pub + heartbeat must not slip a step to float
@@ -427,16 +420,14 @@ class LawPredictor:
         moving, still = self.moving, not self.moving.all()
         for s in range(self.step, k):
             l_x, l_y, l_th, v_l, w_l = self._leader(s)
-            # one step of zenform.law.simulate's loop, operation for operation
+            # one step of zenform.law.simulate's loop (the same formation_step)
             live[:, 0] = l_x + md.displacements[:, 0]
             live[:, 1] = l_y + md.displacements[:, 1]
             live[:, 2] = l_th
             bodies[:n] = pose[:, :2]
-            grad, inside, _ = repulsion(pose[:, :2], bodies, md.pairs)
-            out, state = control_step(pose, live, v_l, w_l, grad, inside, state, s * dt, md.params)
-            v, w = out.v, out.w
-            if np.dot(v, v) > V_BOUND**2 or np.dot(w, w) > W_BOUND**2:
-                v, w = np.clip(v, -V_BOUND, V_BOUND), np.clip(w, -W_BOUND, W_BOUND)
+            _, state, v, w = formation_step(
+                pose, bodies, md.pairs, live, v_l, w_l, state, s * dt, md.params
+            )
             if still:
                 v, w = np.where(moving, v, 0.0), np.where(moving, w, 0.0)
             pose = integrate_unicycle(pose, v, w, dt)

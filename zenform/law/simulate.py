@@ -20,8 +20,8 @@ import numpy as np
 
 from zenform.config.network import KINDS, LINK_KIND, LOCKSTEP_EPS, PERFECT, LinkParams
 from zenform.config.scenario import Scenario
-from zenform.law.control import FreezeState, control_step, repulsion
-from zenform.law.kinematics import V_BOUND, W_BOUND, FloatArray, integrate_unicycle
+from zenform.law.control import FreezeState, formation_step
+from zenform.law.kinematics import FloatArray, integrate_unicycle
 from zenform.law.reckoning import LawModel, ReferenceSensing
 
 Progress = Callable[[int, int], None]
@@ -195,15 +195,11 @@ def simulate(
         else:  # where the others believe each robot is (zenform.law.reckoning)
             sensing.publish(k, pose)
             bodies[:n] = sensing.bodies(k)
-        grad, inside, _ = repulsion(pose[:, :2], bodies, finder.pairs(robots))
+        pairs = finder.pairs(robots)
         live = lives[k % block]
-        out, state = control_step(pose, live, speeds[k], turns[k], grad, inside, state, t, params)
-        # the bases' bound, as worldsim's (kinematics.V_BOUND): a no-op for the
-        # paper's runs, which stay far below it; Σv² ≤ bound² is the cheap check
-        # that no |v| exceeds it (clip leaves the values within it unchanged)
-        v, w = out.v, out.w
-        if np.dot(v, v) > V_BOUND**2 or np.dot(w, w) > W_BOUND**2:
-            v, w = np.clip(v, -V_BOUND, V_BOUND), np.clip(w, -W_BOUND, W_BOUND)
+        out, state, v, w = formation_step(
+            pose, bodies, pairs, live, speeds[k], turns[k], state, t, params
+        )
         if k % log_every == 0:
             s = k // log_every
             log_pose[s] = pose

@@ -776,19 +776,21 @@ class AgentNode:
                 law.start(0, start, start[:, 0] != UNHEARD)
             else:  # joined late: from now, each robot where it is heard
                 law.start(step, start, np.zeros(n, dtype=bool))
+        fresh = []
         for j, p in heard.items():
-            if j in self.dead or step - p.step > cap:  # stopped speaking: held
+            if j not in self.dead and step - p.step <= cap:
+                fresh.append((j, p.step, p.x, p.y, p.theta))
+            elif law.moving[j]:  # stopped speaking: held where it last spoke
                 law.hold(j, p.x, p.y, p.theta)
-            else:
-                law.heard(j, p.step, p.x, p.y, p.theta)
+        if self.odom is not None:  # our own pose, as worldsim measured it (taken at its step)
+            o = self.odom.msg
+            fresh.append((self.i, o.step, o.x, o.y, o.theta))
+        law.heard_all(fresh)
         if step > cap:  # placed at the start but never heard: not there
             for j in [j for j in self._placed if j not in heard]:
                 law.hold(j, UNHEARD, UNHEARD, 0.0)
                 self._placed.discard(j)
         poses = law.advance(step).tolist()
-        if self.odom is not None:  # our own pose, as worldsim measured it
-            o = self.odom.msg
-            law.heard(self.i, o.step, o.x, o.y, o.theta)
         return {j: (poses[j][0], poses[j][1]) for j in (*heard, *self._placed)}
 
     def compute(self, step: int, t: float, now: float) -> Command:
