@@ -6,7 +6,7 @@
     .venv/bin/python bench/tick_profile.py parts tick.txt --us <µs/tick that run printed>
 
 `run` is agent_load.py's part 2 (robot 3 of the paper scenario, its odometry,
-the leader and 14 neighbour poses per tick, thread CPU time of poll + tick)
+the leader and --neighbours neighbour poses per tick (14), thread CPU time of poll + tick)
 for one configuration; `parts` splits the samples of AgentNode.poll/tick of a
 py-spy raw profile into the parts of the README's table ("Performance"), each
 sample counted in the innermost frame that names a part, and scales the
@@ -87,6 +87,7 @@ def main() -> int:
     r = sub.add_parser("run", help="the in-memory loop alone, for py-spy")
     r.add_argument("--ticks", type=int, default=1500)
     r.add_argument("--sleep", type=float, default=0.01, help="s between ticks (0.01: 100 Hz)")
+    r.add_argument("--neighbours", type=int, default=14, help="neighbour poses per tick")
     p = sub.add_parser("parts", help="split a py-spy raw profile into the tick's parts")
     p.add_argument("raw", type=Path)
     p.add_argument("--us", type=float, default=None, help="µs per tick to scale the shares to")
@@ -94,7 +95,7 @@ def main() -> int:
     if args.cmd == "run":
         from agent_load import python_us_per_tick
 
-        print(f"{python_us_per_tick(args.sleep, args.ticks):.0f} µs/tick")
+        print(f"{python_us_per_tick(args.sleep, args.neighbours, args.ticks):.0f} µs/tick")
         return 0
     total, count = parts(args.raw)
     print(f"{total} samples in AgentNode.poll/tick")

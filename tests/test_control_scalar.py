@@ -87,6 +87,26 @@ def test_repulsion1_near_bodies():
     assert min(kinds.values()) > 1000
 
 
+def test_repulsion1_at_the_edge_of_range():
+    """Bodies a few ulps either side of R: repulsion1's cheap squared-distance
+    skip must never skip a body that hypot puts inside R."""
+    rng = np.random.default_rng(11)
+    kinds = {"inside": 0, "outside": 0}
+    for _ in range(4000):
+        x, y = (float(c) for c in rng.uniform(-5, 5, 2))
+        r = float(rng.uniform(0.1, 0.4))
+        R = r + float(rng.uniform(0.2, 1.5))
+        a = float(rng.uniform(-np.pi, np.pi))
+        dist = R * (1.0 + float(rng.integers(-8, 9)) * 2.0**-52)
+        body = (x + dist * math.cos(a), y + dist * math.sin(a), r, R)
+        g_x, g_y, inside = repulsion1(x, y, [body])
+        g, v_inside, scale = vectorised_repulsion(x, y, [body])
+        assert inside == v_inside
+        assert close(g_x, g[0], scale) and close(g_y, g[1], scale)
+        kinds["inside" if inside else "outside"] += 1
+    assert min(kinds.values()) > 1000
+
+
 angle = st.floats(-10.0, 10.0)
 pose3 = st.tuples(coord, coord, angle)
 params = st.builds(

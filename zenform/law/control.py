@@ -368,6 +368,10 @@ __all__ = [
 
 Body1 = tuple[float, float, float, float]  # x_j, y_j (m), r_j, R_j (m)
 
+# repulsion1's cheap test of "beyond R": d² > R² · _FAR cannot hold when
+# hypot(d) < R, whose rounding errors are ~1e-16 relative
+_FAR = 1.0 + 1e-9
+
 # numpy's ufuncs on one float each (the vectorised path's rounding), as floats
 _ufuncs = (np.exp, np.expm1, np.hypot, np.tanh, np.cos, np.sin)
 _exp, _expm1, _hypot, _tanh, _cos, _sin = ((lambda f: lambda *a: float(f(*a)))(u) for u in _ufuncs)
@@ -413,6 +417,12 @@ def repulsion1(x: float, y: float, bodies: Iterable[Body1]) -> tuple[float, floa
     inside = False
     for b_x, b_y, r, R in bodies:
         d_x, d_y = x - b_x, y - b_y
+        # most bodies are far: skip numpy's hypot for them (a call on a float
+        # costs a microsecond, most of this loop). The bound is loose enough
+        # that hypot's l < R implies it (both round within an ulp or two), so
+        # what is skipped is exactly what the test below would skip
+        if d_x * d_x + d_y * d_y > R * R * _FAR:
+            continue
         l = _hypot(d_x, d_y)
         if l < R:
             inside = True

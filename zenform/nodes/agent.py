@@ -47,6 +47,7 @@ from zenform.transport.wire import (
     WireError,
     decode,
     encode,
+    encode_fields,
     from_future,
     future_window,
     safe_decode,
@@ -173,6 +174,15 @@ class AgentNode:
         self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
         # lockstep: the robots alive as worldsim's start said (None: it did not say)
         self._present: frozenset[int] | None = None
+        # what follows from the settings alone, taken once per settings (start
+        # replaces them): the control rate and the future window, asked for on
+        # every tick and message (settings.py walks the per-robot table)
+        self._per_settings: tuple[RunSettings, float, int] | None = None
+        # this agent's own keys, and its pose key per grid cell
+        self._cmd_key = keys.cmd(robot)
+        self._tel_key = keys.telemetry(robot)
+        self._cell_keys: dict[Cell, str] = {}
+        self._n_robots = sc.n_robots  # asked on every pose (a property of an array's shape)
 
     # --- set-up -------------------------------------------------------------
 
@@ -282,6 +292,17 @@ class AgentNode:
             self._cells.pop(c).close()
         self.stats.redeclares += 1
 
+    def _cell_key(self, x: float, y: float) -> str:
+        """Our pose's key under the grid cell of (x, y), made once per cell."""
+        assert self.grid is not None
+        cell = self.grid.cell_of(x, y)
+        key = self._cell_keys.get(cell)
+        if key is None:
+            if len(self._cell_keys) > 4096:  # a robot that roams far: bound the cache
+                self._cell_keys.clear()
+            key = self._cell_keys[cell] = self.keys.cell_pose(self.i, cell)
+        return key
+
     def close(self) -> None:
         for sub in self._cells.values():
             sub.close()
@@ -332,17 +353,12 @@ class AgentNode:
             ):
                 v, w = self.last_cmd  # what the robot is driving: for dead reckoning
                 off = self.offset.offset  # stamps on worldsim's clock (clocksync)
-                out = Pose(
-                    robot=self.i, step=step, t=t, x=x, y=y, theta=th, v=v, w=w, t_wall=now + off
-                )
                 self._published = Sample(x, y, th, t, v, w)
                 self.stats.poses_sent += 1
-                key = (
-                    self.keys.pose(self.i)
-                    if self.grid is None
-                    else self.keys.cell_pose(self.i, self.grid.cell_of(x, y))
-                )
-                self.bus.publish(key, encode(out))
+                key = self.keys.pose(self.i) if self.grid is None else self._cell_key(x, y)
+                # packed from the field values (wire order): no message object per tick
+                out = [self.i, step, t, now + off, x, y, th, v, w]
+                self.bus.publish(key, encode_fields(Pose, out))
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
         elif self.on_odom and self.started and not self.stopped:
@@ -381,7 +397,7 @@ class AgentNode:
         if ctx is None or ctx[0] != now:
             ctx = self._step_ctx = (
                 now,
-                future_window(self.sc.dt, self.settings.speed),
+                self._settled()[2],
                 self._current_step(now),
             )
         _, window, current = ctx
@@ -400,7 +416,7 @@ class AgentNode:
             msg = safe_decode(payload, Pose, key, self.drops)
             if msg is None or from_future(msg.step, current, window, self.drops):
                 return
-            if not 0 <= msg.robot < self.sc.n_robots:
+            if not 0 <= msg.robot < self._n_robots:
                 self.drops.count("unknown_robot")
                 return
             before = self.arrived.get(msg.robot, -1)
@@ -527,7 +543,17 @@ class AgentNode:
 
     def rate(self) -> float:
         """Control rate, Hz of simulation time: this agent's, the run's, or 1/dt."""
-        return agent_control_rate(self.sc, self.settings, self.i)
+        return self._settled()[1]
+
+    def _settled(self) -> tuple[RunSettings, float, int]:
+        """(settings, control rate, future window), computed again only when
+        the settings object changes."""
+        c = self._per_settings
+        if c is None or c[0] is not self.settings:
+            s = self.settings
+            rate = agent_control_rate(self.sc, s, self.i)
+            c = self._per_settings = (s, rate, future_window(self.sc.dt, s.speed))
+        return c
 
     # --- control ----------------------------------------------------------------
 
@@ -646,7 +672,7 @@ class AgentNode:
             t_wall=now + self.offset.offset,
         )
         self._before_command(step)
-        self.bus.publish(self.keys.cmd(self.i), encode(cmd))
+        self.bus.publish(self._cmd_key, encode(cmd))
 
     def _odom_ready(self, now: float) -> None:
         """Realtime, odometry-triggered: compute as soon as a new odometry arrived
@@ -793,7 +819,7 @@ class AgentNode:
         poses = law.advance(step).tolist()
         return {j: (poses[j][0], poses[j][1]) for j in (*heard, *self._placed)}
 
-    def compute(self, step: int, t: float, now: float) -> Command:
+    def compute(self, step: int, t: float, now: float) -> None:
         """Run the control law on what is known now and send the command."""
         assert self.odom is not None and self.leader is not None and self.obstacles is not None
         o, ld = self.odom.msg, self.leader.msg
@@ -842,21 +868,11 @@ class AgentNode:
         self.last_cmd = (v, w)
         ref = self.last_ref = out.ref
         self.stats.computes += 1
-        cmd = Command(
-            robot=self.i,
-            step=step,
-            t=t,
-            v=v,
-            w=w,
-            t_sense_wall=o.t_wall if o.t_wall is not None else 0.0,
-            ref_x=ref[0],
-            ref_y=ref[1],
-            ref_theta=ref[2],
-            frozen=self.freeze.frozen,
-            t_wall=now + self.offset.offset,
-        )
+        sensed = o.t_wall if o.t_wall is not None else 0.0
+        # Command's fields in wire order, packed without a message object
+        cmd = [self.i, step, t, now + self.offset.offset, v, w, sensed, *ref, self.freeze.frozen]
         self._before_command(step)
-        self.bus.publish(self.keys.cmd(self.i), encode(cmd))
+        self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
         # the rest of the picture is a side stream, every telemetry_every-th step
         if self.stats.computes % self.telemetry_every == 1 or self.telemetry_every == 1:
             tel = Telemetry(
@@ -873,7 +889,7 @@ class AgentNode:
                     "poses_sent": self.stats.poses_sent,
                 },
             )
-            self.bus.publish(self.keys.telemetry(self.i), encode(tel))
+            self.bus.publish(self._tel_key, encode(tel))
             if self.viz is not None:
                 self.viz.log_scalars(
                     t, self.i, {f"agent_{k}": float(v) for k, v in tel.values.items()}

@@ -118,6 +118,7 @@ class InMemoryBus:
         self._closed = False
         self._mine: list[_Entry] = []
         self._my_tokens: list[_Entry] = []
+        self._rings: list[_Entry] = []  # this handle's deferred subscriptions, for pump()
         self.ring_overflow = 0  # samples this handle's full deferred rings dropped
 
     @classmethod
@@ -157,6 +158,8 @@ class InMemoryBus:
 
             if e in self._mine:
                 self._mine.remove(e)
+            if e in self._rings:
+                self._rings.remove(e)
 
     # -- pub/sub
     def publish(self, key: str, payload: bytes) -> None:
@@ -191,13 +194,14 @@ class InMemoryBus:
         e = self._add(self.hub._subs, key_expr, callback)
         if deferred:
             e.ring = deque(maxlen=deferred)
+            with self.hub._lock:
+                self._rings.append(e)
         return _Handle(lambda: self._remove(self.hub._subs, e))
 
     def pump(self) -> int:
         n = 0
-        with self.hub._lock:
-            rings = [e for e in self._mine if e.ring is not None and not e.closed]
-        for e in rings:
+        # a copy made without releasing the GIL: a callback may close a ring
+        for e in tuple(self._rings):
             ring = e.ring
             while ring and not e.closed:
                 key, data = ring.popleft()

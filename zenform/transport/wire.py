@@ -666,6 +666,7 @@ class _FastLayout:
     types: tuple[type, ...]
     float_end: int  # fields [2:float_end] are the floats
     robot_lo: int
+    kind: int  # the class's KIND
 
 
 def _fast_layout(cls: type[_Message]) -> _FastLayout | None:
@@ -678,6 +679,7 @@ def _fast_layout(cls: type[_Message]) -> _FastLayout | None:
         types=(int, int, float, float, *kinds),  # type: ignore[arg-type]
         float_end=4 + n_float,
         robot_lo=0 if cls.ROBOT_ONLY else NO_ROBOT,
+        kind=cls.KIND,
     )
 
 
@@ -791,26 +793,28 @@ def encode_fields(cls: type[_Message], vals: list[Any], *, key: str | None = Non
     return encode(cls(**dict(zip(lay.names, vals, strict=True))), key=key)
 
 
+# unpackb has no max_buffer_size (only Unpacker has): _unpack's length check is
+# that limit, and the max_*_len bound every container and string.
+_UNPACK_LIMITS: dict[str, Any] = {
+    "raw": False,
+    "strict_map_key": True,
+    "use_list": True,
+    "max_array_len": MAX_OBSTACLES,
+    "max_map_len": max(MAX_TELEMETRY_ITEMS, MAX_PARAMS),
+    "max_str_len": MAX_STR_LEN,
+    "max_bin_len": 0,
+    "max_ext_len": 0,
+}
+
+
 def _unpack(data: Any) -> Any:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise _fail("payload", data, "bytes", MALFORMED)
     n = len(data) if not isinstance(data, memoryview) else data.nbytes
     if n > MAX_PAYLOAD:
         raise _fail("payload", f"<{n} bytes>", f"at most {MAX_PAYLOAD} bytes", OVERSIZE)
-    # unpackb has no max_buffer_size (only Unpacker has): the length check above
-    # is that limit, and the max_*_len below bound every container and string.
     try:
-        return msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            use_list=True,
-            max_array_len=MAX_OBSTACLES,
-            max_map_len=max(MAX_TELEMETRY_ITEMS, MAX_PARAMS),
-            max_str_len=MAX_STR_LEN,
-            max_bin_len=0,
-            max_ext_len=0,
-        )
+        return msgpack.unpackb(data, **_UNPACK_LIMITS)
     except Exception as e:  # msgpack raises ValueError, ExtraData, FormatError, StackError...
         raise WireError(
             f"payload = <{n} bytes>: not one well-formed msgpack value ({type(e).__name__}: "
@@ -829,30 +833,51 @@ def decode(data: bytes, expected_kind: type[M], key: str | None = None) -> M:
     cls = expected_kind
     if KINDS.get(getattr(cls, "KIND", None)) is not cls:
         raise _fail("expected_kind", cls, "a wire message class", TYPE)
-    arr = _unpack(data)
-    msg = _decode_fast(arr, cls, key)
-    return msg if msg is not None else _decode_checked(arr, cls, key)
-
-
-def _decode_fast(arr: Any, cls: type[M], key: str | None) -> M | None:
-    """The message if `arr` is a valid one of a _FastLayout kind as it stands, else None."""
     lay = _FAST.get(cls)
+    if lay is not None and (msg := _decode_bytes_fast(data, lay, cls, key)) is not None:
+        return msg
+    return _decode_checked(_unpack(data), cls, key)
+
+
+def _decode_bytes_fast(data: Any, lay: _FastLayout, cls: type[M], key: Any) -> M | None:
+    """The message if `data` are the bytes of a valid message of a _FastLayout
+    kind as it stands (exactly the wire's types, the optional fields given),
+    else None, and _decode_checked then says what is wrong.
+
+    One frame, not three: every node decodes every message it hears, and on
+    this machine each function a message passes through costs its cache
+    misses after the node's sleep between ticks (README, "The agent's tick")."""
+    if type(data) is not bytes or len(data) > MAX_PAYLOAD:
+        return None
+    try:
+        # msgpack's own limits (each container and string at most the buffer's
+        # length, here ≤ MAX_PAYLOAD) are enough: what comes out is then
+        # checked type for type, and parsing _UNPACK_LIMITS' keywords costs
+        # more than the unpacking of a pose
+        arr = msgpack.unpackb(data)
+    except Exception:
+        return None
     if (
-        lay is not None
-        and type(arr) is list
-        and len(arr) == len(lay.names) + 2
-        and type(arr[0]) is int
-        and arr[0] == WIRE_VERSION
-        and type(arr[1]) is int
-        and arr[1] == cls.KIND
+        type(arr) is not list
+        or len(arr) != len(lay.names) + 2
+        or type(arr[0]) is not int
+        or arr[0] != WIRE_VERSION
+        or type(arr[1]) is not int
+        or arr[1] != lay.kind
     ):
-        vals = arr[2:]
-        if _fast_ok(vals, lay):
-            _check_key(cls, vals[0], key)
-            msg = object.__new__(cls)  # the fields are valid: skip the frozen __init__
-            msg.__dict__.update(zip(lay.names, vals, strict=True))
-            return msg
-    return None
+        return None
+    vals = arr[2:]
+    if not _fast_ok(vals, lay):
+        return None
+    if key is not None:
+        if type(key) is not str:
+            return None
+        kid = _key_robot(key)
+        if kid is not None and kid != vals[0]:
+            return None
+    msg = object.__new__(cls)  # the fields are valid: skip the frozen __init__
+    msg.__dict__.update(zip(lay.names, vals, strict=True))
+    return msg
 
 
 def _decode_checked(arr: Any, cls: type[M], key: str | None) -> M:
@@ -925,6 +950,11 @@ def safe_decode(
     data: bytes, kind: type[M], key: str | None = None, counter: DropCounter | None = None
 ) -> M | None:
     """decode(), but a bad message is counted in `counter` and gives None."""
+    lay = _FAST.get(kind)
+    if lay is not None and (msg := _decode_bytes_fast(data, lay, kind, key)) is not None:
+        if counter is not None:
+            counter.ok()
+        return msg
     try:
         msg = decode(data, kind, key)
     except WireError as e:
