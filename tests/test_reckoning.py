@@ -280,7 +280,7 @@ def test_the_copy_moves_a_robot_by_how_far_it_was_heard_from_it():
     sc = parse_scenario(_raw({"predict": "law"}, delay=0.05))
     free = _copy(sc, 5)
     # heard where the copy had it: nothing changes
-    same = _copy(sc, 5, lambda law: law.heard(4, 3, *law.at(3)[4]))
+    same = _copy(sc, 5, lambda law: law.heard_all([(4, 3, *law.at(3)[4])]))
     assert same.corrections == 0 and np.array_equal(same.now(), free.now())
     # heard 0.1 m east of where the copy had it at step 3: its rows from step 3
     # on move by that before the copy steps on
@@ -288,7 +288,7 @@ def test_the_copy_moves_a_robot_by_how_far_it_was_heard_from_it():
 
     def off(law: LawPredictor) -> None:
         x, y, th = law.at(3)[4]
-        law.heard(4, 3, x + 0.1, y, th)
+        law.heard_all([(4, 3, x + 0.1, y, th)])
         seen.update(at3=law.at(3)[4], at5=law.at(5)[4])
 
     moved = _copy(sc, 5, off)
@@ -297,7 +297,7 @@ def test_the_copy_moves_a_robot_by_how_far_it_was_heard_from_it():
     assert seen["at5"] == pytest.approx(free.at(5)[4] + (0.1, 0, 0), abs=1e-12)
     assert not np.allclose(moved.now()[4], free.now()[4])
     # the same pose again is not taken twice, nor one older than the last taken
-    moved.heard(4, 3, 0.0, 0.0, 0.0)
+    moved.heard_all([(4, 3, 0.0, 0.0, 0.0)])
     assert moved.corrections == 1
 
 
@@ -313,7 +313,7 @@ def test_the_copy_holds_a_silent_robot_and_places_one_heard_for_the_first_time()
     law.start(0, start, np.arange(5) != 2)
     law.advance(4)
     assert (law.now()[2, :2] == UNHEARD).all()  # not heard from: beyond every range
-    law.heard(2, 2, -1.0, -1.0, 0.0)  # placed there, and moved on by the law
+    law.heard_all([(2, 2, -1.0, -1.0, 0.0)])  # placed there, and moved on by the law
     assert tuple(law.at(2)[2]) == (-1.0, -1.0, 0.0) and law.moving[2]
     assert law.corrections == 0
     assert not np.allclose(law.advance(6)[2, :2], (-1.0, -1.0), atol=1e-6)
@@ -327,7 +327,7 @@ def test_a_pose_of_a_step_the_copy_has_not_reached_is_taken_when_it_gets_there()
     law = LawPredictor(law_model(sc), 10)
     law.start(0, np.array(sc.poses, dtype=np.float64), np.ones(5, dtype=bool))
     law.advance(5)
-    law.heard(1, 7, -3.0, 1.0, 0.25)
+    law.heard_all([(1, 7, -3.0, 1.0, 0.25)])
     assert law.corrections == 0 and np.array_equal(law.now(), free.at(5))
     law.advance(6)
     assert np.array_equal(law.at(6)[1], free.at(6)[1])  # not yet

@@ -29,6 +29,7 @@ import numpy as np
 from zenform.law.control import BoolArray, ControlParams, FreezeState, PairSet, formation_step
 from zenform.law.kinematics import STRAIGHT_EPS, FloatArray, integrate_unicycle
 from zenform.law.leader import LeaderPlan
+from zenform.law.pairs import DensePairs
 
 # A heartbeat "due" at exactly t_pub + heartbeat must not slip a step to float
 # rounding (k·dt − s·dt = 0.99999...).
@@ -274,8 +275,6 @@ class LawModel:
         params: ControlParams,
         leader: LeaderPlan,
     ) -> LawModel:
-        from zenform.law.pairs import DensePairs
-
         n = displacements.shape[0]
         pairs = DensePairs(n, body_r, body_R).pairs(np.empty((n, 2)))
         return LawModel(dt, displacements, obstacles, pairs, params, leader)
@@ -338,10 +337,6 @@ class LawPredictor:
         if not self.step - self.window < k <= self.step:
             raise ValueError(f"step {k}: expected one of the last {self.window} up to {self.step}")
         return self._poses[k % self.window].copy()
-
-    def heard(self, j: int, k: int, x: float, y: float, theta: float) -> None:
-        """Robot j's pose of step k, as heard (`heard_all` of one)."""
-        self.heard_all([(j, k, x, y, theta)])
 
     def heard_all(self, poses: Iterable[tuple[int, int, float, float, float]]) -> None:
         """Poses heard, each (j, step k, x, y, θ): the copy moves j's rows from

@@ -655,24 +655,19 @@ class AgentNode:
 
     def _hold(self, step: int, now: float) -> None:
         """Re-send the last command for this step (zero-order hold at the agent)."""
+        self._send_command(step, step * self.sc.dt, now)
+
+    def _send_command(self, step: int, t: float, now: float) -> None:
+        """Publish last_cmd for `step`, with the reference it tracks (last_ref)
+        and the odometry it was computed from; packed from the fields in wire
+        order, without a message object (it runs at every tick)."""
         o = self.odom.msg if self.odom is not None else None
+        sensed = o.t_wall if o is not None and o.t_wall is not None else 0.0
         v, w = self.last_cmd
-        ref = self.last_ref  # the reference the held command tracks
-        cmd = Command(
-            robot=self.i,
-            step=step,
-            t=step * self.sc.dt,
-            v=v,
-            w=w,
-            t_sense_wall=o.t_wall if o is not None and o.t_wall is not None else 0.0,
-            ref_x=ref[0],
-            ref_y=ref[1],
-            ref_theta=ref[2],
-            frozen=self.freeze.frozen,
-            t_wall=now + self.offset.offset,
-        )
+        cmd = [self.i, step, t, now + self.offset.offset, v, w, sensed, *self.last_ref]
+        cmd.append(self.freeze.frozen)
         self._before_command(step)
-        self.bus.publish(self._cmd_key, encode(cmd))
+        self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
 
     def _odom_ready(self, now: float) -> None:
         """Realtime, odometry-triggered: compute as soon as a new odometry arrived
@@ -866,13 +861,9 @@ class AgentNode:
         )
         v, w = out.v, out.w
         self.last_cmd = (v, w)
-        ref = self.last_ref = out.ref
+        self.last_ref = out.ref
         self.stats.computes += 1
-        sensed = o.t_wall if o.t_wall is not None else 0.0
-        # Command's fields in wire order, packed without a message object
-        cmd = [self.i, step, t, now + self.offset.offset, v, w, sensed, *ref, self.freeze.frozen]
-        self._before_command(step)
-        self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
+        self._send_command(step, t, now)
         # the rest of the picture is a side stream, every telemetry_every-th step
         if self.stats.computes % self.telemetry_every == 1 or self.telemetry_every == 1:
             tel = Telemetry(
@@ -894,7 +885,6 @@ class AgentNode:
                 self.viz.log_scalars(
                     t, self.i, {f"agent_{k}": float(v) for k, v in tel.values.items()}
                 )
-        return cmd
 
     def summary(self, now: float) -> Telemetry:
         """The agent's end-of-run figures, sent once on stop."""
