@@ -35,6 +35,7 @@ import random
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -46,7 +47,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from launch.proc import child_env  # noqa: E402
-from zenform.config.scenario import Scenario, load_scenario  # noqa: E402
+from zenform.config.scenario import Scenario, load_scenario, write_scenario  # noqa: E402
 from zenform.config.settings import RunSettings  # noqa: E402
 from zenform.nodes.agent import AgentNode  # noqa: E402
 from zenform.transport.base import Bus  # noqa: E402
@@ -117,6 +118,9 @@ def zenoh_agent_us_per_tick(
 ) -> tuple[float, float]:
     """(agent CPU µs per tick, commands received per tick) for one configuration."""
     sc = load_scenario(PAPER, [f"scenario.dt={1.0 / rate}"])
+    # the resolved file, as the launcher hands its agents (launch/main.py, "One scenario file")
+    workdir = tempfile.TemporaryDirectory(prefix="agent-load-")
+    resolved = write_scenario(sc, Path(workdir.name) / "scenario.toml")
     ep = loopback_endpoint()
     router = start_router([ep])
     bus = open_bus(make_config("client", connect=[ep]), express=False)
@@ -131,7 +135,7 @@ def zenoh_agent_us_per_tick(
         sys.executable,
         "-m",
         "agent",
-        str(PAPER),
+        str(resolved),
         "--namespace",
         keys.namespace,
         "--mode",
@@ -143,8 +147,6 @@ def zenoh_agent_us_per_tick(
         "--batch",
         "--congestion",
         "drop",
-        "--set",
-        f"scenario.dt={1.0 / rate}",
     ]
     proc = subprocess.Popen(
         argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, start_new_session=True
@@ -183,6 +185,7 @@ def zenoh_agent_us_per_tick(
             proc.kill()
         bus.close()
         router.close()
+        workdir.cleanup()
 
 
 def python_us_per_tick(sleep: float, k_near: int, ticks: int = 500) -> float:

@@ -4,6 +4,14 @@
 leader and one process per agent, each in its own process group; it shows
 live figures from worldsim's status messages and stops everything by pid
 group at the end or on Ctrl-C (worldsim first, so it writes what it has).
+
+One scenario file: `run` and `agents` hand their children the resolved
+scenario (`write_scenario`: the --set overrides applied, the random start
+poses drawn), not the source and its --set. The children then load the same
+scenario bit for bit, and none of them draws the start poses again: that draw
+imports numpy.random, and with it OpenSSL, 5.8 MB of every agent's RSS
+(README, "RSS"). `run` writes it as the results' scenario.toml, which worldsim
+writes again at its start and end with the same text.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -39,7 +48,7 @@ from launch.proc import (
 )
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
-from zenform.config.scenario import load_scenario
+from zenform.config.scenario import load_scenario, write_scenario
 from zenform.config.settings import RunSettings
 from zenform.console import console, error, metrics_table, progress_bar, warn_all
 from zenform.nodes.program import (
@@ -309,20 +318,21 @@ def _client_endpoint(listen: str) -> str:
 
 def _node_args(
     ns: argparse.Namespace,
+    scenario: Path,
     namespace: str,
     connect: list[str],
     congestion: str = "block",
     batch: bool = False,
 ) -> list[str]:
-    args = [str(ns.scenario), "--namespace", namespace, "--mode", "client"]
+    """A child's flags; `scenario`: the resolved scenario (`write_scenario`), which
+    holds ns.overrides already, so no --set is passed on."""
+    args = [str(scenario), "--namespace", namespace, "--mode", "client"]
     args += ["--congestion", congestion, "--no-multicast-scouting"]
     if batch:
         args.append("--batch")
 
     for e in connect:
         args += ["--connect", e]
-    for o in ns.overrides:
-        args += ["--set", o]
     if ns.config:
         args += ["--config", str(ns.config)]
     for item in ns.cfg:
@@ -419,6 +429,8 @@ def run(ns: argparse.Namespace) -> int:
         "router", listen=listen, config_file=ns.config, multicast=False, extra=extra
     )
     router = open_listening(config, listen)  # a failure leaves --out empty, ready for a retry
+    # every child loads this one file ("One scenario file" above)
+    resolved = write_scenario(sc, out / "scenario.toml")
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     connect = [_client_endpoint(listen[0])]
@@ -437,7 +449,7 @@ def run(ns: argparse.Namespace) -> int:
     # lockstep must lose nothing; realtime streams drop the stale rather than wait
     congestion = "block" if ns.run_mode == "lockstep" else "drop"
     batch = ns.batch if ns.batch is not None else ns.run_mode == "realtime"
-    common = _node_args(ns, namespace, connect, congestion, batch)
+    common = _node_args(ns, resolved, namespace, connect, congestion, batch)
     # only worldsim may start, stop or report on the run: its control messages carry
     # this token and every other process drops those without it (zenform/transport/wire.py)
     run_token = uuid.uuid4().hex
@@ -769,25 +781,27 @@ def agents(ns: argparse.Namespace) -> int:
     check_namespace(ns.namespace)
     stop = stop_on_signals()
     realtime = ns.run_mode == "realtime"
-    common = _node_args(ns, ns.namespace, ns.connect, "drop" if realtime else "block", realtime)
-
     if ns.log_dir:
         ns.log_dir.mkdir(parents=True, exist_ok=True)
-    children = [
-        Child(
-            f"agent-{i}",
-            python_module("agent", [*common, "--robot", str(i)]),
-            ns.log_dir / f"agent-{i}.log" if ns.log_dir else None,
-            nice=ns.nice if realtime else 0,
-        )
-        for i in robots
-    ]
-    warn_priority(children)
-    try:
-        while any(c.alive() for c in children) and not stop.is_set():
-            time.sleep(0.2)
-    finally:
-        stop_children(children)
+    with tempfile.TemporaryDirectory(prefix="zenform-agents-") as tmp:
+        resolved = write_scenario(sc, Path(tmp) / "scenario.toml")  # "One scenario file"
+        congestion = "drop" if realtime else "block"
+        common = _node_args(ns, resolved, ns.namespace, ns.connect, congestion, realtime)
+        children = [
+            Child(
+                f"agent-{i}",
+                python_module("agent", [*common, "--robot", str(i)]),
+                ns.log_dir / f"agent-{i}.log" if ns.log_dir else None,
+                nice=ns.nice if realtime else 0,
+            )
+            for i in robots
+        ]
+        warn_priority(children)
+        try:
+            while any(c.alive() for c in children) and not stop.is_set():
+                time.sleep(0.2)
+        finally:
+            stop_children(children)
     return 130 if stop.is_set() else 0
 
 

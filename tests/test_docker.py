@@ -35,7 +35,7 @@ import tomli_w
 
 from launch.cli import build_parser
 from tests.conftest import small_raw
-from zenform.config.scenario import load_scenario
+from zenform.config.scenario import dump_scenario, load_scenario
 from zenform.transport.zenoh_bus import free_tcp_port
 
 yaml = pytest.importorskip("yaml")
@@ -588,9 +588,11 @@ print("ARGVS" + json.dumps(seen))
 # scenario (a path in the image), connect (the router service), run_token (the
 # launcher's random token; only these containers are on the compose network),
 # robot (claimed), out (/data), start_timeout/ready_timeout (15 containers start
-# slower than 15 processes), secure/identity (compared in the secure file)
+# slower than 15 processes), secure/identity (compared in the secure file),
+# overrides (the launcher hands on the resolved scenario instead: checked below)
 DIFFERENT = {
     "scenario",
+    "overrides",
     "connect",
     "run_token",
     "robot",
@@ -613,6 +615,12 @@ def test_nodes_get_what_the_launcher_gives_its_own_in_realtime(tmp_path, label):
     }
     world = ours["worldsim"]
     theirs = _launcher_argvs(tmp_path, world.namespace, world.overrides)
+    # what compose's --set does, the launcher's resolved scenario holds
+    resolved = dump_scenario(load_scenario(tmp_path / "s.toml", world.overrides))
+    for kind, argv in theirs.items():
+        launched = parse_cli(argv)
+        assert launched.overrides == [], f"{kind}: {argv}"
+        assert Path(launched.scenario).read_text() == resolved, kind
     for name, ns in ours.items():
         kind = ns.command
         want = vars(parse_cli(theirs[kind]))
@@ -1118,7 +1126,7 @@ from zenform.nodes.program import node_config
 ns = build_parser().parse_args(["agent", {str(PAPER)!r}, "--mode", "client", "--robot", "0",
                                 "--secure", {str(tmp_path / "keys")!r}])
 node_config(ns, identity(ns))
-from zenform.config.scenario import load_scenario
+from zenform.config.scenario import dump_scenario, load_scenario
 load_scenario(ns.scenario, ns.overrides)
 import zenform.nodes.agent, zenform.transport.zenoh_bus, zenoh
 """

@@ -1,5 +1,7 @@
 import copy
 import math
+import subprocess
+import sys
 import tomllib
 
 import numpy as np
@@ -15,6 +17,7 @@ from zenform.config.scenario import (
     load_scenario,
     parse_scenario,
     random_poses,
+    write_scenario,
 )
 
 
@@ -34,6 +37,38 @@ def test_paper_scenario_is_section_5():
     d = np.hypot(*(sc.poses[:, None, :2] - sc.poses[None, :, :2]).transpose(2, 0, 1))
     assert d[np.triu_indices(15, 1)].min() >= 1.2
     assert np.all(sc.poses[:, 0] < sc.obstacles[:, 0].min() - 1.2)
+
+
+# A run of every node in one process (the in-memory transport, lockstep) of the
+# scenario argv[1] (with the --set flags after argv[2]), then whether numpy.random
+# was ever imported.
+_RUN_AND_SAY = """
+import sys
+from launch.cli import main
+main(["run", sys.argv[1], *sys.argv[3:], "--transport", "memory", "--run-mode", "lockstep",
+      "--out", sys.argv[2], "--no-report", "--no-rerun", "--quiet"])
+print("numpy.random" in sys.modules)
+"""
+
+
+def test_nodes_of_a_resolved_scenario_draw_nothing(tmp_path):
+    """The launcher hands its children the resolved scenario (launch/main.py, "One
+    scenario file"): with it no node imports numpy.random (and the OpenSSL that
+    comes with it, 5.8 MB of an agent's RSS); with the source, whose start poses
+    are drawn, every one would."""
+    sets = ["scenario.duration=0.3", "scenario.dt=0.05"]
+    resolved = write_scenario(load_scenario(SCENARIOS / "paper.toml", sets), tmp_path / "s.toml")
+    assert resolved.read_text() == dump_scenario(load_scenario(SCENARIOS / "paper.toml", sets))
+    said = {}
+    for name, path, flags in (
+        ("resolved", resolved, []),
+        ("source", SCENARIOS / "paper.toml", [a for o in sets for a in ("--set", o)]),
+    ):
+        argv = [sys.executable, "-c", _RUN_AND_SAY, str(path), str(tmp_path / name), *flags]
+        proc = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        said[name] = proc.stdout.strip().splitlines()[-1]
+    assert said == {"resolved": "False", "source": "True"}
 
 
 def test_resolved_scenario_round_trips():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import re
 import tomllib
 from collections.abc import Iterable, Mapping
@@ -496,3 +497,18 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
 def dump_scenario(sc: Scenario) -> str:
     """The resolved scenario as TOML text; `parse_scenario` of it gives `sc` back."""
     return tomli_w.dumps(scenario_to_dict(sc))
+
+
+def write_scenario(sc: Scenario, path: str | Path) -> Path:
+    """`dump_scenario(sc)` written to `path` atomically: the launcher's children
+    read the file it wrote while worldsim writes the same text again, and a
+    reader must see one whole file or the other (launch/main.py)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # one per writer
+    try:
+        tmp.write_text(dump_scenario(sc), encoding="utf-8")
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path

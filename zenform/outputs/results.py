@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from zenform.config.errors import ScenarioError, fmt
-from zenform.config.scenario import Scenario, dump_scenario, load_scenario
+from zenform.config.scenario import Scenario, load_scenario, write_scenario
 from zenform.law.simulate import Trajectory
 from zenform.outputs.metrics import PoseSeries, compute_metrics, pose_rates
 
@@ -113,7 +113,7 @@ def write_results(
         else:
             workers.close()
             workers = None
-    (out / "scenario.toml").write_text(dump_scenario(sc))
+    write_scenario(sc, out / "scenario.toml")
     saving: _Background | None = None
 
     def save() -> None:  # on a second thread: its deflating and CRCs run without the GIL

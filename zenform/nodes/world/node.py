@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from zenform.config.scenario import Scenario, dump_scenario
+from zenform.config.scenario import Scenario, write_scenario
 from zenform.config.settings import RunSettings
 from zenform.experiments.faults import REPORT, pose_feed_cut, read_fault_report, robots_mask
 from zenform.experiments.netfilter import NetFilter
@@ -168,7 +168,7 @@ class WorldNode:
 
     def start(self, now: float) -> None:
         # first of all, what the recording means: a killed run can still be rebuilt
-        (self.out / "scenario.toml").write_text(dump_scenario(self.sc))
+        write_scenario(self.sc, self.out / "scenario.toml")
         k, cb = self.keys, self.inbox.callback
 
         obstacles = tuple(
