@@ -20,6 +20,7 @@ from zenform.config.scenario import dump_scenario, parse_scenario
 from zenform.law.simulate import simulate
 from zenform.outputs.drawing import (
     BANDS,
+    WORKER_NICE,
     ReportWorkers,
     WorkerError,
     ink_rows,
@@ -35,7 +36,7 @@ from zenform.outputs.metrics import compute_metrics
 # "stop": they are stopped (SIGSTOP), and the parent gives up on them after 2 s.
 CHILD = textwrap.dedent(
     """
-    import os, signal, sys, json
+    import os, signal, sys, json, time
     from pathlib import Path
     from zenform.config.scenario import load_scenario
     from zenform.law.simulate import simulate
@@ -46,6 +47,11 @@ CHILD = textwrap.dedent(
     workers = ReportWorkers.start(sc, patience=2.0)
     assert workers is not None, "no workers in a fresh interpreter"
     pid = workers._pid
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    end = time.monotonic() + 10  # the worker renices itself first thing
+    while os.getpriority(os.PRIO_PROCESS, pid) == mine and time.monotonic() < end:
+        time.sleep(0.01)
+    nice = os.getpriority(os.PRIO_PROCESS, pid) - mine
     tr = simulate(sc)
     if sys.argv[3] == "kill":
         os.killpg(pid, signal.SIGKILL)
@@ -58,7 +64,7 @@ CHILD = textwrap.dedent(
         left = True
     except ProcessLookupError:
         left = False
-    print(json.dumps({"warnings": warnings, "left": left}))
+    print(json.dumps({"warnings": warnings, "left": left, "nice": nice}))
     """
 )
 
@@ -96,7 +102,9 @@ def one_process_png(scenario: Path, out: Path) -> bytes:
 def test_workers_write_the_one_process_report_byte_for_byte(tmp_path):
     scenario = tiny_scenario(tmp_path)
     told = run_child(scenario, tmp_path / "run", "draw")
-    assert told == {"warnings": [], "left": False}  # drawn by the workers, who are gone
+    # drawn by the workers, who are gone, and who ran below the loop
+    nice = min(WORKER_NICE, 19 - os.getpriority(os.PRIO_PROCESS, 0))
+    assert told == {"warnings": [], "left": False, "nice": nice}
     drawn = (tmp_path / "run" / "report.png").read_bytes()
     assert drawn == one_process_png(scenario, tmp_path / "one.png")
 

@@ -5,8 +5,11 @@ Performance): matplotlib's import, the figure's frame, then one draw of twelve
 panels whose cost is their ticks and text. One worker forked before the loop
 imports matplotlib and builds the scenario's part of the figure (`Report(sc)`)
 on the other core while the loop runs, then forks one copy of itself per
-further band of rows (the frame is built once). After the loop each draws its
-rows of panels, and the parent stacks their bands of pixels into one image.
+further band of rows (the frame is built once), and each lays its band's frame
+out once, unpainted, so that its text is measured by the time the data comes.
+The workers run WORKER_NICE below the parent: until the loop ends that work is
+ahead of need, and the loop's time is the command's. After the loop each draws
+its rows of panels, and the parent stacks their bands of pixels into one image.
 
 Where the bands' ink does not meet (no artist of one band reaches into the
 pixel rows of another) the stacked image is the one-pass image pixel for pixel,
@@ -51,6 +54,7 @@ _LEN = struct.Struct("<Q")
 # worker must not hang the command).
 PATIENCE = 60.0
 _WHITE = 255  # the figure's face: every channel of an unpainted pixel
+WORKER_NICE = 5  # the workers' niceness above the parent's
 
 
 class WorkerError(RuntimeError):
@@ -145,6 +149,11 @@ def _draw_band(report: Any, band: Sequence[int], rfd: int, wfd: int) -> None:
     from zenform.outputs.report import SOFTWARE
 
     only = panels_of(band)
+    # While the loop still runs: lay out the band's frame once without painting
+    # it. Its titles, labels, legends and time ticks are then measured when the
+    # data comes (matplotlib caches text layouts), a sixth of a band's drawing.
+    report.show_only(only)
+    report.fig.draw_without_rendering()
     tr = receive(rfd)
     if tr is None:  # the report is not wanted after all
         return
@@ -229,6 +238,10 @@ class ReportWorkers:
                     # Ctrl-C is the parent's to handle: it closes the workers
                     signal.signal(signal.SIGINT, signal.SIG_IGN)
                     os.setpgid(0, 0)  # close() kills the lead and its copies together
+                    # the loop comes first while it runs: what the workers do
+                    # then is ahead of need; after it the parent only waits
+                    with contextlib.suppress(OSError):
+                        os.nice(WORKER_NICE)
                     for fds in self._fds:
                         for fd in fds:
                             os.close(fd)
