@@ -5,6 +5,8 @@ damaged recordings."""
 from __future__ import annotations
 
 import re
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -169,3 +171,91 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert "worldsim's clock" in fig.axes[13].get_xlabel()
     assert "agents.<i>.clock" in fig.axes[14].texts[0].get_text()
     assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid
+
+
+class _Viz:
+    """A RerunLogger's calls, as the live view makes them: name, thread, args.
+    `hold` (set by a test) keeps the view's thread in its first call."""
+
+    def __init__(self, fail_on: str | None = None) -> None:
+        self.calls: list[tuple[str, int, tuple]] = []
+        self.fail_on = fail_on
+        self.hold = threading.Event()
+        self.hold.set()
+        self.closed = False
+
+    def __getattr__(self, name: str):
+        def call(*args, **kwargs):
+            self.hold.wait(30)
+            self.calls.append((name, threading.get_ident(), args))
+            if name == self.fail_on:
+                raise OSError("disk full")
+
+        return call
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _feed(view: LiveView, sc: Scenario, steps: int) -> None:
+    n = sc.n_robots
+    tel = [{"E_x": 0.0, "E_y": 0.0, "pose_age_ms": 1.0} for _ in range(n)]
+    for k in range(steps):
+        pose = np.column_stack([np.full(n, 0.01 * k), np.zeros(n), np.zeros(n)])
+        view.frame(k, pose, pose, np.zeros(n, bool), np.zeros((n, 2)), np.zeros(3), tel)
+        if k == 25:
+            view.event(k * sc.dt, "collision", {"robot": 1})
+
+
+def test_the_live_view_works_off_the_stepping_thread_and_shows_every_frame_in_order():
+    sc = _scenario(3, 1.0)
+    viz = _Viz()
+    view = LiveView(viz, sc)
+    view.start()
+    _feed(view, sc, 60)
+    view.close()
+    assert viz.closed
+    assert {thread for _, thread, _ in viz.calls} == {viz.calls[0][1]} != {threading.get_ident()}
+    robots = [args for name, _, args in viz.calls if name == "log_robots"]
+    assert [a[0] for a in robots] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
+    # each frame's copy of the poses, not the arrays worldsim went on to change
+    assert [a[1][0, 0] for a in robots] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
+    names = [name for name, _, _ in viz.calls]
+    assert names[:2] == ["log_static_world", "send_blueprint"]
+    event = names.index("log_event")  # between the frames of t = 0.2 and 0.3 s, as sent
+    assert names[:event].count("log_robots") == 3
+    assert view.dropped_frames == 0 and view.error is None
+
+
+def test_a_failing_live_view_stops_showing_and_never_stops_the_run(capsys):
+    sc = _scenario(2, 1.0)
+    viz = _Viz(fail_on="log_robots")
+    view = LiveView(viz, sc)
+    view.start()
+    _feed(view, sc, 60)  # frame() never raises: the failure is the view's thread's
+    view.close()
+    assert viz.closed and view.error == "OSError: disk full"
+    assert [name for name, _, _ in viz.calls].count("log_robots") == 1  # then drained unshown
+    assert "live view: stopped showing (OSError: disk full)" in capsys.readouterr().err
+
+
+def test_a_live_view_that_falls_behind_drops_frames_and_counts_them(monkeypatch, capsys):
+    import zenform.nodes.world.view as view_module
+
+    monkeypatch.setattr(view_module, "MAX_PENDING", 4)
+    sc = _scenario(2, 1.0)
+    viz = _Viz()
+    viz.hold.clear()  # the view's thread waits in its first call (the static world)
+    view = LiveView(viz, sc)
+    view.start()
+    deadline = time.monotonic() + 30
+    while view._queue.qsize() and time.monotonic() < deadline:
+        time.sleep(0.01)  # the thread took the start item and waits on hold
+    _feed(view, sc, 100)  # 10 frames and an event (at 0.25 s) for a queue of 4
+    assert view.dropped_frames == 7  # frames 0-0.2 s and the event fill it; events are kept
+    viz.hold.set()
+    view.close()
+    robots = [args for name, _, args in viz.calls if name == "log_robots"]
+    assert [a[0] for a in robots] == pytest.approx([0.0, 0.1, 0.2])
+    assert [name for name, _, _ in viz.calls].count("log_event") == 1
+    assert "live view: 7 frames dropped (behind)" in capsys.readouterr().err

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import queue
+import sys
+import threading
 from typing import Any
 
 import numpy as np
@@ -13,6 +16,11 @@ from zenform.nodes.world.events import level
 _RUNTIME = {"E_x": "E_x", "E_y": "E_y", "pose_age_ms": "pose_age_ms"}
 
 
+# Frames waiting for the view's thread at most (60 s of simulation at 0.1 s): a
+# viewer that falls further behind loses frames, counted, rather than memory.
+MAX_PENDING = 600
+
+
 class LiveView:
     """Sends the live view the world and its blueprint once, a frame every
     `period` s of simulation time and every event; does nothing without a viewer.
@@ -20,25 +28,29 @@ class LiveView:
     Entity paths and series are those of `RerunLogger.log_trajectory` (what
     `zenform simulate --rrd` writes), plus the RUNTIME_SERIES only a
     distributed run has.
+
+    Every rerun call runs on a thread of the view's own: a frame of the
+    paper's 15 robots takes about 11 ms of them, longer than a step, and on
+    worldsim's stepping thread it made the next odometry late, so that
+    odometry-triggered agents skipped a step at every frame (README, "This
+    round: the live view off the stepping thread"). The stepping thread only
+    copies a frame's arrays into the queue.
     """
 
     def __init__(self, viz: Any, sc: Scenario, period: float = 0.1) -> None:
         self.viz, self.sc = viz, sc
         self.every = max(1, round(period / sc.dt))
+        self.dropped_frames = 0  # frames not shown: the queue was full
+        self.error: str | None = None  # the first failure of the view's thread
+        self._queue: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
 
     def start(self) -> None:
         if self.viz is None:
             return
-        from zenform.outputs.rerun_log import (  # rerun only when there is a view
-            RUNTIME_SERIES,
-            TRAJECTORY_SERIES,
-            default_blueprint,
-        )
-
-        self.viz.log_static_world(self.sc)
-        self.viz.send_blueprint(
-            default_blueprint(range(self.sc.n_robots), (*TRAJECTORY_SERIES, *RUNTIME_SERIES))
-        )
+        self._thread = threading.Thread(target=self._serve, name="live-view", daemon=True)
+        self._thread.start()
+        self._queue.put(("start",))
 
     def frame(
         self,
@@ -51,8 +63,71 @@ class LiveView:
         tel_values: list[dict[str, Any]],
     ) -> None:
         """Step k's robots, leader and each robot's scalars, if a frame is due."""
-        if self.viz is None or k % self.every:
+        if self._thread is None or k % self.every:
             return
+        if self._queue.qsize() >= MAX_PENDING:
+            self.dropped_frames += 1
+            return
+        # copies: worldsim's arrays are its state, which the next steps change
+        frame = (k, np.array(pose), np.array(desired), np.array(frozen), np.array(cmd))
+        self._queue.put(("frame", *frame, np.array(leader), [dict(v) for v in tel_values]))
+
+    def event(self, t: float, kind: str, data: dict[str, Any]) -> None:
+        if self._thread is not None:
+            detail = ", ".join(f"{k}={v}" for k, v in data.items())
+            self._queue.put(("event", t, f"{kind} {detail}".strip(), level(kind)))
+
+    def close(self, timeout: float = 60.0) -> None:
+        """Show what is queued (at most `timeout` s), then close the logger."""
+        if self.viz is None:
+            return
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join(timeout)
+        if self.dropped_frames:
+            print(f"live view: {self.dropped_frames} frames dropped (behind)", file=sys.stderr)
+        if self.error is not None:
+            print(f"live view: stopped showing ({self.error})", file=sys.stderr)
+        self.viz.close()
+
+    # --- the view's thread ------------------------------------------------------
+
+    def _serve(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self.error is not None:
+                continue  # drained, not shown: a broken view never stops the run
+            try:
+                if item[0] == "frame":
+                    self._show(*item[1:])
+                elif item[0] == "event":
+                    self.viz.log_event(item[1], item[2], level=item[3])
+                else:
+                    self._show_world()
+            except Exception as exc:  # the run goes on; close() says why the view stopped
+                self.error = f"{type(exc).__name__}: {exc}"
+
+    def _show_world(self) -> None:
+        from zenform.outputs.rerun_log import (  # rerun only when there is a view
+            RUNTIME_SERIES,
+            TRAJECTORY_SERIES,
+            default_blueprint,
+        )
+
+        self.viz.log_static_world(self.sc)
+        self.viz.send_blueprint(
+            default_blueprint(range(self.sc.n_robots), (*TRAJECTORY_SERIES, *RUNTIME_SERIES))
+        )
+
+    def _show(
+        self,
+        k: int,
+        pose: np.ndarray,
+        desired: np.ndarray,
+        frozen: np.ndarray,
+        cmd: np.ndarray,
+        leader: np.ndarray,
+        tel_values: list[dict[str, Any]],
+    ) -> None:
         from zenform.outputs.rerun_log import series_values
 
         sc, t = self.sc, k * self.sc.dt
@@ -71,12 +146,3 @@ class LiveView:
             row = {name: float(v[0, i]) for name, v in series.items()}
             row.update({name: float(vals[q]) for q, name in _RUNTIME.items() if q in vals})
             self.viz.log_scalars(t, i, row)
-
-    def event(self, t: float, kind: str, data: dict[str, Any]) -> None:
-        if self.viz is not None:
-            detail = ", ".join(f"{k}={v}" for k, v in data.items())
-            self.viz.log_event(t, f"{kind} {detail}".strip(), level=level(kind))
-
-    def close(self) -> None:
-        if self.viz is not None:
-            self.viz.close()
