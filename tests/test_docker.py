@@ -1126,7 +1126,7 @@ from zenform.nodes.program import node_config
 ns = build_parser().parse_args(["agent", {str(PAPER)!r}, "--mode", "client", "--robot", "0",
                                 "--secure", {str(tmp_path / "keys")!r}])
 node_config(ns, identity(ns))
-from zenform.config.scenario import dump_scenario, load_scenario
+from zenform.config.scenario import load_scenario
 load_scenario(ns.scenario, ns.overrides)
 import zenform.nodes.agent, zenform.transport.zenoh_bus, zenoh
 """

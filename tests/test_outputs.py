@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import re
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -248,9 +247,6 @@ def test_a_live_view_that_falls_behind_drops_frames_and_counts_them(monkeypatch,
     viz.hold.clear()  # the view's thread waits in its first call (the static world)
     view = LiveView(viz, sc)
     view.start()
-    deadline = time.monotonic() + 30
-    while view._queue.qsize() and time.monotonic() < deadline:
-        time.sleep(0.01)  # the thread took the start item and waits on hold
     _feed(view, sc, 100)  # 10 frames and an event (at 0.25 s) for a queue of 4
     assert view.dropped_frames == 7  # frames 0-0.2 s and the event fill it; events are kept
     viz.hold.set()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import queue
 import sys
 import threading
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -19,6 +19,24 @@ _RUNTIME = {"E_x": "E_x", "E_y": "E_y", "pose_age_ms": "pose_age_ms"}
 # Frames waiting for the view's thread at most (60 s of simulation at 0.1 s): a
 # viewer that falls further behind loses frames, counted, rather than memory.
 MAX_PENDING = 600
+
+
+class _Frame(NamedTuple):
+    """One frame, copied from worldsim's state for the view's thread."""
+
+    k: int
+    pose: np.ndarray
+    desired: np.ndarray
+    frozen: np.ndarray
+    cmd: np.ndarray
+    leader: np.ndarray
+    tel_values: list[dict[str, Any]]
+
+
+class _Event(NamedTuple):
+    t: float
+    text: str
+    level: str
 
 
 class LiveView:
@@ -42,7 +60,7 @@ class LiveView:
         self.every = max(1, round(period / sc.dt))
         self.dropped_frames = 0  # frames not shown: the queue was full
         self.error: str | None = None  # the first failure of the view's thread
-        self._queue: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[_Frame | _Event | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
@@ -50,7 +68,6 @@ class LiveView:
             return
         self._thread = threading.Thread(target=self._serve, name="live-view", daemon=True)
         self._thread.start()
-        self._queue.put(("start",))
 
     def frame(
         self,
@@ -69,13 +86,13 @@ class LiveView:
             self.dropped_frames += 1
             return
         # copies: worldsim's arrays are its state, which the next steps change
-        frame = (k, np.array(pose), np.array(desired), np.array(frozen), np.array(cmd))
-        self._queue.put(("frame", *frame, np.array(leader), [dict(v) for v in tel_values]))
+        copies = (np.array(a) for a in (pose, desired, frozen, cmd, leader))
+        self._queue.put(_Frame(k, *copies, [dict(v) for v in tel_values]))
 
     def event(self, t: float, kind: str, data: dict[str, Any]) -> None:
         if self._thread is not None:
             detail = ", ".join(f"{k}={v}" for k, v in data.items())
-            self._queue.put(("event", t, f"{kind} {detail}".strip(), level(kind)))
+            self._queue.put(_Event(t, f"{kind} {detail}".strip(), level(kind)))
 
     def close(self, timeout: float = 60.0) -> None:
         """Show what is queued (at most `timeout` s), then close the logger."""
@@ -93,17 +110,19 @@ class LiveView:
     # --- the view's thread ------------------------------------------------------
 
     def _serve(self) -> None:
+        try:
+            self._show_world()
+        except Exception as exc:  # the run goes on; close() says why the view stopped
+            self.error = f"{type(exc).__name__}: {exc}"
         while (item := self._queue.get()) is not None:
             if self.error is not None:
                 continue  # drained, not shown: a broken view never stops the run
             try:
-                if item[0] == "frame":
-                    self._show(*item[1:])
-                elif item[0] == "event":
-                    self.viz.log_event(item[1], item[2], level=item[3])
+                if isinstance(item, _Event):
+                    self.viz.log_event(item.t, item.text, level=item.level)
                 else:
-                    self._show_world()
-            except Exception as exc:  # the run goes on; close() says why the view stopped
+                    self._show(item)
+            except Exception as exc:
                 self.error = f"{type(exc).__name__}: {exc}"
 
     def _show_world(self) -> None:
@@ -118,18 +137,10 @@ class LiveView:
             default_blueprint(range(self.sc.n_robots), (*TRAJECTORY_SERIES, *RUNTIME_SERIES))
         )
 
-    def _show(
-        self,
-        k: int,
-        pose: np.ndarray,
-        desired: np.ndarray,
-        frozen: np.ndarray,
-        cmd: np.ndarray,
-        leader: np.ndarray,
-        tel_values: list[dict[str, Any]],
-    ) -> None:
+    def _show(self, f: _Frame) -> None:
         from zenform.outputs.rerun_log import series_values
 
+        k, pose, desired, frozen, cmd, leader, tel_values = f
         sc, t = self.sc, k * self.sc.dt
         n = len(pose)
         self.viz.log_robots(
