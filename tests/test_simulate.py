@@ -148,3 +148,92 @@ def test_tuned_loop_equals_the_plain_one_on_the_barrier_crossing(overrides, find
             assert np.array_equal(getattr(tr, f), x), f
         else:
             np.testing.assert_allclose(getattr(tr, f), x, rtol=0, atol=1e-12, err_msg=f)
+
+
+def _general_only(monkeypatch):
+    """simulate() without its fast path: a FreeStep that always declines."""
+    import zenform.law.simulate as sim
+
+    class Declines(sim.FreeStep):
+        def __call__(self, *args):
+            return False
+
+    monkeypatch.setattr(sim, "FreeStep", Declines)
+
+
+@pytest.mark.parametrize(
+    "overrides, finder",
+    [([], "dense"), ([], "verlet"), (["control.v_max=2.0", "control.w_max=1.5"], "dense")],
+)
+def test_the_loops_fast_path_changes_no_bit(monkeypatch, overrides, finder):
+    """control.FreeStep and kinematics.ArcStep (the step with nobody near or
+    frozen, in buffers) against formation_step and integrate_unicycle alone,
+    over the paper's barrier crossing: the same bits, not only close."""
+    sc = load_scenario(SCENARIOS / "paper.toml", overrides)
+    fast = simulate(sc, steps=2500, pair_finder=finder)
+    _general_only(monkeypatch)
+    general = simulate(sc, steps=2500, pair_finder=finder)
+    assert general.frozen.any() and not general.frozen.all()  # both paths were taken
+    for f in Trajectory.FIELDS:
+        assert getattr(fast, f).tobytes() == getattr(general, f).tobytes(), f
+
+
+def _free_case(rng, n=6, m=3):
+    """Robots and obstacles with radii and ranges, and a pose buffer."""
+    from zenform.law.pairs import DensePairs
+
+    r = rng.uniform(0.1, 0.3, n + m)
+    R = r + rng.uniform(0.3, 1.0, n + m)
+    pose = np.column_stack([rng.uniform(-20, 20, (n, 2)), rng.uniform(-4, 4, n)])
+    bodies = np.empty((n + m, 2))
+    bodies[:n] = pose[:, :2]
+    bodies[n:] = rng.uniform(-20, 20, (m, 2))
+    return pose, bodies, DensePairs(n, r, R).pairs(None), r, R
+
+
+def test_free_step_equals_formation_step_and_declines_at_the_edge_of_range():
+    """Random formations, and a body a few ulps either side of R from a robot:
+    FreeStep gives formation_step's commands and ArcStep integrate_unicycle's
+    poses bit for bit, and FreeStep declines every step where repulsion finds
+    a pair within R (its cheap bound may decline a few more, never fewer)."""
+    from zenform.law.control import ControlParams, FreeStep, FreezeState, PairSet, formation_step
+    from zenform.law.kinematics import ArcStep, integrate_unicycle
+
+    rng = np.random.default_rng(3)
+    taken = declined = 0
+    for case in range(600):
+        pose, bodies, pairs, r, R = _free_case(rng)
+        n = pose.shape[0]
+        if case % 2:  # robot 0 at R of body j, ± a few ulps
+            j = int(rng.integers(1, bodies.shape[0]))
+            a = rng.uniform(-np.pi, np.pi)
+            dist = R[j] * (1.0 + float(rng.integers(-8, 9)) * 2.0**-52)
+            bodies[0] = pose[0, :2] = bodies[j] + dist * np.array([np.cos(a), np.sin(a)])
+        if case % 3 == 0:  # a neighbour list, not every pair: the take() path
+            keep = rng.random(pairs.pi.shape[0]) < 0.5
+            keep |= pairs.pi == 0
+            pairs = PairSet.build(pairs.pi[keep], pairs.pj[keep], r, R)
+        p = ControlParams(
+            v_t=float(rng.choice([0.01, 5.0])),  # 5 m/s: Assumption 3 acts
+            v_max=float(rng.choice([np.inf, 0.3])),
+            w_max=float(rng.choice([np.inf, 0.3])),
+            c2=float(rng.choice([0.5, 1e3])),  # 1e3: beyond the bases' bound
+        )
+        live = pose + rng.normal(0, 2, pose.shape)
+        t, v_l, w_l = float(rng.uniform(0, 10)), float(rng.normal()), float(rng.normal())
+        _, _, v, w = formation_step(
+            pose, bodies, pairs, live, v_l, w_l, FreezeState.initial(n), t, p
+        )
+        buf = pose.copy()
+        arc = ArcStep(buf, 0.01)
+        free = FreeStep(buf, p, arc.cos_th, arc.sin_th)
+        near = (np.hypot(*(pose[pairs.pi, :2] - bodies[pairs.pj]).T) < pairs.R).any()
+        if not free(bodies, pairs, live, v_l, w_l, t):
+            declined += 1
+            continue
+        assert not near
+        taken += 1
+        assert free.v.tobytes() == v.tobytes() and free.w.tobytes() == w.tobytes()
+        if arc(free.v, free.w):
+            assert buf.tobytes() == integrate_unicycle(pose, v, w, 0.01).tobytes()
+    assert taken > 200 and declined > 100

@@ -335,9 +335,142 @@ def formation_step(
     return out, state, v, w
 
 
+class FreeStep:
+    """`formation_step` in its most common case, for a loop that keeps its n
+    poses in one buffer and updates them in place (the reference simulator):
+    no pair within its body's R and no robot frozen, so Assumption 2 leaves the
+    live reference and the leader's feed-forward in place and the APF adds
+    nothing. The same operations on the same values as the general path, so
+    the same bits (tests/test_simulate.py), in fewer numpy calls: every array
+    is a buffer or a view made once, and the commands are computed as one
+    (2, n) array. numpy's call overhead is what a step of 15 robots costs
+    (README, "Performance").
+
+    Args:
+        pose: (n, 3) the loop's pose buffer, read at every call.
+        p: the law's parameters.
+        cos_th, sin_th: (n,) where cos θ and sin θ of the poses are left (the
+            integrator's inputs, kinematics.ArcStep).
+
+    `__call__` leaves the commands in `v`, `w` (rows of `vw`, bounded as
+    formation_step bounds them) and returns True; it returns False, computing
+    no command, when some pair is within range: the caller then takes
+    formation_step.
+    """
+
+    def __init__(
+        self, pose: FloatArray, p: ControlParams, cos_th: FloatArray, sin_th: FloatArray
+    ) -> None:
+        n = pose.shape[0]
+        self.p, self._pose, self._xy, self._th = p, pose, pose[:, :2], pose[:, 2]
+        self.cos, self.sin = cos_th, sin_th
+        self._cos2, self._sin2 = cos_th[:, None], sin_th[:, None]
+        self.vw = np.empty((2, n))
+        self.v, self.w = self.vw[0], self.vw[1]
+        self._flat = self.vw.reshape(-1)
+        self._pairs: PairSet | None = None
+        self._bodies: FloatArray | None = None
+        self._D = np.empty((n, 3))
+        self._P, self._P_rev, self._D_th = self._D[:, :2], self._D[:, 1::-1], self._D[:, 2]
+        # E as (n, 2) and its transpose (2, n): rows E_x, tanh(E_y) times [c2, φ]
+        self._E, self._sP = np.empty((n, 2)), np.empty((n, 2))
+        self._E_T, self._E_x, self._E_y = self._E.T, self._E[:, 0], self._E[:, 1]
+        self._sP_x, self._sP_y = self._sP[:, 0], self._sP[:, 1]  # s P_y, s P_x
+        self._e_th, self._tmp = np.empty(n), np.empty(n)
+        self._slow = np.empty(n, dtype=bool)
+        self._ff = np.empty((2, 1))  # the feed-forward [v_l, w_l] of this step
+        self._gain: dict[float, FloatArray] = {}  # [c2, φ] per value of φ(t)
+        # the constants as 0-d arrays: numpy converts a Python float operand on
+        # every call, the same value each time
+        self._pi, self._two_pi = np.array(np.pi), np.array(2.0 * np.pi)
+        self._c1, self._v_t = np.array(p.c1), np.array(p.v_t)
+        self._high = p.duty * p.period
+
+    def _prepare(self, bodies: FloatArray, pairs: PairSet) -> None:
+        """Buffers for a pair set (a neighbour list changes now and then) and
+        views of the bodies' array. Every pair is tested against R²·_FAR
+        (see repulsion1): beyond it, hypot's l < R cannot hold."""
+        n, n_bodies = self._xy.shape[0], bodies.shape[0]
+        self._pairs, self._bodies = pairs, bodies
+        far = pairs.R * pairs.R * _FAR
+        if pairs.pi.shape[0] == n * (n_bodies - 1):  # every pair (dense): broadcast
+            self._far = np.full((n, n_bodies), -1.0)  # a robot and itself: "far"
+            self._far[pairs.pi, pairs.pj] = far
+            self._d = np.empty((n, n_bodies, 2))
+            self._xy3, self._bodies3 = self._xy[:, None, :], bodies[None, :, :]
+        else:
+            self._far, self._d = far, np.empty((pairs.pi.shape[0], 2))
+            self._xy3 = self._bodies3 = None
+            self._d_j = np.empty_like(self._d)
+        self._d_x, self._d_y = self._d[..., 0], self._d[..., 1]
+        self._l2 = np.empty(self._far.shape)
+        self._beyond = np.empty(self._far.shape, dtype=bool)
+
+    def __call__(
+        self, bodies: FloatArray, pairs: PairSet, live: FloatArray, v_l: float, w_l: float, t: float
+    ) -> bool:
+        p = self.p
+        if pairs is not self._pairs or bodies is not self._bodies:
+            self._prepare(bodies, pairs)
+        # repulsion's early return (nothing within R), decided without hypot: a
+        # pair beyond R²·_FAR is beyond R; any other sends the step to
+        # formation_step, which takes hypot's word
+        d = self._d
+        if self._xy3 is not None:
+            np.subtract(self._xy3, self._bodies3, out=d)
+        else:
+            self._xy.take(pairs.pi, axis=0, out=d)
+            bodies.take(pairs.pj, axis=0, out=self._d_j)
+            np.subtract(d, self._d_j, out=d)
+        np.multiply(d, d, out=d)
+        np.add(self._d_x, self._d_y, out=self._l2)
+        np.greater(self._l2, self._far, out=self._beyond)
+        if count_nonzero(self._beyond) != self._beyond.size:
+            return False
+        np.cos(self._th, out=self.cos)
+        np.sin(self._th, out=self.sin)
+        # control_law with ref = live, ŵ = 0 (P − 0 is P), v_r = v_l, w_r = w_l
+        np.subtract(live, self._pose, out=self._D)
+        # eqs 9/14/17: E = [c P_x + s P_y, c P_y − s P_x] (control_law's sums)
+        np.multiply(self._P, self._cos2, out=self._E)
+        np.multiply(self._P_rev, self._sin2, out=self._sP)
+        np.add(self._E_x, self._sP_x, out=self._E_x)
+        np.subtract(self._E_y, self._sP_y, out=self._E_y)
+        e_th, v, w, tmp, vw = self._e_th, self.v, self.w, self._tmp, self.vw
+        np.subtract(self._pi, self._D_th, out=e_th)  # wrap_angle
+        np.mod(e_th, self._two_pi, out=e_th)
+        np.subtract(self._pi, e_th, out=e_th)
+        # eq 18: v = v_l + c2 E_x, ω = (w_l + φ tanh E_y) + c1 e_θ, in that order
+        phi = p.amplitude if (t % p.period) < self._high else 0.0  # excitation(t, p)
+        gain = self._gain.get(phi)
+        if gain is None:
+            gain = self._gain[phi] = np.array([[p.c2], [phi]])
+        np.tanh(self._E_y, out=self._E_y)
+        np.multiply(gain, self._E_T, out=vw)
+        self._ff[0, 0], self._ff[1, 0] = v_l, w_l
+        np.add(self._ff, vw, out=vw)
+        np.multiply(self._c1, e_th, out=tmp)
+        np.add(w, tmp, out=w)
+        np.abs(v, out=tmp)  # Assumption 3
+        np.less(tmp, self._v_t, out=self._slow)
+        if count_nonzero(self._slow):
+            v[self._slow] = np.where(v[self._slow] < 0.0, -p.v_t, p.v_t)
+        if math.isfinite(p.v_max):
+            np.clip(v, -p.v_max, p.v_max, out=v)
+        if math.isfinite(p.w_max):
+            np.clip(w, -p.w_max, p.w_max, out=w)
+        # the bases' bound: Σv² + Σω² within it leaves both as they are, and a clip
+        # beyond it changes only what exceeds (formation_step's check, one call)
+        if np.dot(self._flat, self._flat) > min(V_BOUND, W_BOUND) ** 2:
+            np.clip(v, -V_BOUND, V_BOUND, out=v)
+            np.clip(w, -W_BOUND, W_BOUND, out=w)
+        return True
+
+
 __all__ = [
     "ControlOutput",
     "ControlParams",
+    "FreeStep",
     "FreezeState",
     "PairSet",
     "apf_B",

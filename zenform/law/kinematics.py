@@ -82,3 +82,49 @@ def integrate_unicycle(
     np.add(y, dy, out=out[..., 1])
     np.subtract(np.pi, np.mod(np.pi - th1, 2.0 * np.pi), out=out[..., 2])  # wrap_angle(th1)
     return out
+
+
+class ArcStep:
+    """`integrate_unicycle` of a loop's n poses in place (its pose buffer),
+    for a loop that already has sin θ and cos θ: the same operations on the
+    same values, so the same bits, in fewer numpy calls (buffers and views
+    made once; x and y advanced as one (2, n) array).
+
+    The caller leaves sin θ in `sin_th` and cos θ in `cos_th` before each call
+    (zenform.law.control.FreeStep computes them there). Only the case where
+    every robot turns (|ω·dt| > STRAIGHT_EPS, almost every step of a formation
+    under the law's excitation): `__call__` returns False, changing nothing,
+    otherwise.
+    """
+
+    def __init__(self, pose: FloatArray, dt: float) -> None:
+        n = pose.shape[0]
+        self._xy_T, self._th = pose[:, :2].T, pose[:, 2]
+        self.dt = np.array(dt)
+        # rows [sin θ₁, cos θ] − [sin θ, cos θ₁] = the arc's [Δx, Δy] / (v/ω)
+        self._a, self._b = np.empty((2, n)), np.empty((2, n))
+        self.cos_th, self.sin_th = self._a[1], self._b[0]
+        self._sin_th1, self._cos_th1 = self._a[0], self._b[1]
+        self._dth, self._th1, self._ratio = np.empty(n), np.empty(n), np.empty(n)
+        self._abs, self._arc = np.empty(n), np.empty(n, dtype=bool)
+        self._pi, self._two_pi = np.array(np.pi), np.array(2.0 * np.pi)
+
+    def __call__(self, v: FloatArray, w: FloatArray) -> bool:
+        dth, th1, ratio, a, b = self._dth, self._th1, self._ratio, self._a, self._b
+        np.multiply(w, self.dt, out=dth)
+        np.abs(dth, out=self._abs)
+        np.greater(self._abs, STRAIGHT_EPS, out=self._arc)
+        if count_nonzero(self._arc) != self._arc.size:
+            return False
+        np.add(self._th, dth, out=th1)
+        np.multiply(v, self.dt, out=ratio)  # v·dt/(ω·dt) = v/ω
+        np.divide(ratio, dth, out=ratio)
+        np.sin(th1, out=self._sin_th1)
+        np.cos(th1, out=self._cos_th1)
+        np.subtract(a, b, out=a)
+        np.multiply(ratio, a, out=a)
+        np.add(self._xy_T, a, out=self._xy_T)
+        np.subtract(self._pi, th1, out=th1)  # wrap_angle
+        np.mod(th1, self._two_pi, out=th1)
+        np.subtract(self._pi, th1, out=self._th)
+        return True

@@ -20,8 +20,8 @@ import numpy as np
 
 from zenform.config.network import KINDS, LINK_KIND, LOCKSTEP_EPS, PERFECT, LinkParams
 from zenform.config.scenario import Scenario
-from zenform.law.control import FreezeState, formation_step
-from zenform.law.kinematics import FloatArray, integrate_unicycle
+from zenform.law.control import FreeStep, FreezeState, formation_step
+from zenform.law.kinematics import ArcStep, FloatArray, count_nonzero, integrate_unicycle
 from zenform.law.reckoning import LawModel, ReferenceSensing
 
 Progress = Callable[[int, int], None]
@@ -181,9 +181,15 @@ def simulate(
     # Per step, numpy's call overhead is the cost (n = 15): what does not change
     # is looked up once; times and leader speeds as Python floats (the same values).
     times, speeds, turns = t_all.tolist(), lead_v.tolist(), lead_w.tolist()
-    robots = bodies[:n]  # a view: the robots' rows of bodies
+    robots, pose_xy = bodies[:n], pose[:, :2]  # views: the robots' rows of bodies, x and y
     log_pose, log_desired, log_v, log_w, log_frozen = tr.pose, tr.desired, tr.v, tr.w, tr.frozen
     params = sc.control
+    # the common step (nobody near, nobody frozen, everyone turning) in buffers
+    # bound to `pose`, which is then updated in place (control.FreeStep,
+    # kinematics.ArcStep); sensing's steps take the general path
+    arc = ArcStep(pose, sc.dt)
+    free = FreeStep(pose, params, arc.cos_th, arc.sin_th) if sensing is None else None
+    frozen_any = False
     for k in range(k_total):
         t = times[k]
         if k % block == 0:  # the same sums as live_desired, vectorised over steps
@@ -191,25 +197,35 @@ def simulate(
             lives[: b.shape[0], :, :2] = b[:, None, :2] + sc.displacements[None]
             lives[: b.shape[0], :, 2] = b[:, None, 2]
         if sensing is None:
-            bodies[:n] = pose[:, :2]
+            robots[...] = pose_xy
         else:  # where the others believe each robot is (zenform.law.reckoning)
             sensing.publish(k, pose)
             bodies[:n] = sensing.bodies(k)
         pairs = finder.pairs(robots)
         live = lives[k % block]
-        out, state, v, w = formation_step(
-            pose, bodies, pairs, live, speeds[k], turns[k], state, t, params
-        )
+        if (
+            free is not None
+            and not frozen_any
+            and free(bodies, pairs, live, speeds[k], turns[k], t)
+        ):
+            v, w, ref, fast = free.v, free.w, live, True
+        else:
+            out, state, v, w = formation_step(
+                pose, bodies, pairs, live, speeds[k], turns[k], state, t, params
+            )
+            ref, fast = out.ref, False
+            frozen_any = bool(count_nonzero(state.frozen))
+            if sensing is not None:
+                sensing.drove(out.v, out.w)
         if k % log_every == 0:
             s = k // log_every
             log_pose[s] = pose
-            log_desired[s] = out.ref
+            log_desired[s] = ref
             log_v[s] = v
             log_w[s] = w
             log_frozen[s] = state.frozen
-        pose = integrate_unicycle(pose, v, w, sc.dt)
-        if sensing is not None:
-            sensing.drove(out.v, out.w)
+        if not (fast and arc(v, w)):  # ArcStep needs FreeStep's sin θ, cos θ
+            pose[...] = integrate_unicycle(pose, v, w, sc.dt)
         if progress is not None and (k % report_every == 0 or k == k_total - 1):
             progress(k + 1, k_total)
     return tr
