@@ -351,3 +351,49 @@ def test_realtime_agents_that_predict_with_the_law_report_their_copy(tmp_path):
     # the copy is off by what realtime does not model: commands act when they
     # reach worldsim, not at the step of the pose they were computed from
     assert any(lat["agents"][str(i)]["law"]["corrections"] for i in range(5))
+
+
+def test_the_copys_fast_step_changes_no_bit(monkeypatch):
+    """LawPredictor steps with the reference loop's FreeStep and ArcStep where
+    it can: against formation_step and integrate_unicycle alone, with poses
+    heard off the copy, two robots never heard and one held, the same bits."""
+    import zenform.law.reckoning as rk
+
+    sc = parse_scenario(_raw({"predict": "law"}, delay=0.05))
+    n = sc.n_robots
+
+    def run() -> np.ndarray:
+        rng = np.random.default_rng(1)
+        law = LawPredictor(law_model(sc), 102)
+        moving = np.ones(n, dtype=bool)
+        moving[[1, n - 1]] = False
+        law.start(0, np.array(sc.poses, dtype=np.float64), moving)
+        out = []
+        for k in range(1, 1500):
+            if k % 7 == 0 and k > 20:
+                at = law.at(k - 11)
+                js = [int(j) for j in rng.choice(n, 3, replace=False)]
+                law.heard_all((j, k - 11, at[j, 0] + rng.normal(0, 1e-3), *at[j, 1:]) for j in js)
+            if k == 700:
+                law.hold(2, 1.0, 2.0, 0.0)
+            out.append(law.advance(k))
+        return np.array(out)
+
+    taken = []
+
+    class Counts(rk.FreeStep):
+        def __call__(self, *args):
+            taken.append(super().__call__(*args))
+            return taken[-1]
+
+    monkeypatch.setattr(rk, "FreeStep", Counts)
+    fast = run()
+    assert 0 < sum(taken) < len(taken)  # both paths were taken
+
+    class Declines(rk.FreeStep):
+        def __call__(self, *args):
+            return False
+
+    monkeypatch.setattr(rk, "FreeStep", Declines)
+    general = run()
+    assert fast.tobytes() == general.tobytes()

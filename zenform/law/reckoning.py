@@ -26,8 +26,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zenform.law.control import BoolArray, ControlParams, FreezeState, PairSet, formation_step
-from zenform.law.kinematics import STRAIGHT_EPS, FloatArray, integrate_unicycle
+from zenform.law.control import (
+    BoolArray,
+    ControlParams,
+    FreeStep,
+    FreezeState,
+    PairSet,
+    formation_step,
+)
+from zenform.law.kinematics import (
+    STRAIGHT_EPS,
+    ArcStep,
+    FloatArray,
+    count_nonzero,
+    integrate_unicycle,
+)
 from zenform.law.leader import LeaderPlan
 from zenform.law.pairs import DensePairs
 
@@ -318,6 +331,11 @@ class LawPredictor:
         self.correction_max = 0.0
         self._bodies = np.empty((n + model.obstacles.shape[0], 2))
         self._bodies[n:] = model.obstacles
+        # the copy's poses while it steps, and the reference loop's fast step on
+        # them (zenform.law.simulate: FreeStep, ArcStep, the same bits)
+        self._pose = np.empty((n, 3))
+        self._arc = ArcStep(self._pose, model.dt)
+        self._free = FreeStep(self._pose, model.params, self._arc.cos_th, self._arc.sin_th)
 
     def start(self, k0: int, poses: FloatArray, moving: BoolArray) -> None:
         """Begin the copy at step k0 with robots at poses (n, 3); rows not moving
@@ -408,29 +426,36 @@ class LawPredictor:
         n, dt = md.n, md.dt
         if k <= self.step:
             return self.now().copy()
-        pose = self.now().copy()
+        pose, free, arc = self._pose, self._free, self._arc
+        pose[...] = self.now()
         state = self._state
+        frozen_any = bool(count_nonzero(state.frozen))
         bodies = self._bodies
         live = np.empty((n, 3))
         moving, still = self.moving, not self.moving.all()
         for s in range(self.step, k):
             l_x, l_y, l_th, v_l, w_l = self._leader(s)
-            # one step of zenform.law.simulate's loop (the same formation_step)
+            # one step of zenform.law.simulate's loop (the same steps)
             live[:, 0] = l_x + md.displacements[:, 0]
             live[:, 1] = l_y + md.displacements[:, 1]
             live[:, 2] = l_th
             bodies[:n] = pose[:, :2]
-            _, state, v, w = formation_step(
-                pose, bodies, md.pairs, live, v_l, w_l, state, s * dt, md.params
-            )
+            if not frozen_any and free(bodies, md.pairs, live, v_l, w_l, s * dt):
+                v, w, fast = free.v, free.w, not still
+            else:
+                _, state, v, w = formation_step(
+                    pose, bodies, md.pairs, live, v_l, w_l, state, s * dt, md.params
+                )
+                frozen_any, fast = bool(count_nonzero(state.frozen)), False
             if still:
                 v, w = np.where(moving, v, 0.0), np.where(moving, w, 0.0)
-            pose = integrate_unicycle(pose, v, w, dt)
+            if not (fast and arc(v, w)):  # ArcStep needs FreeStep's sin θ, cos θ
+                pose[...] = integrate_unicycle(pose, v, w, dt)
             self._poses[(s + 1) % self.window] = pose
             self.step = s + 1
             if self._pending:  # poses of the step just reached, heard before it was
                 self._take()
-                pose = self.now().copy()
+                pose[...] = self.now()
                 still = not moving.all()
         self._state = state
-        return pose
+        return pose.copy()
