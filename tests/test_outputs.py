@@ -19,6 +19,7 @@ from zenform.nodes.world.view import LiveView
 rr_chunk = pytest.importorskip("rerun.chunk")
 from zenform.outputs.rerun_log import (  # noqa: E402
     RUNTIME_SERIES,
+    TIMELINE,
     TRAJECTORY_SERIES,
     RerunLogger,
     new_recording_id,
@@ -29,11 +30,14 @@ def _scenario(n: int, duration: float) -> Scenario:
     return parse_scenario(small_raw(n=n, duration=duration, dt=0.01, obstacles=[[-2.0, 0.5]]))
 
 
-def _live_run(sc: Scenario, path: Path) -> None:
+def _live_run(sc: Scenario, path: Path, frame_by_frame: bool = False) -> None:
     """What worldsim logs of a run: its LiveView at the real 0.1 s period, fed the
-    reference simulator's samples and the telemetry an agent would send."""
+    reference simulator's samples and the telemetry an agent would send.
+    `frame_by_frame`: as for a live viewer, each frame's geometry as it comes."""
     tr = simulate(sc)
-    view = LiveView(RerunLogger(new_recording_id(), save_path=path), sc)
+    log = RerunLogger(new_recording_id(), save_path=path)
+    log.live = frame_by_frame or log.live
+    view = LiveView(log, sc)
     view.start()
     for k in range(tr.t.size):
         tel = [
@@ -67,6 +71,41 @@ def test_live_view_rrd_at_most_10_kb_per_robot_second(tmp_path: Path) -> None:
             assert f"/world/robots/{i}/{part}" in entities
         for name in (*TRAJECTORY_SERIES, *RUNTIME_SERIES):
             assert f"/robots/{i}/series/{name}" in entities
+
+
+def _rows(path: Path) -> dict[tuple[str, str], list[tuple[int, str]]]:
+    """Every (entity, component) of an .rrd: its logged values with their sim
+    time, sorted (static ones at time -1); nulls (not logged there) left out."""
+    reader = rr_chunk.RrdReader(path)
+    out: dict[tuple[str, str], list[tuple[int, str]]] = {}
+    for c in reader.stream(store=reader.recordings()[0]):
+        b = c.to_record_batch()
+        names = b.schema.names
+        times = b.column(TIMELINE).cast("int64").to_pylist() if TIMELINE in names else None
+        for name in names:
+            if name == TIMELINE or ":" not in name or c.entity_path.startswith("/__"):
+                continue
+            rows = out.setdefault((c.entity_path, name), [])
+            for r, value in enumerate(b.column(name).to_pylist()):
+                if value is not None:
+                    rows.append((-1 if times is None else times[r], repr(value)))
+    return {k: sorted(v) for k, v in out.items() if v}
+
+
+def test_a_recorded_view_sends_its_frames_in_columns_with_the_same_rows(tmp_path: Path) -> None:
+    """Without a live viewer, worldsim's view sends a chunk's frames at once
+    (RerunLogger.log_frames): every entity then holds the same values at the
+    same times as when each frame is logged as it comes, freezes included."""
+    sc = _scenario(3, 30.0)
+    batched, frames = tmp_path / "batched.rrd", tmp_path / "frames.rrd"
+    _live_run(sc, batched)
+    _live_run(sc, frames, frame_by_frame=True)
+    a, b = _rows(batched), _rows(frames)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key] == b[key], key
+    colours = [v for (path, name), v in a.items() if path.endswith("/body") and "colors" in name]
+    assert any(len({value for _, value in v}) > 1 for v in colours)  # a freeze was drawn
 
 
 def test_distributed_view_and_simulate_rrd_share_entity_paths(tmp_path: Path) -> None:

@@ -255,6 +255,7 @@ class RerunLogger:
         if not (math.isfinite(chunk_seconds) and chunk_seconds > 0):
             raise ValueError(f"RerunLogger: chunk_seconds = {chunk_seconds}: expected > 0")
         self.recording_id = str(recording_id)
+        self.live = live  # a viewer watches as the data comes (else a file only)
         self._n = 10  # robots of the run, for their colours (set by the scenario's logs)
         self.application_id = application_id
         self.save_path = Path(save_path) if save_path is not None else None
@@ -596,59 +597,13 @@ class RerunLogger:
             rec.send_blueprint(default_blueprint(range(n)))
 
         g = np.arange(0, k_all, every)
-        tg = _time(tr.t[g])
-        pose = tr.pose[g]
-        frozen = tr.frozen[g]
+        self._send_geometry(tr.t[g], tr.pose[g], tr.desired[g], tr.frozen[g], sc.radius, sc.range)
         for i in range(n):
-            base = f"world/robots/{i}"
-            self._style_robot(i, float(sc.radius[i]), float(sc.range[i]))
-            xy = np.ascontiguousarray(pose[:, i, :2])
-            fz = frozen[:, i]
-            rec.send_columns(f"{base}/body", indexes=tg, columns=rr.Points2D.columns(positions=xy))
-            rec.send_columns(f"{base}/range", indexes=tg, columns=rr.Ellipses2D.columns(centers=xy))
-            # colours only where the freeze flag changes: latest-at holds them in between
-            ch = np.flatnonzero(np.r_[True, fz[1:] != fz[:-1]]) if fz.size else np.zeros(0, int)
-            tc = _time(tr.t[g][ch])
-            body_c = np.where(fz[ch], FROZEN_COLOR, robot_color(i, 255, self._n))
-            range_c = np.where(fz[ch], FROZEN_COLOR, robot_color(i, 160, self._n))
-            rec.send_columns(
-                f"{base}/body",
-                indexes=tc,
-                columns=rr.Points2D.columns(colors=body_c.astype(np.uint32)),
+            xy = np.ascontiguousarray(tr.pose[g, i, :2])
+            self._send_trail(
+                f"world/robots/{i}", tr.t[g], xy, trail_every, robot_color(i, 180, self._n)
             )
-            rec.send_columns(
-                f"{base}/range",
-                indexes=tc,
-                columns=rr.Ellipses2D.columns(colors=range_c.astype(np.uint32)),
-            )
-            length = HEADING_SCALE * sc.radius[i]
-            th = pose[:, i, 2]
-            rec.send_columns(
-                f"{base}/heading",
-                indexes=tg,
-                columns=rr.Arrows2D.columns(
-                    origins=xy, vectors=np.column_stack([length * np.cos(th), length * np.sin(th)])
-                ),
-            )
-            rec.send_columns(
-                f"{base}/desired",
-                indexes=tg,
-                columns=rr.Points2D.columns(positions=np.ascontiguousarray(tr.desired[g, i, :2])),
-            )
-            self._send_trail(base, tr.t[g], xy, trail_every, robot_color(i, 180, self._n))
-
-        self._style_leader()
-        lead = tr.leader[g]
-        lxy = np.ascontiguousarray(lead[:, :2])
-        rec.send_columns(
-            "world/leader/body", indexes=tg, columns=rr.Points2D.columns(positions=lxy)
-        )
-        vec = LEADER_ARROW * np.column_stack([np.cos(lead[:, 2]), np.sin(lead[:, 2])])
-        rec.send_columns(
-            "world/leader/heading",
-            indexes=tg,
-            columns=rr.Arrows2D.columns(origins=lxy, vectors=vec),
-        )
+        lxy = self._send_leader(tr.t[g], tr.leader[g])
         self._send_trail("world/leader", tr.t[g], lxy, trail_every, LEADER_COLOR)
 
         s = np.arange(0, k_all, series_every)
@@ -661,6 +616,145 @@ class RerunLogger:
                     indexes=ts,
                     columns=rr.Scalars.columns(scalars=values[:, i]),
                 )
+
+    def log_frames(
+        self,
+        t: FloatArray,
+        pose: FloatArray,
+        desired: FloatArray,
+        frozen: np.ndarray,
+        leader: FloatArray,
+        radius: FloatArray,
+        reach: FloatArray,
+    ) -> None:
+        """S frames of robots 0..n−1 and the leader at once: what S calls of
+        `log_robots` (with desired and frozen) and `log_leader` log, the same
+        rows at the same times, as columns: a few rerun calls per entity
+        instead of a few per entity and frame. For a recording read afterwards
+        (a live viewer would see the frames a batch late).
+
+        t (S,) sim times (s); pose, desired (S, n, 3); frozen (S, n) bool;
+        leader (S, 3), its rows with a NaN not logged; radius, reach (n,) the
+        collision radius r and APF range R (m).
+        """
+        rec = self.rec
+        if rec is None or len(t) == 0:
+            return
+        self._send_geometry(t, pose, desired, frozen, radius, reach)
+        keep = np.isfinite(leader).all(axis=1)
+        if keep.any():
+            self._send_leader(t[keep], leader[keep])
+        for i in range(pose.shape[1]):
+            self._trail_columns(
+                f"world/robots/{i}", t, pose[:, i, :2], robot_color(i, 180, self._n)
+            )
+        self._trail_columns("world/leader", t[keep], leader[keep, :2], LEADER_COLOR)
+
+    def _trail_columns(self, key: str, t: FloatArray, xy: FloatArray, color: int) -> None:
+        """`_trail` of each point of xy (S, 2) at its time t (S,): the same
+        pieces and clears, each piece's new rows sent as one column."""
+        rec = self.rec
+        assert rec is not None
+        pieces: dict[int, tuple[list[float], list[FloatArray]]] = {}
+        clears: list[tuple[float, int]] = []
+        with self._lock:
+            tr = self._trails.setdefault(key, _Trail(self.trail_len, self.trail_piece))
+            for s in range(len(t)):
+                k = self._calls.get(key, 0)
+                self._calls[key] = k + 1
+                if k % self.trail_every:
+                    continue
+                c, strip, clear = tr.push(xy[s])
+                if clear is not None:
+                    clears.append((float(t[s]), clear))
+                if strip is not None:
+                    times, strips = pieces.setdefault(c, ([], []))
+                    times.append(float(t[s]))
+                    strips.append(strip)
+        for ts, c in clears:
+            rec.set_time(TIMELINE, duration=ts)
+            rec.log(f"{key}/trail/{c}", rr.Clear(recursive=False))
+        for c, (times, strips) in pieces.items():
+            rec.send_columns(
+                f"{key}/trail/{c}",
+                indexes=_time(np.asarray(times)),
+                columns=rr.LineStrips2D.columns(
+                    strips=strips,
+                    colors=np.full(len(strips), color, dtype=np.uint32),
+                    radii=np.full(len(strips), LINE_WIDTH, dtype=np.float32),
+                ),
+            )
+
+    def _send_geometry(
+        self,
+        t: FloatArray,
+        pose: FloatArray,
+        desired: FloatArray,
+        frozen: np.ndarray,
+        radius: FloatArray,
+        reach: FloatArray,
+    ) -> None:
+        """The robots' moving geometry of samples t (S,) as columns, entity by
+        entity; colours only where they change from the last logged (latest-at
+        holds them in between)."""
+        rec = self.rec
+        assert rec is not None
+        tg = _time(t)
+        for i in range(pose.shape[1]):
+            base = f"world/robots/{i}"
+            self._style_robot(i, float(radius[i]), float(reach[i]))
+            xy = np.ascontiguousarray(pose[:, i, :2])
+            rec.send_columns(f"{base}/body", indexes=tg, columns=rr.Points2D.columns(positions=xy))
+            rec.send_columns(f"{base}/range", indexes=tg, columns=rr.Ellipses2D.columns(centers=xy))
+            fz = np.asarray(frozen[:, i], dtype=bool)
+            for part, alpha, cols in (
+                ("body", 255, rr.Points2D.columns),
+                ("range", 160, rr.Ellipses2D.columns),
+            ):
+                colour = np.where(fz, FROZEN_COLOR, robot_color(i, alpha, self._n)).astype(
+                    np.uint32
+                )
+                with self._lock:
+                    last = self._colors.get(f"{base}/{part}")
+                    self._colors[f"{base}/{part}"] = int(colour[-1])
+                ch = np.flatnonzero(np.r_[colour[0] != last, colour[1:] != colour[:-1]])
+                if ch.size:
+                    rec.send_columns(
+                        f"{base}/{part}", indexes=_time(t[ch]), columns=cols(colors=colour[ch])
+                    )
+            length = HEADING_SCALE * radius[i]
+            th = pose[:, i, 2]
+            rec.send_columns(
+                f"{base}/heading",
+                indexes=tg,
+                columns=rr.Arrows2D.columns(
+                    origins=xy, vectors=np.column_stack([length * np.cos(th), length * np.sin(th)])
+                ),
+            )
+            rec.send_columns(
+                f"{base}/desired",
+                indexes=tg,
+                columns=rr.Points2D.columns(positions=np.ascontiguousarray(desired[:, i, :2])),
+            )
+
+    def _send_leader(self, t: FloatArray, lead: FloatArray) -> FloatArray:
+        """The leader's body and heading of samples t (S,), lead (S, 3), as
+        columns; returns its positions (S, 2)."""
+        rec = self.rec
+        assert rec is not None
+        self._style_leader()
+        tg = _time(t)
+        lxy = np.ascontiguousarray(lead[:, :2])
+        rec.send_columns(
+            "world/leader/body", indexes=tg, columns=rr.Points2D.columns(positions=lxy)
+        )
+        vec = LEADER_ARROW * np.column_stack([np.cos(lead[:, 2]), np.sin(lead[:, 2])])
+        rec.send_columns(
+            "world/leader/heading",
+            indexes=tg,
+            columns=rr.Arrows2D.columns(origins=lxy, vectors=vec),
+        )
+        return lxy
 
     def _send_trail(
         self, base: str, tg: FloatArray, xy: FloatArray, trail_every: int, color: int

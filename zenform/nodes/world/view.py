@@ -52,7 +52,9 @@ class LiveView:
     worldsim's stepping thread it made the next odometry late, so that
     odometry-triggered agents skipped a step at every frame (README, "This
     round: the live view off the stepping thread"). The stepping thread only
-    copies a frame's arrays into the queue.
+    copies a frame's arrays into the queue. Without a live viewer the frames'
+    geometry goes in columns, a chunk of simulation time at a time (README,
+    "This round: the recording in columns").
     """
 
     def __init__(self, viz: Any, sc: Scenario, period: float = 0.1) -> None:
@@ -62,6 +64,16 @@ class LiveView:
         self.error: str | None = None  # the first failure of the view's thread
         self._queue: queue.SimpleQueue[_Frame | _Event | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
+        # A live viewer gets every frame as it comes. Without one (a run.rrd only)
+        # the robots' and the leader's geometry of one of the logger's chunks of
+        # simulation time go as columns at once (RerunLogger.log_frames): the
+        # same rows, a few rerun calls per entity instead of a few per entity and
+        # frame, and chunks as large as its batcher cuts them (each carries its
+        # own schema, so smaller ones would make the file larger)
+        self._batch = 1
+        if getattr(viz, "live", True) is False:
+            self._batch = max(1, round(viz.chunk_seconds / (self.every * sc.dt)))
+        self._held: list[_Frame] = []  # frames of the batch being gathered
 
     def start(self) -> None:
         if self.viz is None:
@@ -119,9 +131,15 @@ class LiveView:
                 continue  # drained, not shown: a broken view never stops the run
             try:
                 if isinstance(item, _Event):
+                    self._send_held()  # the frames before it, then the event
                     self.viz.log_event(item.t, item.text, level=item.level)
                 else:
                     self._show(item)
+            except Exception as exc:
+                self.error = f"{type(exc).__name__}: {exc}"
+        if self.error is None:
+            try:
+                self._send_held()
             except Exception as exc:
                 self.error = f"{type(exc).__name__}: {exc}"
 
@@ -143,11 +161,16 @@ class LiveView:
         k, pose, desired, frozen, cmd, leader, tel_values = f
         sc, t = self.sc, k * self.sc.dt
         n = len(pose)
-        self.viz.log_robots(
-            t, pose, np.arange(n), sc.radius, sc.range, desired=desired, frozen=frozen
-        )
-        if np.isfinite(leader).all():
-            self.viz.log_leader(t, leader)
+        if self._batch > 1:
+            self._held.append(f)
+            if len(self._held) >= self._batch:
+                self._send_held()
+        else:
+            self.viz.log_robots(
+                t, pose, np.arange(n), sc.radius, sc.range, desired=desired, frozen=frozen
+            )
+            if np.isfinite(leader).all():
+                self.viz.log_leader(t, leader)
         series = series_values(
             pose[None], desired[None], cmd[None, :, 0], cmd[None, :, 1], frozen[None],
             np.asarray(leader, dtype=np.float64)[None], sc,
@@ -157,3 +180,18 @@ class LiveView:
             row = {name: float(v[0, i]) for name, v in series.items()}
             row.update({name: float(vals[q]) for q, name in _RUNTIME.items() if q in vals})
             self.viz.log_scalars(t, i, row)
+
+    def _send_held(self) -> None:
+        """The geometry of the frames gathered so far, as columns."""
+        held, self._held = self._held, []
+        if not held:
+            return
+        self.viz.log_frames(
+            np.array([f.k for f in held]) * self.sc.dt,
+            np.stack([f.pose for f in held]),
+            np.stack([f.desired for f in held]),
+            np.stack([f.frozen for f in held]),
+            np.stack([f.leader for f in held]),
+            self.sc.radius,
+            self.sc.range,
+        )
