@@ -72,3 +72,14 @@ def pid_running(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def general_step_only(monkeypatch: pytest.MonkeyPatch, module: Any) -> None:
+    """`module` (zenform.law.simulate or .reckoning) without its fast step:
+    a FreeStep that always declines, so every step takes formation_step."""
+
+    class Declines(module.FreeStep):
+        def __call__(self, *args: Any) -> bool:
+            return False
+
+    monkeypatch.setattr(module, "FreeStep", Declines)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tests.conftest import small_raw
+from tests.conftest import general_step_only, small_raw
 from zenform.config.errors import ScenarioError
 from zenform.config.scenario import parse_scenario
 from zenform.config.settings import RunSettings
@@ -390,10 +390,6 @@ def test_the_copys_fast_step_changes_no_bit(monkeypatch):
     fast = run()
     assert 0 < sum(taken) < len(taken)  # both paths were taken
 
-    class Declines(rk.FreeStep):
-        def __call__(self, *args):
-            return False
-
-    monkeypatch.setattr(rk, "FreeStep", Declines)
+    general_step_only(monkeypatch, rk)
     general = run()
     assert fast.tobytes() == general.tobytes()

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from tests.conftest import SCENARIOS, small_raw
+import zenform.law.simulate as sim
+from tests.conftest import SCENARIOS, general_step_only, small_raw
 from zenform.config.scenario import load_scenario, parse_scenario
 from zenform.law.simulate import Trajectory, simulate
 from zenform.outputs.metrics import compute_metrics, position_error
@@ -150,17 +151,6 @@ def test_tuned_loop_equals_the_plain_one_on_the_barrier_crossing(overrides, find
             np.testing.assert_allclose(getattr(tr, f), x, rtol=0, atol=1e-12, err_msg=f)
 
 
-def _general_only(monkeypatch):
-    """simulate() without its fast path: a FreeStep that always declines."""
-    import zenform.law.simulate as sim
-
-    class Declines(sim.FreeStep):
-        def __call__(self, *args):
-            return False
-
-    monkeypatch.setattr(sim, "FreeStep", Declines)
-
-
 @pytest.mark.parametrize(
     "overrides, finder",
     [([], "dense"), ([], "verlet"), (["control.v_max=2.0", "control.w_max=1.5"], "dense")],
@@ -171,7 +161,7 @@ def test_the_loops_fast_path_changes_no_bit(monkeypatch, overrides, finder):
     over the paper's barrier crossing: the same bits, not only close."""
     sc = load_scenario(SCENARIOS / "paper.toml", overrides)
     fast = simulate(sc, steps=2500, pair_finder=finder)
-    _general_only(monkeypatch)
+    general_step_only(monkeypatch, sim)
     general = simulate(sc, steps=2500, pair_finder=finder)
     assert general.frozen.any() and not general.frozen.all()  # both paths were taken
     for f in Trajectory.FIELDS:

@@ -384,7 +384,6 @@ class FreeStep:
         # every call, the same value each time
         self._pi, self._two_pi = np.array(np.pi), np.array(2.0 * np.pi)
         self._c1, self._v_t = np.array(p.c1), np.array(p.v_t)
-        self._high = p.duty * p.period
 
     def _prepare(self, bodies: FloatArray, pairs: PairSet) -> None:
         """Buffers for a pair set (a neighbour list changes now and then) and
@@ -441,7 +440,7 @@ class FreeStep:
         np.mod(e_th, self._two_pi, out=e_th)
         np.subtract(self._pi, e_th, out=e_th)
         # eq 18: v = v_l + c2 E_x, ω = (w_l + φ tanh E_y) + c1 e_θ, in that order
-        phi = p.amplitude if (t % p.period) < self._high else 0.0  # excitation(t, p)
+        phi = excitation(t, p)
         gain = self._gain.get(phi)
         if gain is None:
             gain = self._gain[phi] = np.array([[p.c2], [phi]])

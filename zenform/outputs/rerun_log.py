@@ -358,15 +358,20 @@ class RerunLogger:
             finally:
                 rec.disconnect()
 
-    def _trail(self, key: str, xy: FloatArray, color: int) -> None:
-        """Feed one point into trail `key` (an entity base path) and log its piece."""
+    def _trail_push(self, key: str, xy: FloatArray) -> tuple[int, FloatArray | None, int | None]:
+        """Feed one point into trail `key` (an entity base path): what `_Trail.push`
+        says, or (0, None, None) for a point that trail_every skips."""
         with self._lock:
             k = self._calls.get(key, 0)
             self._calls[key] = k + 1
             if k % self.trail_every:
-                return
+                return 0, None, None
             tr = self._trails.setdefault(key, _Trail(self.trail_len, self.trail_piece))
-            c, strip, clear = tr.push(xy)
+            return tr.push(xy)
+
+    def _trail(self, key: str, xy: FloatArray, color: int) -> None:
+        """Feed one point into trail `key` and log its piece."""
+        c, strip, clear = self._trail_push(key, xy)
         rec = self.rec
         if rec is None:
             return
@@ -657,20 +662,14 @@ class RerunLogger:
         assert rec is not None
         pieces: dict[int, tuple[list[float], list[FloatArray]]] = {}
         clears: list[tuple[float, int]] = []
-        with self._lock:
-            tr = self._trails.setdefault(key, _Trail(self.trail_len, self.trail_piece))
-            for s in range(len(t)):
-                k = self._calls.get(key, 0)
-                self._calls[key] = k + 1
-                if k % self.trail_every:
-                    continue
-                c, strip, clear = tr.push(xy[s])
-                if clear is not None:
-                    clears.append((float(t[s]), clear))
-                if strip is not None:
-                    times, strips = pieces.setdefault(c, ([], []))
-                    times.append(float(t[s]))
-                    strips.append(strip)
+        for s in range(len(t)):
+            c, strip, clear = self._trail_push(key, xy[s])
+            if clear is not None:
+                clears.append((float(t[s]), clear))
+            if strip is not None:
+                times, strips = pieces.setdefault(c, ([], []))
+                times.append(float(t[s]))
+                strips.append(strip)
         for ts, c in clears:
             rec.set_time(TIMELINE, duration=ts)
             rec.log(f"{key}/trail/{c}", rr.Clear(recursive=False))
