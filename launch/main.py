@@ -565,16 +565,24 @@ def run(ns: argparse.Namespace) -> int:
         return 130 if interrupted else 1
     metrics = json.loads(metrics_path.read_text())
     console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
-    console.print(
-        f"results in [bold]{out}[/bold] (report.png, run.rrd, latency.json; "
-        f"open the recording with: rerun {out / 'run.rrd'})"
-    )
+    console.print(results_line(out))
     line = dropped_line(out / "latency.json")
     if line:
         error(line, label="warning")
     if deaths.died:
         error(f"{', '.join(deaths.died)} died during the run: its results may be incomplete")
     return 130 if interrupted else (1 if deaths.died else 0)
+
+
+def results_line(out: Path) -> str:
+    """Where the results are, naming only the files this run wrote (--no-report
+    and --no-rerun leave theirs out)."""
+    files = [f for f in ("report.png", "run.rrd", "latency.json") if (out / f).exists()]
+    line = f"results in [bold]{out}[/bold]"
+    if not files:
+        return line
+    opener = f"; open the recording with: rerun {out / 'run.rrd'}" if "run.rrd" in files else ""
+    return f"{line} ({', '.join(files)}{opener})"
 
 
 def dropped_line(latency_path: Path) -> str | None:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from launch.main import dropped_line
+from launch.main import dropped_line, results_line
 from tests.conftest import ROOT, finish_run, launch_run, small_raw
 from zenform.law.simulate import Trajectory
 from zenform.transport.zenoh_bus import loopback_endpoint
@@ -96,3 +96,12 @@ def test_dropped_line_names_reasons_and_agents(tmp_path):
     f.write_text(json.dumps(lat))
     assert dropped_line(f) == "dropped messages: 7 (kind: 1, stale: 2, agent 10: 4)"
     assert dropped_line(tmp_path / "missing.json") is None
+
+
+def test_the_results_line_names_only_the_files_the_run_wrote(tmp_path):
+    (tmp_path / "latency.json").write_text("{}")
+    assert results_line(tmp_path) == f"results in [bold]{tmp_path}[/bold] (latency.json)"
+    (tmp_path / "run.rrd").write_bytes(b"")
+    (tmp_path / "report.png").write_bytes(b"")
+    line = results_line(tmp_path)
+    assert "(report.png, run.rrd, latency.json; open the recording with: rerun" in line

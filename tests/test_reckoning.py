@@ -23,12 +23,25 @@ from zenform.law.reckoning import (
     arc,
     estimate,
     near,
+    own_pose,
     should_send,
     usable,
 )
 from zenform.law.simulate import Trajectory, law_model, reference_sensing, simulate
+from zenform.nodes.agent import AgentNode
 from zenform.nodes.inproc import run_inproc
 from zenform.outputs.recording import load_record
+from zenform.transport.memory import InMemoryBus
+from zenform.transport.wire import (
+    Command,
+    Control,
+    Keys,
+    LeaderState,
+    Obstacles,
+    Pose,
+    decode,
+    encode,
+)
 
 finite = st.floats(-10.0, 10.0, allow_nan=False)
 
@@ -62,6 +75,24 @@ def test_a_neighbour_that_turns_is_followed_round_its_circle():
     assert (x, y) == pytest.approx((0.0, 2.0), abs=1e-12)
     # without prediction it stays where it was heard
     assert estimate(s, 10.0 + math.pi, False, heartbeat=5.0) == (0.0, 0.0)
+
+
+def test_the_own_pose_is_carried_along_the_commands_the_base_held():
+    # odometry taken at t = 1.0 s; the base held (1, 0) from 0.9 s, (2, 0.5) from
+    # 1.004 s and (0, 1) from 1.012 s: the pose at 1.015 s is those three arcs,
+    # as worldsim's integrator drives them
+    held = [(0.5, 9.0, 9.0), (0.9, 1.0, 0.0), (1.004, 2.0, 0.5), (1.012, 0.0, 1.0)]
+    x, y, th = own_pose(0.5, -1.0, 0.3, 1.0, held, 1.015)
+    pose = np.array([0.5, -1.0, 0.3])
+    for v, w, tau in [(1.0, 0.0, 0.004), (2.0, 0.5, 0.008), (0.0, 1.0, 0.003)]:
+        pose = integrate_unicycle(pose, v, w, tau)
+    assert (x, y, th) == pytest.approx(tuple(pose), abs=1e-12)
+    # nothing held yet: the base stands; no time to cover: the pose as heard
+    assert own_pose(0.5, -1.0, 0.3, 1.0, [], 1.2) == (0.5, -1.0, 0.3)
+    assert own_pose(0.5, -1.0, 0.3, 1.0, held, 1.0) == (0.5, -1.0, 0.3)
+    # a command that takes over only after `until` does not move it
+    x, y, _ = own_pose(0.0, 0.0, 0.0, 1.0, [(1.0, 1.0, 0.0), (1.1, 5.0, 0.0)], 1.05)
+    assert (x, y) == pytest.approx((0.05, 0.0), abs=1e-12)
 
 
 def test_an_estimate_never_runs_past_one_heartbeat():
@@ -237,6 +268,7 @@ def test_what_the_reference_cannot_model_is_said():
         ("heartbeat", 0, "a period > 0"),
         ("publish_delta", "far", "a finite number"),
         ("publish_near", "yes", "true or false"),
+        ("predict_own", 1, "true or false"),
     ],
 )
 def test_a_bad_agent_option_is_named_with_its_value(key, value, expected):
@@ -393,3 +425,75 @@ def test_the_copys_fast_step_changes_no_bit(monkeypatch):
     general_step_only(monkeypatch, rk)
     general = run()
     assert fast.tobytes() == general.tobytes()
+
+
+def _own_agent(predict_own: bool, obstacle: tuple[float, float]):
+    """Robot 1 of a 2-robot scenario on the in-memory bus, realtime on its own
+    timer from wall0 = 0 (the run's time is the test's clock), with the leader
+    heard and one obstacle near enough for the APF to act. Nothing answers the
+    clock query: no round trip measured, no lead (a command acts when sent)."""
+    raw = small_raw(n=2, duration=5.0)
+    raw["runtime"] = {"interest": False, "trigger": "timer"}
+    raw["agent"] = {"predict_own": predict_own}
+    sc = parse_scenario(raw)
+    hub = InMemoryBus.create_hub()
+    world, bus = hub.client(), hub.client()
+    k = Keys("zenform/own")
+    obstacles = encode(Obstacles(step=0, t=0.0, obstacles=((*obstacle, 0.3, 1.2),)))
+    world.queryable(k.obstacles(), lambda key, req: obstacles)
+    sent: list[Command] = []
+    world.subscribe(k.cmd(1), lambda key, payload: sent.append(decode(payload, Command)))
+    agent = AgentNode(bus, k, sc, 1, RunSettings())
+    assert agent.start()
+    start = Control(
+        command="start", params={**RunSettings(mode="realtime").to_params(), "wall0": 0.0}
+    )
+    world.publish(k.control(), encode(start))
+    world.publish(
+        k.leader(), encode(LeaderState(step=0, t=0.0, x=0.0, y=0.0, theta=0.0, v=0.2, w=0.05))
+    )
+    agent.poll(0.0)
+
+    def act(step: int, pose: tuple[float, float, float], now: float) -> Command:
+        x, y, th = pose
+        world.publish(
+            k.odom(1),
+            encode(Pose(robot=1, step=step, t=step * sc.dt, x=x, y=y, theta=th, t_wall=now)),
+        )
+        agent.poll(now)
+        agent.tick(now)
+        return sent[-1]
+
+    return agent, act
+
+
+def test_an_agent_predicting_its_own_pose_acts_as_on_the_pose_its_base_has_then():
+    # the odometry of step 2 (t = 0.02 s) reaches the agent at 0.035 s; its base
+    # has driven the command the agent sent at 0.01 s since: the agent acts as
+    # one without the option would on the pose the base has at 0.035 s
+    obstacle = (-0.9, 0.5)
+    start, later = (-0.2, 1.0, 0.4), (-0.15, 1.02, 0.45)
+    own, act_own = _own_agent(True, obstacle)
+    plain, act_plain = _own_agent(False, obstacle)
+    first = act_own(1, start, 0.01)
+    assert act_plain(1, start, 0.01) == first  # no time to cover yet: the same command
+    assert first.v != 0.0 and first.w != 0.0
+    got = act_own(2, later, 0.035)
+    there = integrate_unicycle(np.array(later), first.v, first.w, 0.015)
+    want = act_plain(2, tuple(there), 0.035)
+    assert (got.v, got.w) == pytest.approx((want.v, want.w), rel=1e-12, abs=1e-12)
+    assert abs(got.v - act_plain(2, later, 0.035).v) > 1e-6  # and the pose as heard differs
+    assert own._held and not plain._held
+
+
+def test_predicting_the_own_pose_changes_nothing_in_lockstep(tmp_path):
+    # lockstep integrates a step once its commands are in: no lag to carry over,
+    # so the run is the reference's (the paper's law) with the option on
+    sc = parse_scenario(_raw({"predict_own": True}))
+    assert reference_sensing(sc) == (None, [])
+    ref = simulate(sc)
+    world = run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    tr, bad = load_record(tmp_path)
+    assert bad == 0 and world.step_timeouts == 0
+    for f in Trajectory.FIELDS:
+        assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f

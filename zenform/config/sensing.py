@@ -5,6 +5,7 @@ predict = "dead_reckoning"   # "none" (default, the paper's law) | "dead_reckoni
 publish_delta = 0.02         # m; 0 (default) = publish the pose every tick
 heartbeat = 1.0              # s; send-on-delta publishes at least this often
 publish_near = true          # send-on-delta sends every tick while a neighbour may be in APF range
+predict_own = true           # (default) realtime: the own pose carried to when the command acts
 
 What each does, and how the reference simulator models it, is
 docs/reckoning.md; the functions are zenform.law.reckoning.
@@ -20,12 +21,14 @@ from typing import Any
 from zenform.config.errors import check_keys, fail
 
 PREDICTS = ("none", "dead_reckoning", "law")
-_KEYS = {"predict", "publish_delta", "heartbeat", "publish_near"}
+_KEYS = {"predict", "publish_delta", "heartbeat", "publish_near", "predict_own"}
 
 
 @dataclass(frozen=True)
 class SensingConfig:
-    """The parsed [agent] section; the defaults are the paper's law exactly."""
+    """The parsed [agent] section. The defaults are the paper's law: exactly in
+    lockstep; in realtime the own pose is taken where the base is when the
+    command acts (predict_own), as the paper's robot acts on its present pose."""
 
     predict: str = "none"
     publish_delta: float = 0.0  # m
@@ -33,6 +36,10 @@ class SensingConfig:
     # with send-on-delta: every tick while a neighbour may be within APF range
     # (zenform.law.reckoning.near), on delta only beyond it
     publish_near: bool = False
+    # realtime: the law acts on the own pose carried from its stamp to when the
+    # command it computes takes over, along the commands the base held meanwhile
+    # (zenform.law.reckoning.own_pose); lockstep has no such lag
+    predict_own: bool = True
 
     @property
     def dead_reckoning(self) -> bool:
@@ -78,8 +85,11 @@ def parse_sensing(raw: Any) -> SensingConfig:
     near = raw.get("publish_near", False)
     if not isinstance(near, bool):
         raise fail("agent.publish_near", near, "true or false")
+    own = raw.get("predict_own", True)
+    if not isinstance(own, bool):
+        raise fail("agent.predict_own", own, "true or false")
     if predict == "law" and delta > 0:
         # the law's prediction starts from one pose of every robot at one step:
         # poses sent on delta are of different ages, with gaps (docs/reckoning.md)
         raise fail("agent.publish_delta", delta, '0 with agent.predict = "law" (every tick)')
-    return SensingConfig(predict, delta, heartbeat, near)
+    return SensingConfig(predict, delta, heartbeat, near, own)

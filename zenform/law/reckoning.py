@@ -21,7 +21,7 @@ through `ReferenceSensing`), so both answer the same question.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,15 +67,53 @@ class Sample:
 def arc(x: float, y: float, theta: float, v: float, w: float, tau: float) -> tuple[float, float]:
     """The position reached from (x, y, θ) after tau s at constant (v, ω): the
     exact arc, the same closed form as zenform.law.kinematics (eq 1)."""
+    x1, y1, _ = arc_pose(x, y, theta, v, w, tau)
+    return x1, y1
+
+
+def arc_pose(
+    x: float, y: float, theta: float, v: float, w: float, tau: float
+) -> tuple[float, float, float]:
+    """The pose reached from (x, y, θ) after tau s at constant (v, ω), θ
+    unwrapped (the law takes sin, cos and wrapped differences of it)."""
     dth = w * tau
+    th1 = theta + dth
     if abs(dth) > STRAIGHT_EPS:
         ratio = v * tau / dth
-        th1 = theta + dth
-        return x + ratio * (math.sin(th1) - math.sin(theta)), y + ratio * (
-            math.cos(theta) - math.cos(th1)
+        return (
+            x + ratio * (math.sin(th1) - math.sin(theta)),
+            y + ratio * (math.cos(theta) - math.cos(th1)),
+            th1,
         )
     mid = theta + 0.5 * dth
-    return x + v * tau * math.cos(mid), y + v * tau * math.sin(mid)
+    return x + v * tau * math.cos(mid), y + v * tau * math.sin(mid), th1
+
+
+def own_pose(
+    x: float,
+    y: float,
+    theta: float,
+    t: float,
+    held: Sequence[tuple[float, float, float]],
+    until: float,
+) -> tuple[float, float, float]:
+    """predict_own: a robot's pose at `until` from its pose (x, y, θ) at t and
+    the commands its base held meanwhile, `held` as (from when, v, ω) in time
+    order (docs/reckoning.md, "The own pose"). Before the first the base held
+    nothing (0, 0); an `until` at or before t leaves the pose as it is."""
+    v = w = 0.0
+    k = 0
+    while k < len(held) and held[k][0] <= t:
+        _, v, w = held[k]
+        k += 1
+    while t < until:
+        end = until if k == len(held) else min(until, held[k][0])
+        x, y, theta = arc_pose(x, y, theta, v, w, end - t)
+        t = end
+        if k < len(held):
+            _, v, w = held[k]
+            k += 1
+    return x, y, theta
 
 
 def horizon(tau: float, heartbeat: float) -> float:

@@ -25,8 +25,16 @@ from zenform.config.settings import RunSettings, accept_start, agent_control_rat
 from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.law.control import Body1, FreezeState1, control_step1, repulsion1
-from zenform.law.kinematics import FloatArray
-from zenform.law.reckoning import UNHEARD, LawPredictor, Sample, estimate, near, should_send
+from zenform.law.kinematics import V_BOUND, W_BOUND, FloatArray
+from zenform.law.reckoning import (
+    UNHEARD,
+    LawPredictor,
+    Sample,
+    estimate,
+    near,
+    own_pose,
+    should_send,
+)
 from zenform.law.simulate import law_model
 from zenform.nodes.clocksync import ClockOffset, measure
 from zenform.nodes.inbox import Inbox, Subscriptions
@@ -183,6 +191,9 @@ class AgentNode:
         self._tel_key = keys.telemetry(robot)
         self._cell_keys: dict[Cell, str] = {}
         self._n_robots = sc.n_robots  # asked on every pose (a property of an array's shape)
+        # predict_own, realtime: the commands sent, as (run time they take over, v, ω)
+        self._held: list[tuple[float, float, float]] = []
+        self._bounds = (min(sc.control.v_max, V_BOUND), min(sc.control.w_max, W_BOUND))
 
     # --- set-up -------------------------------------------------------------
 
@@ -668,6 +679,29 @@ class AgentNode:
         cmd.append(self.freeze.frozen)
         self._before_command(step)
         self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
+        if self.sense.predict_own and self.settings.mode == "realtime":
+            # as the base clamps it (zenform/nodes/world/physics.py)
+            vb, wb = self._bounds
+            v, w = min(max(v, -vb), vb), min(max(w, -wb), wb)
+            self._held.append((self._run_time(now) + self._lead(), v, w))
+
+    def _lead(self) -> float:
+        """predict_own: the run time a command spends on its way to the base,
+        estimated by half the shortest clock round trip to worldsim (clocksync);
+        0 before one was measured."""
+        return (self.offset.error or 0.0) * self.settings.speed
+
+    def _own_now(self, o: Pose, t_run: float) -> tuple[float, float, float]:
+        """predict_own: where the base will be when the command computed at
+        t_run takes over, from the odometry o (taken at o.t) and the commands it
+        held meanwhile (docs/reckoning.md, "The own pose")."""
+        held = self._held
+        # of the commands taking over before the odometry's stamp only the newest counts
+        k = 0
+        while k + 1 < len(held) and held[k + 1][0] <= o.t:
+            k += 1
+        del held[:k]
+        return own_pose(o.x, o.y, o.theta, o.t, held, t_run + self._lead())
 
     def _odom_ready(self, now: float) -> None:
         """Realtime, odometry-triggered: compute as soon as a new odometry arrived
@@ -840,15 +874,18 @@ class AgentNode:
                 self.stats.pose_age_wall.add(age)
                 oldest = max(oldest, age)
         bodies += obstacles
+        own = (o.x, o.y, o.theta)
+        if self.sense.predict_own and not lockstep:  # lockstep: the base waits for it
+            own = self._own_now(o, t_run)
         # the scalar path of control.py: the same law as the reference simulator's
         # vectorised one, in plain floats (no numpy call per tick)
-        g_x, g_y, inside = repulsion1(o.x, o.y, bodies)
+        g_x, g_y, inside = repulsion1(own[0], own[1], bodies)
         if not self.leader_alive:
             inside = True  # no leader: hold the reference, as if frozen
         d_x, d_y = self._disp
         live = (ld.x + d_x, ld.y + d_y, ld.theta)  # eq 2, as simulate.live_desired
         out, self.freeze = control_step1(
-            (o.x, o.y, o.theta),
+            own,
             live,
             ld.v,
             ld.w,
