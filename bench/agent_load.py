@@ -1,7 +1,7 @@
 """What one agent process costs per control tick, and why (the profile behind
 the README's "Performance" section).
 
-    .venv/bin/python bench/agent_load.py [--rate 100] [--seconds 8] [--repeat 3]
+    .venv/bin/python bench/agent_load.py [--rate 100] [--seconds 8] [--repeat 3] [--set KEY=VALUE]
 
 Part 1 runs ONE real agent process (robot 3 of scenarios/paper.toml, realtime,
 over Zenoh through an embedded router) against a synthetic world in this
@@ -114,10 +114,10 @@ def cpu_seconds(pid: int) -> float:
 
 
 def zenoh_agent_us_per_tick(
-    rate: float, seconds: float, spread: bool, k_near: int
+    rate: float, seconds: float, spread: bool, k_near: int, overrides: list[str]
 ) -> tuple[float, float]:
     """(agent CPU µs per tick, commands received per tick) for one configuration."""
-    sc = load_scenario(PAPER, [f"scenario.dt={1.0 / rate}"])
+    sc = load_scenario(PAPER, [f"scenario.dt={1.0 / rate}", *overrides])
     # the resolved file, as the launcher hands its agents (launch/main.py, "One scenario file")
     workdir = tempfile.TemporaryDirectory(prefix="agent-load-")
     resolved = write_scenario(sc, Path(workdir.name) / "scenario.toml")
@@ -188,9 +188,9 @@ def zenoh_agent_us_per_tick(
         workdir.cleanup()
 
 
-def python_us_per_tick(sleep: float, k_near: int, ticks: int = 500) -> float:
+def python_us_per_tick(sleep: float, k_near: int, overrides: list[str], ticks: int = 500) -> float:
     """The agent's Python work per tick (thread CPU), on the in-memory bus."""
-    sc = load_scenario(PAPER, [])
+    sc = load_scenario(PAPER, overrides)
     hub = InMemoryBus.create_hub()
     world, mine = hub.client(), hub.client()
     keys = Keys("zenform/agent-load")
@@ -259,6 +259,13 @@ def main() -> int:
     ap.add_argument(
         "--only", choices=("zenoh", "memory", "machine"), help="one part of the table only"
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a value of scenarios/paper.toml, e.g. agent.predict_own=false",
+    )
     args = ap.parse_args()
     con = Console()
     if args.only in (None, "zenoh"):
@@ -269,7 +276,7 @@ def main() -> int:
         for k_near in args.neighbours:
             for spread in (False, True):
                 runs = [
-                    zenoh_agent_us_per_tick(args.rate, args.seconds, spread, k_near)
+                    zenoh_agent_us_per_tick(args.rate, args.seconds, spread, k_near, args.set)
                     for _ in range(args.repeat)
                 ]
                 us = statistics.median(r[0] for r in runs)
@@ -289,7 +296,9 @@ def main() -> int:
         for col in ("neighbour poses", "between ticks", "µs/tick", "× hot"):
             t2.add_column(col, justify="right")
         for k_near in args.neighbours:
-            hot = statistics.median(python_us_per_tick(0.0, k_near) for _ in range(args.repeat))
+            hot = statistics.median(
+                python_us_per_tick(0.0, k_near, args.set) for _ in range(args.repeat)
+            )
             for label, s in (
                 ("nothing (hot loop)", 0.0),
                 ("sleep 1 ms", 0.001),
@@ -299,7 +308,7 @@ def main() -> int:
                     hot
                     if s == 0.0
                     else statistics.median(
-                        python_us_per_tick(s, k_near) for _ in range(args.repeat)
+                        python_us_per_tick(s, k_near, args.set) for _ in range(args.repeat)
                     )
                 )
                 t2.add_row(str(k_near), label, f"{us:.0f}", f"{us / hot:.2f}")

@@ -21,6 +21,7 @@ from zenform.law.reckoning import (
     ReferenceSensing,
     Sample,
     arc,
+    arc_pose,
     estimate,
     near,
     own_pose,
@@ -427,11 +428,16 @@ def test_the_copys_fast_step_changes_no_bit(monkeypatch):
     assert fast.tobytes() == general.tobytes()
 
 
+LEADER = (0.2, 0.05)  # the leader's (v, ω) from (0, 0, 0) at t = 0, in the tests below
+
+
 def _own_agent(predict_own: bool, obstacle: tuple[float, float]):
     """Robot 1 of a 2-robot scenario on the in-memory bus, realtime on its own
-    timer from wall0 = 0 (the run's time is the test's clock), with the leader
-    heard and one obstacle near enough for the APF to act. Nothing answers the
-    clock query: no round trip measured, no lead (a command acts when sent)."""
+    timer from wall0 = 0 (the run's time is the test's clock), with one
+    obstacle near enough for the APF to act. Nothing answers the clock query:
+    no round trip measured, no lead (a command acts when sent). act() hands it
+    an odometry and the leader's state (stamped `leader_at`, else now, on the
+    leader's arc), then runs its tick."""
     raw = small_raw(n=2, duration=5.0)
     raw["runtime"] = {"interest": False, "trigger": "timer"}
     raw["agent"] = {"predict_own": predict_own}
@@ -449,17 +455,22 @@ def _own_agent(predict_own: bool, obstacle: tuple[float, float]):
         command="start", params={**RunSettings(mode="realtime").to_params(), "wall0": 0.0}
     )
     world.publish(k.control(), encode(start))
-    world.publish(
-        k.leader(), encode(LeaderState(step=0, t=0.0, x=0.0, y=0.0, theta=0.0, v=0.2, w=0.05))
-    )
     agent.poll(0.0)
 
-    def act(step: int, pose: tuple[float, float, float], now: float) -> Command:
+    def act(
+        step: int, pose: tuple[float, float, float], now: float, leader_at: float | None = None
+    ) -> Command:
         x, y, th = pose
         world.publish(
             k.odom(1),
             encode(Pose(robot=1, step=step, t=step * sc.dt, x=x, y=y, theta=th, t_wall=now)),
         )
+        t_l = now if leader_at is None else leader_at
+        lx, ly, lth = arc_pose(0.0, 0.0, 0.0, *LEADER, t_l)
+        state = LeaderState(
+            step=round(t_l / sc.dt), t=t_l, x=lx, y=ly, theta=lth, v=LEADER[0], w=LEADER[1]
+        )
+        world.publish(k.leader(), encode(state))
         agent.poll(now)
         agent.tick(now)
         return sent[-1]
@@ -497,3 +508,32 @@ def test_predicting_the_own_pose_changes_nothing_in_lockstep(tmp_path):
     assert bad == 0 and world.step_timeouts == 0
     for f in Trajectory.FIELDS:
         assert np.allclose(getattr(tr, f), getattr(ref, f), atol=1e-9, rtol=0), f
+
+
+def test_an_own_pose_older_than_a_heartbeat_is_taken_as_heard():
+    # the odometry feed cut: the step-2 odometry is 1.18 s old when it arrives,
+    # past the 1 s heartbeat; the agent does not carry it blind along its commands
+    obstacle = (-0.9, 0.5)
+    start, later = (-0.2, 1.0, 0.4), (-0.15, 1.02, 0.45)
+    own, act_own = _own_agent(True, obstacle)
+    _, act_plain = _own_agent(False, obstacle)
+    assert act_own(1, start, 0.01) == act_plain(1, start, 0.01)
+    got, want = act_own(2, later, 1.2), act_plain(2, later, 1.2)
+    assert (got.v, got.w) == (want.v, want.w)
+    assert len(own._held) <= 2  # what is older than a heartbeat is let go
+
+
+def test_an_agent_predicting_its_own_pose_carries_the_leader_to_the_same_instant():
+    # the leader's state of 0.005 s reaches the agent at 0.02 s: the agent acts
+    # on the leader where its arc takes it by then, as one without the option
+    # would on the state of 0.02 s (the reference and the pose are of one time;
+    # the obstacle far: the reference is live, not frozen)
+    far = (6.0, 6.0)
+    pose = (-0.2, 1.0, 0.4)
+    got = _own_agent(True, far)[1](2, pose, 0.02, leader_at=0.005)
+    want = _own_agent(False, far)[1](2, pose, 0.02)
+    assert not got.frozen and not want.frozen
+    assert (got.v, got.w) == pytest.approx((want.v, want.w), rel=1e-12, abs=1e-12)
+    assert (got.ref_x, got.ref_y) == pytest.approx((want.ref_x, want.ref_y), abs=1e-12)
+    late = _own_agent(False, far)[1](2, pose, 0.02, leader_at=0.005)
+    assert abs(late.ref_x - want.ref_x) > 1e-3  # 0.015 s at 0.2 m/s: the leader as heard

@@ -99,7 +99,7 @@ def own_pose(
 ) -> tuple[float, float, float]:
     """predict_own: a robot's pose at `until` from its pose (x, y, θ) at t and
     the commands its base held meanwhile, `held` as (from when, v, ω) in time
-    order (docs/reckoning.md, "The own pose"). Before the first the base held
+    order (docs/reckoning.md, "predict_own"). Before the first the base held
     nothing (0, 0); an `until` at or before t leaves the pose as it is."""
     v = w = 0.0
     k = 0

@@ -30,7 +30,9 @@ from zenform.law.reckoning import (
     UNHEARD,
     LawPredictor,
     Sample,
+    arc_pose,
     estimate,
+    horizon,
     near,
     own_pose,
     should_send,
@@ -694,14 +696,28 @@ class AgentNode:
     def _own_now(self, o: Pose, t_run: float) -> tuple[float, float, float]:
         """predict_own: where the base will be when the command computed at
         t_run takes over, from the odometry o (taken at o.t) and the commands it
-        held meanwhile (docs/reckoning.md, "The own pose")."""
-        held = self._held
-        # of the commands taking over before the odometry's stamp only the newest counts
+        held meanwhile (docs/reckoning.md, "predict_own"). An odometry more than
+        a heartbeat old (its feed cut) is taken as heard, as a neighbour's
+        estimate stops after one: the agent does not drive blind on its commands."""
+        held, heartbeat = self._held, self.sense.heartbeat
+        # a command that took over before the odometry's stamp, or a heartbeat
+        # ago, counts only if it is the newest such: the list stays that short
+        cut = max(o.t, t_run - heartbeat)
         k = 0
-        while k + 1 < len(held) and held[k + 1][0] <= o.t:
+        while k + 1 < len(held) and held[k + 1][0] <= cut:
             k += 1
         del held[:k]
+        if t_run - o.t > heartbeat:
+            return o.x, o.y, o.theta
         return own_pose(o.x, o.y, o.theta, o.t, held, t_run + self._lead())
+
+    def _leader_now(self, ld: LeaderState, t_run: float) -> tuple[float, float, float]:
+        """predict_own: the leader's pose at the same instant as the own pose,
+        along its arc from its state's stamp (at most one heartbeat on, as a
+        neighbour's estimate): the reference and the pose the law compares
+        are of one time (docs/reckoning.md, "predict_own")."""
+        tau = horizon(t_run + self._lead() - ld.t, self.sense.heartbeat)
+        return arc_pose(ld.x, ld.y, ld.theta, ld.v, ld.w, tau)
 
     def _odom_ready(self, now: float) -> None:
         """Realtime, odometry-triggered: compute as soon as a new odometry arrived
@@ -874,16 +890,18 @@ class AgentNode:
                 self.stats.pose_age_wall.add(age)
                 oldest = max(oldest, age)
         bodies += obstacles
-        own = (o.x, o.y, o.theta)
+        own, lead = (o.x, o.y, o.theta), (ld.x, ld.y, ld.theta)
         if self.sense.predict_own and not lockstep:  # lockstep: the base waits for it
             own = self._own_now(o, t_run)
+            if self.leader_alive:  # a leader gone is held where it was last heard
+                lead = self._leader_now(ld, t_run)
         # the scalar path of control.py: the same law as the reference simulator's
         # vectorised one, in plain floats (no numpy call per tick)
         g_x, g_y, inside = repulsion1(own[0], own[1], bodies)
         if not self.leader_alive:
             inside = True  # no leader: hold the reference, as if frozen
         d_x, d_y = self._disp
-        live = (ld.x + d_x, ld.y + d_y, ld.theta)  # eq 2, as simulate.live_desired
+        live = (lead[0] + d_x, lead[1] + d_y, lead[2])  # eq 2, as simulate.live_desired
         out, self.freeze = control_step1(
             own,
             live,
