@@ -33,6 +33,20 @@ V_BOUND = 100.0  # m/s
 W_BOUND = 100.0  # rad/s
 
 
+class BaseBounds:
+    """What a base applies at most: the scenario's v_max / w_max, never more
+    than V_BOUND / W_BOUND. worldsim's bases clamp every command with it, and
+    an agent predicting its own pose clamps what it sent the same way."""
+
+    def __init__(self, v_max: float = V_BOUND, w_max: float = W_BOUND) -> None:
+        self.v_max = min(v_max, V_BOUND)
+        self.w_max = min(w_max, W_BOUND)
+
+    def clamp(self, v: float, w: float) -> tuple[float, float]:
+        """The command (v m/s, ω rad/s) as the base applies it."""
+        return min(max(v, -self.v_max), self.v_max), min(max(w, -self.w_max), self.w_max)
+
+
 def wrap_angle(a: FloatArray | float) -> FloatArray:
     """Wrap angles (rad) to (−π, π]; any shape."""
     return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)

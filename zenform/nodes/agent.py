@@ -25,7 +25,7 @@ from zenform.config.settings import RunSettings, accept_start, agent_control_rat
 from zenform.experiments.faults import partitioned, robots_of_mask
 from zenform.experiments.netfilter import NetFilter
 from zenform.law.control import Body1, FreezeState1, control_step1, repulsion1
-from zenform.law.kinematics import V_BOUND, W_BOUND, FloatArray
+from zenform.law.kinematics import BaseBounds, FloatArray
 from zenform.law.reckoning import (
     UNHEARD,
     LawPredictor,
@@ -195,7 +195,7 @@ class AgentNode:
         self._n_robots = sc.n_robots  # asked on every pose (a property of an array's shape)
         # predict_own, realtime: the commands sent, as (run time they take over, v, ω)
         self._held: list[tuple[float, float, float]] = []
-        self._bounds = (min(sc.control.v_max, V_BOUND), min(sc.control.w_max, W_BOUND))
+        self._bounds = BaseBounds(sc.control.v_max, sc.control.w_max)  # as worldsim's bases
 
     # --- set-up -------------------------------------------------------------
 
@@ -681,42 +681,44 @@ class AgentNode:
         cmd.append(self.freeze.frozen)
         self._before_command(step)
         self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
-        if self.sense.predict_own and self.settings.mode == "realtime":
-            # as the base clamps it (zenform/nodes/world/physics.py)
-            vb, wb = self._bounds
-            v, w = min(max(v, -vb), vb), min(max(w, -wb), wb)
-            self._held.append((self._run_time(now) + self._lead(), v, w))
+        if self._carries():
+            # from when it reaches the base, as the base clamps it
+            self._held.append((self._acts_at(now), *self._bounds.clamp(v, w)))
 
-    def _lead(self) -> float:
-        """predict_own: the run time a command spends on its way to the base,
-        estimated by half the shortest clock round trip to worldsim (clocksync);
-        0 before one was measured."""
-        return (self.offset.error or 0.0) * self.settings.speed
+    def _carries(self) -> bool:
+        """predict_own in realtime (lockstep has no lag: the base waits for it)."""
+        return self.sense.predict_own and self.settings.mode == "realtime"
 
-    def _own_now(self, o: Pose, t_run: float) -> tuple[float, float, float]:
-        """predict_own: where the base will be when the command computed at
-        t_run takes over, from the odometry o (taken at o.t) and the commands it
-        held meanwhile (docs/reckoning.md, "predict_own"). An odometry more than
-        a heartbeat old (its feed cut) is taken as heard, as a neighbour's
+    def _acts_at(self, now: float) -> float:
+        """predict_own: the run time at which a command sent now reaches the
+        base, its way there estimated by half the shortest clock round trip to
+        worldsim (clocksync); 0 before one was measured."""
+        return self._run_time(now) + (self.offset.error or 0.0) * self.settings.speed
+
+    def _own_at(self, o: Pose, t_a: float) -> tuple[float, float, float]:
+        """predict_own: where the base will be at t_a, when the command being
+        computed takes over, from the odometry o (taken at o.t) and the commands
+        it held meanwhile (docs/reckoning.md, "predict_own"). An odometry more
+        than a heartbeat old (its feed cut) is taken as heard, as a neighbour's
         estimate stops after one: the agent does not drive blind on its commands."""
         held, heartbeat = self._held, self.sense.heartbeat
         # a command that took over before the odometry's stamp, or a heartbeat
         # ago, counts only if it is the newest such: the list stays that short
-        cut = max(o.t, t_run - heartbeat)
+        cut = max(o.t, t_a - heartbeat)
         k = 0
         while k + 1 < len(held) and held[k + 1][0] <= cut:
             k += 1
         del held[:k]
-        if t_run - o.t > heartbeat:
+        if t_a - o.t > heartbeat:
             return o.x, o.y, o.theta
-        return own_pose(o.x, o.y, o.theta, o.t, held, t_run + self._lead())
+        return own_pose(o.x, o.y, o.theta, o.t, held, t_a)
 
-    def _leader_now(self, ld: LeaderState, t_run: float) -> tuple[float, float, float]:
-        """predict_own: the leader's pose at the same instant as the own pose,
-        along its arc from its state's stamp (at most one heartbeat on, as a
+    def _leader_at(self, ld: LeaderState, t_a: float) -> tuple[float, float, float]:
+        """predict_own: the leader's pose at t_a, the own pose's instant, along
+        its arc from its state's stamp (at most one heartbeat on, as a
         neighbour's estimate): the reference and the pose the law compares
         are of one time (docs/reckoning.md, "predict_own")."""
-        tau = horizon(t_run + self._lead() - ld.t, self.sense.heartbeat)
+        tau = horizon(t_a - ld.t, self.sense.heartbeat)
         return arc_pose(ld.x, ld.y, ld.theta, ld.v, ld.w, tau)
 
     def _odom_ready(self, now: float) -> None:
@@ -890,18 +892,19 @@ class AgentNode:
                 self.stats.pose_age_wall.add(age)
                 oldest = max(oldest, age)
         bodies += obstacles
-        own, lead = (o.x, o.y, o.theta), (ld.x, ld.y, ld.theta)
-        if self.sense.predict_own and not lockstep:  # lockstep: the base waits for it
-            own = self._own_now(o, t_run)
+        own, leader = (o.x, o.y, o.theta), (ld.x, ld.y, ld.theta)
+        if self._carries():
+            t_a = self._acts_at(now)
+            own = self._own_at(o, t_a)
             if self.leader_alive:  # a leader gone is held where it was last heard
-                lead = self._leader_now(ld, t_run)
+                leader = self._leader_at(ld, t_a)
         # the scalar path of control.py: the same law as the reference simulator's
         # vectorised one, in plain floats (no numpy call per tick)
         g_x, g_y, inside = repulsion1(own[0], own[1], bodies)
         if not self.leader_alive:
             inside = True  # no leader: hold the reference, as if frozen
         d_x, d_y = self._disp
-        live = (lead[0] + d_x, lead[1] + d_y, lead[2])  # eq 2, as simulate.live_desired
+        live = (leader[0] + d_x, leader[1] + d_y, leader[2])  # eq 2, as simulate.live_desired
         out, self.freeze = control_step1(
             own,
             live,

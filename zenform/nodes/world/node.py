@@ -525,7 +525,8 @@ class WorldNode:
         )
         # what worldsim bounded, and what every receiver counted lost (step gaps)
         lat["commands_clamped"] = self.physics.clamped
-        lat["command_bounds"] = {"v_max": self.physics.v_max, "w_max": self.physics.w_max}
+        b = self.physics.bounds
+        lat["command_bounds"] = {"v_max": b.v_max, "w_max": b.w_max}
         lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
         lat["worldsim_lost"] = {
             "per_kind": self.gaps.per_kind(),

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from zenform.law.kinematics import V_BOUND, W_BOUND, integrate_unicycle
+from zenform.law.kinematics import V_BOUND, W_BOUND, BaseBounds, integrate_unicycle
 from zenform.transport.wire import Command
 
 
@@ -33,8 +33,7 @@ class Physics:
     ) -> None:
         self.pose = np.array(poses, dtype=np.float64)
         # the bounds every latched command is clamped to (the scenario's, else the physical)
-        self.v_max = min(v_max, V_BOUND)
-        self.w_max = min(w_max, W_BOUND)
+        self.bounds = BaseBounds(v_max, w_max)
         # realtime: a command that arrived at simulation time next_at (s) takes
         # over from the held one then (inf: none waiting)
         self.next_cmd = np.zeros((len(self.pose), 2))
@@ -59,8 +58,7 @@ class Physics:
         i = msg.robot
         if msg.step < self.cmd_step[i]:
             return False
-        v = min(max(msg.v, -self.v_max), self.v_max)
-        w = min(max(msg.w, -self.w_max), self.w_max)
+        v, w = self.bounds.clamp(msg.v, msg.w)
         self.last_clamped = v != msg.v or w != msg.w
         self.clamped += self.last_clamped
         if at is None:
