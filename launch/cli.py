@@ -20,13 +20,15 @@ AddArgs = Callable[[argparse.ArgumentParser], None]
 
 
 def _node_program(package: str) -> tuple[AddArgs, Handler]:
-    """A node program's args and handler: main(conf, ns) handed its Zenoh config."""
-    from zenform.nodes.program import run_main
+    """A node program's args and handler: main(conf, ns) handed its Zenoh config.
+    Both import on use: the jobs without a network never import Zenoh."""
 
     def add(p: argparse.ArgumentParser) -> None:
         importlib.import_module(f"{package}.main").add_args(p)
 
     def run(ns: argparse.Namespace) -> int:
+        from zenform.nodes.program import run_main
+
         mod = importlib.import_module(f"{package}.main")
         return run_main(mod.main, ns, mod.identity)
 

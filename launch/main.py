@@ -46,6 +46,7 @@ from launch.proc import (
     run_in_own_session,
     stop_children,
 )
+from zenform.config.args import add_scenario_args
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario, write_scenario
@@ -53,7 +54,6 @@ from zenform.config.settings import RunSettings
 from zenform.console import console, error, metrics_table, progress_bar, warn_all
 from zenform.nodes.program import (
     add_run_settings_args,
-    add_scenario_args,
     add_secure_arg,
     parse_robots,
     settings_from_args,

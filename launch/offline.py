@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from zenform.config.args import add_scenario_args
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import load_scenario
 from zenform.console import console, metrics_table, progress_bar, warn_all
-from zenform.nodes.program import add_scenario_args
 
 
 def add_simulate_args(p: argparse.ArgumentParser) -> None:

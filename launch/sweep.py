@@ -38,9 +38,9 @@ from pathlib import Path
 from typing import Any
 
 from launch.proc import Child
+from zenform.config.args import add_set_arg
 from zenform.console import console, error, progress_bar
 from zenform.experiments import sweep as sw
-from zenform.nodes.program import add_set_arg
 from zenform.outputs.results import RUNNER_LOG
 
 EXIT_SOME_FAILED = 3

@@ -165,3 +165,23 @@ def test_importing_the_whole_library_loads_no_program() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("command", ["simulate", "report", "sweep"])
+def test_a_job_without_a_network_never_imports_zenoh(command: str) -> None:
+    """`zenform simulate`, `report` and `sweep` (whose runs are its children)
+    load their modules and parse their flags without Zenoh, whose import is
+    14 MB and 0.05–0.1 s of every `zenform simulate`."""
+    code = (
+        "import sys\n"
+        "import launch.cli\n"
+        f"launch.cli.build_parser({command!r})  # imports the job's module (launch/cli.py)\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'launch')))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = ast.literal_eval(out.stdout)
+    assert "zenoh" not in loaded
+    assert {"launch.offline", "launch.sweep"} & set(loaded)  # the job's module did load

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
+from zenform.config.args import add_scenario_args
 from zenform.config.errors import ScenarioError
 from zenform.config.settings import MODES, RunSettings
 from zenform.nodes.runloop import LoopStats, Served, serve
@@ -34,18 +35,6 @@ from zenform.transport.zenoh_bus import (
 )
 
 Main = Callable[[ZenohConfig, argparse.Namespace], int]
-
-
-def add_set_arg(p: argparse.ArgumentParser, help_text: str) -> None:
-    """--set KEY=VALUE scenario overrides, collected in `overrides`."""
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text
-    )
-
-
-def add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", type=Path, help="scenario TOML file")
-    add_set_arg(p, "override a scenario value, e.g. --set control.c2=0.4 (repeatable)")
 
 
 def add_secure_arg(p: argparse.ArgumentParser) -> None:

@@ -25,6 +25,7 @@ on one core, and in a process that has imported matplotlib already.
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import pickle
 import select
@@ -154,6 +155,9 @@ def _draw_band(report: Any, band: Sequence[int], rfd: int, wfd: int) -> None:
     # data comes (matplotlib caches text layouts), a sixth of a band's drawing.
     report.show_only(only)
     report.fig.draw_without_rendering()
+    # the frame's objects outlive the band: the collections its data's artists
+    # set off need not walk them again (a worker's heap is the parent's too)
+    gc.freeze()
     tr = receive(rfd)
     if tr is None:  # the report is not wanted after all
         return
