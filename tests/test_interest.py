@@ -8,6 +8,7 @@ agent waits for are decided from what it heard, the same in every run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -22,7 +23,7 @@ from tests.conftest import SCENARIOS, small_raw
 from zenform.config.scenario import apply_overrides, load_scenario, parse_scenario
 from zenform.config.settings import RunSettings
 from zenform.law.simulate import Trajectory, simulate
-from zenform.nodes.agent import AgentNode
+from zenform.nodes.agent import AgentNode, _Heard
 from zenform.nodes.inproc import run_inproc
 from zenform.nodes.interest import InterestGrid, interest_of
 from zenform.outputs.recording import load_record
@@ -323,3 +324,26 @@ def test_cell_keys_of_two_namespaces_never_cross():
     finally:
         for bus in (c, b, router):
             bus.close()
+
+
+def test_in_range_unheard_leaves_out_the_first_poses_of_the_run():
+    """A neighbour first heard within R is counted; not when its pose is one of
+    the run's first, which a delaying network holds from every agent whatever
+    their cells (docs/interest.md, "What is measured")."""
+    sc = parse_scenario(small_raw(n=2))
+    a = _agent(InMemoryBus.create_hub(), sc, 0, Keys("zenform/first"))
+    assert a.grid is not None
+    a.grid = dataclasses.replace(a.grid, hold=0.1)  # poses held up to 0.1 s
+    near = 0.5 * float(sc.range[0])
+
+    def first_heard(t_sent: float, t_own: float) -> int:
+        own = Pose(robot=0, step=0, t=t_own, x=0.0, y=0.0, theta=0.0, t_wall=0.0)
+        a.odom = _Heard(own, t_own)
+        heard = Pose(robot=1, step=0, t=t_sent, x=near, y=0.0, theta=0.0, t_wall=0.0)
+        a._first_heard(heard, None)
+        return a.stats.in_range_unheard
+
+    assert first_heard(0.0, 0.1) == 0  # sent as the run started, held 0.1 s
+    assert first_heard(1.0, 1.1) == 1  # later: in range, and not heard before
+    assert first_heard(1.0, 1.5) == 1  # older than any hold: where it was, not is
+    a.close()

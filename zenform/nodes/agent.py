@@ -632,15 +632,20 @@ class AgentNode:
         """Count a neighbour heard for the first time (never before, or after this
         agent forgot it as gone) that is already within R of us: a robot in
         range whose pose the agent had not heard. A late pose of a neighbour it
-        knows is staleness, which the pose ages measure, not this."""
+        knows is staleness, which the pose ages measure, not this; so is a
+        neighbour's first pose of the run, held by the network (docs/interest.md)."""
         if self.grid is None or self.odom is None or old is not None:
             return
         o = self.odom.msg
         r = float(self.sc.range[self.i])
         # a pose the network held (up to grid.hold) is that much older than ours
-        if (msg.x - o.x) ** 2 + (msg.y - o.y) ** 2 < r * r and abs(
-            msg.t - o.t
-        ) <= 2.0 / self.rate() + self.grid.hold:
+        slack = 2.0 / self.rate() + self.grid.hold
+        if msg.t <= slack:
+            # sent at the run's start: under a delay the agent hears nobody until
+            # then, with interest or without, and a neighbour that started near
+            # may be within R by the time it is first heard
+            return
+        if (msg.x - o.x) ** 2 + (msg.y - o.y) ** 2 < r * r and abs(msg.t - o.t) <= slack:
             self.stats.in_range_unheard += 1
 
     def _forget_far(self, t: float) -> None:
