@@ -168,6 +168,45 @@ def test_the_loops_fast_path_changes_no_bit(monkeypatch, overrides, finder):
         assert getattr(fast, f).tobytes() == getattr(general, f).tobytes(), f
 
 
+def _counted_run(monkeypatch, sc, skip: bool, steps: int):
+    """simulate() with its FreeStep counted: (trajectory, calls, declined, tests);
+    skip=False withholds dt from it, so it tests every pair at every call."""
+    base, calls, made = sim.FreeStep, {"n": 0, "declined": 0}, []
+
+    class Counted(base):
+        def __init__(self, pose, p, cos_th, sin_th, dt=None):
+            super().__init__(pose, p, cos_th, sin_th, dt if skip else None)
+            made.append(self)
+
+        def __call__(self, *args):
+            calls["n"] += 1
+            taken = super().__call__(*args)
+            calls["declined"] += not taken
+            return taken
+
+    monkeypatch.setattr(sim, "FreeStep", Counted)
+    tr = simulate(sc, steps=steps)
+    monkeypatch.setattr(sim, "FreeStep", base)
+    (free,) = made
+    return tr, calls["n"], calls["declined"], free.tests
+
+
+@pytest.mark.parametrize("overrides", [[], ["control.v_max=2.0"]])
+def test_the_pair_test_is_skipped_only_where_it_would_pass(monkeypatch, overrides):
+    """The reference loop's FreeStep, told dt, skips its pair test while no pair
+    can have come within range since the last test. Over the paper's first 60 s
+    (the crossing, then the approach to the ring, robots coming into range
+    after free steps) that changes no bit against a test at every step, and
+    most tests are skipped."""
+    sc = load_scenario(SCENARIOS / "paper.toml", overrides)
+    skipping, calls, declined, tests = _counted_run(monkeypatch, sc, True, 6000)
+    assert declined > 0 and tests < 0.5 * calls
+    every, calls, declined, tests = _counted_run(monkeypatch, sc, False, 6000)
+    assert declined > 0 and tests == calls
+    for f in Trajectory.FIELDS:
+        assert getattr(skipping, f).tobytes() == getattr(every, f).tobytes(), f
+
+
 def _free_case(rng, n=6, m=3):
     """Robots and obstacles with radii and ranges, and a pose buffer."""
     from zenform.law.pairs import DensePairs

@@ -335,6 +335,11 @@ def formation_step(
     return out, state, v, w
 
 
+# FreeStep skips its pair test only while every pair is this much (m) beyond its
+# threshold: far above the rounding of positions of tens of metres (~1e-14 m)
+_CLEAR_SLACK = 1e-6
+
+
 class FreeStep:
     """`formation_step` in its most common case, for a loop that keeps its n
     poses in one buffer and updates them in place (the reference simulator):
@@ -356,12 +361,30 @@ class FreeStep:
     formation_step bounds them) and returns True; it returns False, computing
     no command, when some pair is within range: the caller then takes
     formation_step.
+
+    dt (s), for a caller that integrates every step's commands and nothing
+    else moves its poses (the reference loop): the pair test is then skipped
+    while no pair can have come within range. After a test, the smallest gap
+    beyond R·√_FAR is known; a step's commands close any pair by at most
+    2·max|v|·dt, and max|v| ≤ √(Σv² + Σω²), which the bound's check computes
+    anyway. So a skipped test is one that would have passed, and the steps
+    are those without skipping, bit for bit (tests/test_simulate.py). A call
+    that is not the step after the last one tests again.
     """
 
     def __init__(
-        self, pose: FloatArray, p: ControlParams, cos_th: FloatArray, sin_th: FloatArray
+        self,
+        pose: FloatArray,
+        p: ControlParams,
+        cos_th: FloatArray,
+        sin_th: FloatArray,
+        dt: float | None = None,
     ) -> None:
         n = pose.shape[0]
+        self._dt = dt
+        self._clear = 0.0  # how far pairs can close before one could be in range, m
+        self._next_t = math.nan  # the time of the step whose poses `_clear` is for
+        self.tests = 0  # pair tests made (the others were skipped)
         self.p, self._pose, self._xy, self._th = p, pose, pose[:, :2], pose[:, 2]
         self.cos, self.sin = cos_th, sin_th
         self._cos2, self._sin2 = cos_th[:, None], sin_th[:, None]
@@ -402,8 +425,12 @@ class FreeStep:
             self._xy3 = self._bodies3 = None
             self._d_j = np.empty_like(self._d)
         self._d_x, self._d_y = self._d[..., 0], self._d[..., 1]
-        self._l2 = np.empty(self._far.shape)
-        self._beyond = np.empty(self._far.shape, dtype=bool)
+        self._l2 = np.empty(np.shape(self._far))
+        self._beyond = np.empty(np.shape(self._far), dtype=bool)
+        # each pair's threshold as a distance (a robot and itself: never near)
+        far_ = np.asarray(self._far)
+        self._root_far = np.sqrt(far_, where=far_ > 0.0, out=np.full(far_.shape, -np.inf))
+        self._clear = 0.0
 
     def __call__(
         self, bodies: FloatArray, pairs: PairSet, live: FloatArray, v_l: float, w_l: float, t: float
@@ -414,18 +441,28 @@ class FreeStep:
         # repulsion's early return (nothing within R), decided without hypot: a
         # pair beyond R²·_FAR is beyond R; any other sends the step to
         # formation_step, which takes hypot's word
-        d = self._d
-        if self._xy3 is not None:
-            np.subtract(self._xy3, self._bodies3, out=d)
-        else:
-            self._xy.take(pairs.pi, axis=0, out=d)
-            bodies.take(pairs.pj, axis=0, out=self._d_j)
-            np.subtract(d, self._d_j, out=d)
-        np.multiply(d, d, out=d)
-        np.add(self._d_x, self._d_y, out=self._l2)
-        np.greater(self._l2, self._far, out=self._beyond)
-        if count_nonzero(self._beyond) != self._beyond.size:
-            return False
+        dt = self._dt
+        # skipped only at the step after the last call, with room left
+        skip = dt is not None and self._clear > _CLEAR_SLACK and abs(t - self._next_t) <= 0.5 * dt
+        if not skip:
+            self.tests += 1
+            d = self._d
+            if self._xy3 is not None:
+                np.subtract(self._xy3, self._bodies3, out=d)
+            else:
+                self._xy.take(pairs.pi, axis=0, out=d)
+                bodies.take(pairs.pj, axis=0, out=self._d_j)
+                np.subtract(d, self._d_j, out=d)
+            np.multiply(d, d, out=d)
+            np.add(self._d_x, self._d_y, out=self._l2)
+            np.greater(self._l2, self._far, out=self._beyond)
+            if count_nonzero(self._beyond) != self._beyond.size:
+                self._clear = 0.0
+                return False
+            if dt is not None:  # the smallest gap beyond a threshold
+                np.sqrt(self._l2, out=self._l2)
+                np.subtract(self._l2, self._root_far, out=self._l2)
+                self._clear = float(self._l2.min())
         np.cos(self._th, out=self.cos)
         np.sin(self._th, out=self.sin)
         # control_law with ref = live, ŵ = 0 (P − 0 is P), v_r = v_l, w_r = w_l
@@ -460,9 +497,13 @@ class FreeStep:
             np.clip(w, -p.w_max, p.w_max, out=w)
         # the bases' bound: Σv² + Σω² within it leaves both as they are, and a clip
         # beyond it changes only what exceeds (formation_step's check, one call)
-        if np.dot(self._flat, self._flat) > min(V_BOUND, W_BOUND) ** 2:
+        sq = float(np.dot(self._flat, self._flat))
+        if sq > min(V_BOUND, W_BOUND) ** 2:
             np.clip(v, -V_BOUND, V_BOUND, out=v)
             np.clip(w, -W_BOUND, W_BOUND, out=w)
+        if dt is not None:  # two robots close by at most |v_i|·dt + |v_j|·dt
+            self._clear -= 2.0 * math.sqrt(sq) * dt * (1.0 + 1e-9)
+            self._next_t = t + dt
         return True
 
 

@@ -188,7 +188,8 @@ def simulate(
     # bound to `pose`, which is then updated in place (control.FreeStep,
     # kinematics.ArcStep); sensing's steps take the general path
     arc = ArcStep(pose, sc.dt)
-    free = FreeStep(pose, params, arc.cos_th, arc.sin_th) if sensing is None else None
+    # dt: only the loop's integration moves `pose`, so the pair test may skip steps
+    free = FreeStep(pose, params, arc.cos_th, arc.sin_th, sc.dt) if sensing is None else None
     frozen_any = False
     for k in range(k_total):
         t = times[k]
