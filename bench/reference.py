@@ -116,7 +116,7 @@ IMPORTS = "import launch.cli, launch.offline, zenform.law.simulate, zenform.outp
 # answering None, as it does where processes cannot fork.
 ONE_PROCESS = (
     "import sys, zenform.outputs.drawing as d; "
-    "d.ReportWorkers.start = classmethod(lambda cls, sc, rows=4: None); "
+    "d.ReportWorkers.start = classmethod(lambda cls, *a, **kw: None); "
     "from launch.cli import main; sys.exit(main(sys.argv[1:]))"
 )
 

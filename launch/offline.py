@@ -30,7 +30,7 @@ def add_simulate_args(p: argparse.ArgumentParser) -> None:
 def simulate(ns: argparse.Namespace) -> int:
     import numpy as np
 
-    from zenform.law.simulate import reference_sensing
+    from zenform.law.simulate import reference_sensing, samples
     from zenform.law.simulate import simulate as run
     from zenform.outputs.drawing import ReportWorkers
     from zenform.outputs.results import prepare_out, write_results
@@ -40,7 +40,9 @@ def simulate(ns: argparse.Namespace) -> int:
     warn_all(sc.warnings)
     # forked before any thread (the progress bar's) starts: they build the
     # report's frame on the other core while the loop runs (zenform/outputs/drawing.py)
-    workers = None if ns.no_report else ReportWorkers.start(sc)
+    # the loop writes its samples where they read them (ReportWorkers.shared)
+    k = samples(sc, ns.log_every) if ns.log_every >= 1 else 0
+    workers = None if ns.no_report else ReportWorkers.start(sc, samples=k)
     try:
         with progress_bar() as bar:
             task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
@@ -51,7 +53,12 @@ def simulate(ns: argparse.Namespace) -> int:
             sensing, unmodelled = reference_sensing(sc)
             warn_all([f"simulate: {note}" for note in unmodelled])
             tr = run(
-                sc, log_every=ns.log_every, pair_finder=ns.pairs, progress=tick, sensing=sensing
+                sc,
+                log_every=ns.log_every,
+                pair_finder=ns.pairs,
+                progress=tick,
+                sensing=sensing,
+                out=None if workers is None else workers.shared,
             )
         series = None
         if sensing is not None:  # the poses the robots sent, for the pose rates

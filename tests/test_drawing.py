@@ -33,18 +33,20 @@ from zenform.outputs.metrics import compute_metrics
 
 # A fresh interpreter: the scenario at argv[1] run, then its report drawn by
 # workers into argv[2]. argv[3] "kill": the workers are killed before drawing;
-# "stop": they are stopped (SIGSTOP), and the parent gives up on them after 2 s.
+# "stop": they are stopped (SIGSTOP), and the parent gives up on them after 2 s;
+# "shared": the loop runs into the trajectory the workers share (no piping).
 CHILD = textwrap.dedent(
     """
     import os, signal, sys, json, time
     from pathlib import Path
     from zenform.config.scenario import load_scenario
-    from zenform.law.simulate import simulate
+    from zenform.law.simulate import samples, simulate
     from zenform.outputs.drawing import ReportWorkers
     from zenform.outputs.results import write_results
 
     sc = load_scenario(Path(sys.argv[1]))
-    workers = ReportWorkers.start(sc, patience=2.0)
+    shared = sys.argv[3] == "shared"
+    workers = ReportWorkers.start(sc, patience=2.0, samples=samples(sc) if shared else 0)
     assert workers is not None, "no workers in a fresh interpreter"
     pid = workers._pid
     mine = os.getpriority(os.PRIO_PROCESS, 0)
@@ -52,7 +54,8 @@ CHILD = textwrap.dedent(
     while os.getpriority(os.PRIO_PROCESS, pid) == mine and time.monotonic() < end:
         time.sleep(0.01)
     nice = os.getpriority(os.PRIO_PROCESS, pid) - mine
-    tr = simulate(sc)
+    tr = simulate(sc, out=workers.shared)
+    assert (tr is workers.shared) == shared
     if sys.argv[3] == "kill":
         os.killpg(pid, signal.SIGKILL)
     if sys.argv[3] == "stop":
@@ -99,9 +102,10 @@ def one_process_png(scenario: Path, out: Path) -> bytes:
     return write_report(tr, sc, out, compute_metrics(tr, sc)).read_bytes()
 
 
-def test_workers_write_the_one_process_report_byte_for_byte(tmp_path):
+@pytest.mark.parametrize("mode", ["draw", "shared"])  # the trajectory piped, or shared
+def test_workers_write_the_one_process_report_byte_for_byte(tmp_path, mode):
     scenario = tiny_scenario(tmp_path)
-    told = run_child(scenario, tmp_path / "run", "draw")
+    told = run_child(scenario, tmp_path / "run", mode)
     # drawn by the workers, who are gone, and who ran below the loop
     nice = min(WORKER_NICE, 19 - os.getpriority(os.PRIO_PROCESS, 0))
     assert told == {"warnings": [], "left": False, "nice": nice}

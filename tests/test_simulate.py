@@ -207,6 +207,24 @@ def test_the_pair_test_is_skipped_only_where_it_would_pass(monkeypatch, override
         assert getattr(skipping, f).tobytes() == getattr(every, f).tobytes(), f
 
 
+def test_a_run_into_given_arrays_is_the_same_run():
+    """simulate(out=...) writes the samples into arrays laid out in one buffer
+    (what report workers share, zenform/outputs/drawing.py): the same bits as
+    the arrays it makes itself; arrays of another shape are refused, named."""
+    sc = load_scenario(SCENARIOS / "paper.toml")
+    k = sim.samples(sc, 3, 600)
+    buffer = bytearray(Trajectory.nbytes(k, sc.n_robots))
+    into = Trajectory.in_buffer(k, sc.n_robots, buffer)
+    tr = simulate(sc, steps=600, log_every=3, out=into)
+    assert tr is into and tr.pose.base is not None  # a view of the buffer
+    alone = simulate(sc, steps=600, log_every=3)
+    for f in Trajectory.FIELDS:
+        assert getattr(tr, f).tobytes() == getattr(alone, f).tobytes(), f
+    short = Trajectory.in_buffer(k - 1, sc.n_robots, buffer)
+    with pytest.raises(ValueError, match=r"out\.t: float64 \(199,\); expected float64 \(200,\)"):
+        simulate(sc, steps=600, log_every=3, out=short)
+
+
 def _free_case(rng, n=6, m=3):
     """Robots and obstacles with radii and ranges, and a pose buffer."""
     from zenform.law.pairs import DensePairs

@@ -15,6 +15,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +72,42 @@ class Trajectory:
     def load(path: str | Path) -> Trajectory:
         with np.load(path) as z:
             return Trajectory(**{f: z[f] for f in Trajectory.FIELDS})
+
+    @staticmethod
+    def layout(k: int, n: int) -> list[tuple[str, tuple[int, ...], type, int]]:
+        """Each field's (name, shape, dtype, byte offset) for K samples of N robots
+        in one buffer of `nbytes(k, n)` bytes, every array 64-byte aligned."""
+        shapes = {"t": (k,), "pose": (k, n, 3), "desired": (k, n, 3), "v": (k, n)}
+        shapes |= {"w": (k, n), "frozen": (k, n), "leader": (k, 3)}
+        out, offset = [], 0
+        for f in Trajectory.FIELDS:
+            dtype = bool if f == "frozen" else np.float64
+            out.append((f, shapes[f], dtype, offset))
+            offset += -(-math.prod(shapes[f]) * np.dtype(dtype).itemsize // 64) * 64
+        return out
+
+    @staticmethod
+    def nbytes(k: int, n: int) -> int:
+        _, shape, dtype, offset = Trajectory.layout(k, n)[-1]
+        return offset + math.prod(shape) * np.dtype(dtype).itemsize
+
+    @staticmethod
+    def in_buffer(k: int, n: int, buffer: Any) -> Trajectory:
+        """A trajectory of K samples of N robots whose arrays live in `buffer`
+        (at least nbytes(k, n) writable bytes, e.g. memory shared with a process
+        forked after this: zenform/outputs/drawing.py), their values unset."""
+        return Trajectory(
+            **{
+                f: np.ndarray(shape, dtype=dtype, buffer=buffer, offset=offset)
+                for f, shape, dtype, offset in Trajectory.layout(k, n)
+            }
+        )
+
+
+def samples(sc: Scenario, log_every: int = 1, steps: int | None = None) -> int:
+    """How many samples `simulate` records (K of its Trajectory)."""
+    k_total = sc.n_steps if steps is None else steps
+    return (k_total + log_every - 1) // log_every
 
 
 def live_desired(leader_pose: FloatArray, displacements: FloatArray) -> FloatArray:
@@ -140,12 +177,16 @@ def simulate(
     progress: Progress | None = None,
     steps: int | None = None,
     sensing: ReferenceSensing | None = None,
+    out: Trajectory | None = None,
 ) -> Trajectory:
     """Run the scenario centrally; returns every `log_every`-th sample.
 
     `steps` overrides the scenario's number of steps (for benchmarks).
     `sensing` (from `reference_sensing`) models late and sent-on-delta
     neighbour poses; its `sent_steps` then say which poses were sent.
+    `out`: the samples are written into its arrays (shaped for `samples(sc,
+    log_every, steps)` samples, as `Trajectory.in_buffer` makes them), which
+    are returned: report workers read them where they are.
     """
     if log_every < 1:
         raise ValueError(f"log_every = {log_every}: expected an integer >= 1")
@@ -161,16 +202,27 @@ def simulate(
     t_all = np.arange(k_total) * sc.dt
     lead_pose, lead_v, lead_w = sc.leader.states(t_all)
 
-    n_log = (k_total + log_every - 1) // log_every
-    tr = Trajectory(
-        t=t_all[::log_every].copy(),
-        pose=np.empty((n_log, n, 3)),
-        desired=np.empty((n_log, n, 3)),
-        v=np.empty((n_log, n)),
-        w=np.empty((n_log, n)),
-        frozen=np.empty((n_log, n), dtype=bool),
-        leader=lead_pose[::log_every].copy(),
-    )
+    n_log = samples(sc, log_every, steps)
+    if out is None:
+        tr = Trajectory(
+            t=t_all[::log_every].copy(),
+            pose=np.empty((n_log, n, 3)),
+            desired=np.empty((n_log, n, 3)),
+            v=np.empty((n_log, n)),
+            w=np.empty((n_log, n)),
+            frozen=np.empty((n_log, n), dtype=bool),
+            leader=lead_pose[::log_every].copy(),
+        )
+    else:
+        for f, shape, dtype, _ in Trajectory.layout(n_log, n):
+            a = getattr(out, f)
+            if a.shape != shape or a.dtype != dtype:
+                raise ValueError(
+                    f"out.{f}: {a.dtype} {a.shape}; expected {np.dtype(dtype)} {shape}"
+                )
+        tr = out
+        tr.t[...] = t_all[::log_every]
+        tr.leader[...] = lead_pose[::log_every]
     pose = np.array(sc.poses, dtype=np.float64)
     bodies = np.empty((n + m, 2))
     bodies[n:] = sc.obstacles

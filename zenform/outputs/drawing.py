@@ -10,6 +10,9 @@ out once, unpainted, so that its text is measured by the time the data comes.
 The workers run WORKER_NICE below the parent: until the loop ends that work is
 ahead of need, and the loop's time is the command's. After the loop each draws
 its rows of panels, and the parent stacks their bands of pixels into one image.
+Given the number of samples, the workers share the run's trajectory with the
+parent (`ReportWorkers.shared`, memory mapped before the fork, which the loop
+writes into): after the loop they are told so, and no byte of it is piped.
 
 Where the bands' ink does not meet (no artist of one band reaches into the
 pixel rows of another) the stacked image is the one-pass image pixel for pixel,
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import mmap
 import os
 import pickle
 import select
@@ -145,8 +149,14 @@ def stack_bands(shape: Sequence[int], bands: Sequence[tuple[int, np.ndarray]]) -
     return out
 
 
-def _draw_band(report: Any, band: Sequence[int], rfd: int, wfd: int) -> None:
-    """One band: (trajectory), (metrics, latency) in; its painted rows out."""
+# what `take` sends for a trajectory the workers share already (ReportWorkers.shared)
+SHARED = "shared"
+
+
+def _draw_band(
+    report: Any, band: Sequence[int], rfd: int, wfd: int, shared: Trajectory | None
+) -> None:
+    """One band: (trajectory, or SHARED), (metrics, latency) in; its painted rows out."""
     from zenform.outputs.report import SOFTWARE
 
     only = panels_of(band)
@@ -161,6 +171,8 @@ def _draw_band(report: Any, band: Sequence[int], rfd: int, wfd: int) -> None:
     tr = receive(rfd)
     if tr is None:  # the report is not wanted after all
         return
+    if isinstance(tr, str) and tr == SHARED and shared is not None:
+        tr = shared  # the parent's loop wrote it where this process sees it
     report.add_trajectory(tr, only=only)
     metrics, latency = receive(rfd)
     report.add_metrics(metrics, latency, only=only)
@@ -172,7 +184,9 @@ def _draw_band(report: Any, band: Sequence[int], rfd: int, wfd: int) -> None:
     send(wfd, ("ok", rgba.shape, top, np.ascontiguousarray(rows), report.fig.dpi, SOFTWARE))
 
 
-def _serve(sc: Scenario, rows: int, pipes: Sequence[tuple[int, int]]) -> NoReturn:
+def _serve(
+    sc: Scenario, rows: int, pipes: Sequence[tuple[int, int]], shared: Trajectory | None
+) -> NoReturn:
     """The lead worker: the frame once, then a forked copy per further band;
     each draws its band (pipes[i]: its input and output fds)."""
     status, mine, kids = 1, 0, []
@@ -192,7 +206,7 @@ def _serve(sc: Scenario, rows: int, pipes: Sequence[tuple[int, int]]) -> NoRetur
             if j != mine:  # only its own pipe stays open: EOF reaches the others
                 for fd in fds:
                     os.close(fd)
-        _draw_band(report, BANDS[rows][mine], *pipes[mine])
+        _draw_band(report, BANDS[rows][mine], *pipes[mine], shared)
         status = 0
     except BaseException as exc:  # told to the parent, which draws the report itself
         with contextlib.suppress(BaseException):  # else the parent has gone: none to tell
@@ -218,10 +232,20 @@ class ReportWorkers:
     PATIENCE s on a worker before drawing the report itself.
     """
 
-    def __init__(self, sc: Scenario, rows: int = 4, patience: float = PATIENCE) -> None:
+    def __init__(
+        self, sc: Scenario, rows: int = 4, patience: float = PATIENCE, samples: int = 0
+    ) -> None:
         self.sc = sc
         self.rows = rows
         self.patience = patience
+        # `samples` > 0: the run's trajectory in memory the workers share (an
+        # anonymous shared mapping made before they fork); the loop writes into
+        # it (simulate's `out`), and `take` then sends them none of its bytes
+        self.shared: Trajectory | None = None
+        if samples > 0:
+            n = sc.n_robots
+            buffer = mmap.mmap(-1, Trajectory.nbytes(samples, n))
+            self.shared = Trajectory.in_buffer(samples, n, buffer)
         self._pid: int | None = None
         self._fds: list[tuple[int, int]] = []  # per band: to it, from it
         self._taken: Trajectory | None = None
@@ -249,7 +273,7 @@ class ReportWorkers:
                     for fds in self._fds:
                         for fd in fds:
                             os.close(fd)
-                    _serve(sc, rows, theirs)
+                    _serve(sc, rows, theirs, self.shared)
                 finally:
                     os._exit(1)
             self._pid = pid
@@ -265,8 +289,11 @@ class ReportWorkers:
                     os.close(fd)
 
     @classmethod
-    def start(cls, sc: Scenario, rows: int = 4, patience: float = PATIENCE) -> ReportWorkers | None:
-        """Workers for this scenario's report, or None where they cannot help."""
+    def start(
+        cls, sc: Scenario, rows: int = 4, patience: float = PATIENCE, samples: int = 0
+    ) -> ReportWorkers | None:
+        """Workers for this scenario's report, or None where they cannot help;
+        samples > 0: with `shared`, a trajectory of that many samples to run into."""
         if not hasattr(os, "fork") or (os.cpu_count() or 1) < 2:
             return None  # one core: a worker would only take turns with the loop
         if "matplotlib" in sys.modules:
@@ -274,7 +301,7 @@ class ReportWorkers:
             # through file offsets the forked workers would share: glyphs read
             # amiss, seen as FT_Load_Glyph errors); it also gains no import
             return None
-        return cls(sc, rows, patience)
+        return cls(sc, rows, patience, samples)
 
     def take(self, tr: Trajectory) -> None:
         """Hand every band's worker the trajectory (they draw its panels meanwhile)."""
@@ -282,9 +309,10 @@ class ReportWorkers:
             raise ValueError("take() was called already")
         self._taken = tr
         deadline = time.monotonic() + self.patience
+        what: Trajectory | str = SHARED if tr is self.shared else tr
         for to_w, _ in self._fds:
             try:
-                send(to_w, tr, deadline)
+                send(to_w, what, deadline)
             except (OSError, WorkerError) as exc:  # a dead or wedged worker: draw() falls back
                 self._failed = exc
                 return
