@@ -47,6 +47,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from launch.proc import child_env  # noqa: E402
+from zenform.config.args import add_set_arg  # noqa: E402
 from zenform.config.scenario import Scenario, load_scenario, write_scenario  # noqa: E402
 from zenform.config.settings import RunSettings  # noqa: E402
 from zenform.nodes.agent import AgentNode  # noqa: E402
@@ -259,13 +260,7 @@ def main() -> int:
     ap.add_argument(
         "--only", choices=("zenoh", "memory", "machine"), help="one part of the table only"
     )
-    ap.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a value of scenarios/paper.toml, e.g. agent.predict_own=false",
-    )
+    add_set_arg(ap, "override a value of scenarios/paper.toml, e.g. agent.predict_own=false")
     args = ap.parse_args()
     con = Console()
     if args.only in (None, "zenoh"):
@@ -276,7 +271,7 @@ def main() -> int:
         for k_near in args.neighbours:
             for spread in (False, True):
                 runs = [
-                    zenoh_agent_us_per_tick(args.rate, args.seconds, spread, k_near, args.set)
+                    zenoh_agent_us_per_tick(args.rate, args.seconds, spread, k_near, args.overrides)
                     for _ in range(args.repeat)
                 ]
                 us = statistics.median(r[0] for r in runs)
@@ -297,7 +292,7 @@ def main() -> int:
             t2.add_column(col, justify="right")
         for k_near in args.neighbours:
             hot = statistics.median(
-                python_us_per_tick(0.0, k_near, args.set) for _ in range(args.repeat)
+                python_us_per_tick(0.0, k_near, args.overrides) for _ in range(args.repeat)
             )
             for label, s in (
                 ("nothing (hot loop)", 0.0),
@@ -308,7 +303,7 @@ def main() -> int:
                     hot
                     if s == 0.0
                     else statistics.median(
-                        python_us_per_tick(s, k_near, args.set) for _ in range(args.repeat)
+                        python_us_per_tick(s, k_near, args.overrides) for _ in range(args.repeat)
                     )
                 )
                 t2.add_row(str(k_near), label, f"{us:.0f}", f"{us / hot:.2f}")

@@ -92,6 +92,12 @@ class Trajectory:
         return offset + math.prod(shape) * np.dtype(dtype).itemsize
 
     @staticmethod
+    def empty(k: int, n: int) -> Trajectory:
+        """A trajectory of K samples of N robots, its values unset."""
+        layout = Trajectory.layout(k, n)
+        return Trajectory(**{f: np.empty(shape, dtype) for f, shape, dtype, _ in layout})
+
+    @staticmethod
     def in_buffer(k: int, n: int, buffer: Any) -> Trajectory:
         """A trajectory of K samples of N robots whose arrays live in `buffer`
         (at least nbytes(k, n) writable bytes, e.g. memory shared with a process
@@ -203,26 +209,16 @@ def simulate(
     lead_pose, lead_v, lead_w = sc.leader.states(t_all)
 
     n_log = samples(sc, log_every, steps)
-    if out is None:
-        tr = Trajectory(
-            t=t_all[::log_every].copy(),
-            pose=np.empty((n_log, n, 3)),
-            desired=np.empty((n_log, n, 3)),
-            v=np.empty((n_log, n)),
-            w=np.empty((n_log, n)),
-            frozen=np.empty((n_log, n), dtype=bool),
-            leader=lead_pose[::log_every].copy(),
-        )
-    else:
+    if out is not None:
         for f, shape, dtype, _ in Trajectory.layout(n_log, n):
             a = getattr(out, f)
             if a.shape != shape or a.dtype != dtype:
                 raise ValueError(
                     f"out.{f}: {a.dtype} {a.shape}; expected {np.dtype(dtype)} {shape}"
                 )
-        tr = out
-        tr.t[...] = t_all[::log_every]
-        tr.leader[...] = lead_pose[::log_every]
+    tr = Trajectory.empty(n_log, n) if out is None else out
+    tr.t[...] = t_all[::log_every]
+    tr.leader[...] = lead_pose[::log_every]
     pose = np.array(sc.poses, dtype=np.float64)
     bodies = np.empty((n + m, 2))
     bodies[n:] = sc.obstacles
