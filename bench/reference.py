@@ -2,6 +2,7 @@
 and `zenform simulate scenarios/paper.toml` as a whole command split into its parts.
 
     .venv/bin/python bench/reference.py [--repeat 3] [--only command|steps]
+    .venv/bin/python bench/reference.py --against OTHER_CHECKOUT [--repeat 6]
 
 The command table: the whole command timed as a child process (wall and its
 CPU time, user + system, which a busy shared machine inflates less), then its
@@ -21,6 +22,8 @@ Larger N: a grid formation 2.5 m apart with 7 obstacles per 15 robots (the
 paper's ratio) between its points; see `scaled_scenario`.
 Each row is the median of --repeat runs measured in this one process, dense
 and Verlet side by side so their ratio is meaningful on a noisy machine.
+
+--against: the whole command only, alternately in this checkout and another.
 """
 
 from __future__ import annotations
@@ -93,12 +96,14 @@ def timed(sc: Scenario, finder: str, log_every: int, repeat: int) -> float:
     return statistics.median(walls)
 
 
-def _child(argv: list[str]) -> tuple[float, float]:
+def _child(
+    argv: list[str], env: dict[str, str] | None = None, cwd: Path = ROOT
+) -> tuple[float, float]:
     """Wall and CPU seconds (user + system) of a child process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     quiet = subprocess.DEVNULL
-    subprocess.run(argv, check=True, stdout=quiet, stderr=quiet, cwd=ROOT, timeout=300)
+    subprocess.run(argv, check=True, stdout=quiet, stderr=quiet, cwd=cwd, env=env, timeout=300)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -183,13 +188,48 @@ def command_table(repeat: int) -> Table:
     return table
 
 
+def against_table(other: Path, repeat: int) -> Table:
+    """The whole command of this checkout and of `other` (another checkout of
+    zenform, e.g. `git worktree add /tmp/old HEAD~1`), run alternately with the
+    same interpreter, each importing its own tree (PYTHONPATH): a change's
+    effect measured side by side on a machine whose speed drifts."""
+    trees = {"this tree": ROOT, f"{other}": other.resolve()}
+    exe = str(Path(sys.executable).with_name("zenform"))
+    rows: dict[str, list[tuple[float, float]]] = {name: [] for name in trees}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(repeat):
+            order = list(trees.items()) if i % 2 == 0 else list(trees.items())[::-1]
+            for name, tree in order:
+                paper = tree / "scenarios" / "paper.toml"
+                argv = [exe, "simulate", str(paper), "--out", f"{tmp}/run", "--force"]
+                env = dict(os.environ, PYTHONPATH=str(tree))
+                rows[name].append(_child(argv, env=env, cwd=tree))
+    table = Table(title=f"zenform simulate scenarios/paper.toml, {repeat} alternating runs each")
+    for col in ("tree", "wall s, median", "each run", "CPU s, median"):
+        table.add_column(col, justify="right")
+    for name, runs in rows.items():
+        walls = " ".join(f"{w:.2f}" for w, _ in runs)
+        wall, cpu = (statistics.median(x[j] for x in runs) for j in (0, 1))
+        table.add_row(name, f"{wall:.3f}", walls, f"{cpu:.2f}")
+    return table
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--steps", type=int, default=2000, help="steps for N = 100 and 1000")
     ap.add_argument("--only", choices=["command", "steps"], help="one of the two tables")
     ap.add_argument("--parts-child", nargs=2, metavar=("OUT", "JSON"), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--against",
+        type=Path,
+        metavar="TREE",
+        help="only the whole command, alternately here and in another checkout",
+    )
     args = ap.parse_args()
+    if args.against:
+        Console().print(against_table(args.against, args.repeat))
+        return 0
     if args.parts_child:  # one repeat of the command's parts, in a fresh process
         res = command_parts(Path(args.parts_child[0]))
         Path(args.parts_child[1]).write_text(json.dumps(res))

@@ -23,13 +23,15 @@ from zenform.outputs.drawing import (
     WORKER_NICE,
     ReportWorkers,
     WorkerError,
+    band_image,
     ink_rows,
+    join_bands,
     panels_of,
     receive,
     send,
-    stack_bands,
 )
 from zenform.outputs.metrics import compute_metrics
+from zenform.outputs.png import CHUNK_ROWS, png_bytes, png_from_pieces
 
 # A fresh interpreter: the scenario at argv[1] run, then its report drawn by
 # workers into argv[2]. argv[3] "kill": the workers are killed before drawing;
@@ -145,31 +147,57 @@ def test_bands_cover_every_panel_once():
         assert panels == list(range(3 * rows))
 
 
-def image(h: int, painted: list[tuple[int, int]]) -> np.ndarray:
-    im = np.full((h, 4, 4), 255, dtype=np.uint8)
+def image(h: int, painted: list[tuple[int, int]], w: int = 4) -> np.ndarray:
+    im = np.full((h, w, 4), 255, dtype=np.uint8)
     for a, b in painted:
-        im[a:b, :, :3] = 7
+        im[a:b, :, :3] = (np.arange(a, b) % 200)[:, None, None]  # rows told apart
     return im
 
 
-def test_stacked_bands_are_the_one_pass_image():
-    whole = image(20, [(2, 5), (9, 10), (12, 18)])
-    top, bottom = image(20, [(2, 5), (9, 10)]), image(20, [(12, 18)])
-    bands = []
-    for im in (top, bottom):
-        first, last = ink_rows(im)
-        bands.append((first, im[first : last + 1]))
-    assert np.array_equal(stack_bands(whole.shape, bands), whole)
+def joined_png(shape: tuple[int, ...], bands: list) -> bytes:
+    return png_from_pieces(shape[1], shape[0], 3, join_bands(shape, bands), 100.0, "zenform")
+
+
+# (image height, each band's painted row spans): bands whose rows fill chunks of
+# the stream or none, ending on a chunk's edge or within one, the image's last
+# chunk short (300 rows) or whole (256), a margin of white chunks between them
+@pytest.mark.parametrize(
+    ("h", "spans"),
+    [
+        (20, [[(2, 5), (9, 10)], [(12, 18)]]),
+        (300, [[(2, 5), (9, 140)], [(150, 290)]]),
+        (256, [[(0, CHUNK_ROWS)], [(CHUNK_ROWS, 256)]]),
+        (300, [[(3, 70)], [(200, 300)]]),
+        (300, [[(10, 20)], [(64, 128)], [(129, 131)]]),
+    ],
+)
+def test_joined_bands_are_the_one_pass_file(h, spans):
+    whole = image(h, [s for band in spans for s in band])
+    bands = [band_image(image(h, band)) for band in spans]
+    assert joined_png(whole.shape, bands) == png_bytes(whole, 100.0, "zenform")
+    owned = [k for b in bands for k in b.pieces]
+    assert len(owned) == len(set(owned))  # a chunk is deflated by one band at most
+
+
+def test_a_band_image_deflates_only_the_chunks_its_rows_fill():
+    band = band_image(image(300, [(10, 200)]))
+    assert (band.top, band.stop) == (10, 200)
+    # chunks [64, 128) and [128, 192) lie within rows 10-199; the rest is loose
+    assert sorted(band.pieces) == [1, 2]
+    assert [(r, len(rows)) for r, rows in band.loose] == [(10, 54), (192, 8)]
 
 
 def test_bands_whose_ink_meets_are_refused():
     top, bottom = image(20, [(2, 12)]), image(20, [(10, 18)])
-    bands = [(2, top[2:12]), (10, bottom[10:18])]
     with pytest.raises(WorkerError, match="band 0 paints down to row 11, band 1 from 10"):
-        stack_bands(top.shape, bands)
+        join_bands(top.shape, [band_image(top), band_image(bottom)])
     with pytest.raises(WorkerError, match="band 1 is blank"):
-        stack_bands(top.shape, [(2, top[2:12]), (0, top[:0])])
-    assert ink_rows(image(5, [])) is None
+        join_bands(top.shape, [band_image(top), band_image(image(20, []))])
+    assert ink_rows(image(5, [])) is None and band_image(image(5, [])) is None
+    clear = image(20, [(2, 12)])
+    clear[3, 1, 3] = 0
+    with pytest.raises(WorkerError, match="transparent"):
+        band_image(clear)
 
 
 def test_arrays_cross_the_pipe_whole():

@@ -9,17 +9,21 @@ further band of rows (the frame is built once), and each lays its band's frame
 out once, unpainted, so that its text is measured by the time the data comes.
 The workers run WORKER_NICE below the parent: until the loop ends that work is
 ahead of need, and the loop's time is the command's. After the loop each draws
-its rows of panels, and the parent stacks their bands of pixels into one image.
+its rows of panels and deflates the chunks of report.png's stream that its
+painted rows fill (zenform/outputs/png.py); the parent deflates the few other
+chunks (the white margins, the rows where one band ends and the next begins)
+and joins the pieces into the file.
 Given the number of samples, the workers share the run's trajectory with the
 parent (`ReportWorkers.shared`, memory mapped before the fork, which the loop
 writes into): after the loop they are told so, and no byte of it is piped.
 
 Where the bands' ink does not meet (no artist of one band reaches into the
-pixel rows of another) the stacked image is the one-pass image pixel for pixel,
+pixel rows of another) the joined image is the one-pass image pixel for pixel,
 since each pixel was painted by the artists of one band only, on the same white
-face. Where it would meet, or a worker fails, this process draws the report
-itself (`write_report`) and says why through `warn`: report.png is the same
-whichever way it was made (tests/test_drawing.py).
+face, and its file is the one-pass file byte for byte, since each chunk is
+deflated on its own whoever deflates it. Where it would meet, or a worker
+fails, this process draws the report (`write_report`) and says why through
+`warn`: report.png is the same whichever way it was made (tests/test_drawing.py).
 
 POSIX only (os.fork); `ReportWorkers.start` returns None where it is missing,
 on one core, and in a process that has imported matplotlib already.
@@ -39,13 +43,21 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NamedTuple, NoReturn
 
 import numpy as np
 
 from zenform.config.scenario import Scenario
 from zenform.law.simulate import Trajectory
-from zenform.outputs.png import save_png
+from zenform.outputs.png import (
+    PNG_LEVEL,
+    Piece,
+    chunks,
+    deflate_piece,
+    opaque,
+    png_from_pieces,
+    write_atomic,
+)
 
 # The panel rows each worker draws (of the report's 4, or 5 with latency), top
 # to bottom; each row is three axes. Row 0 carries the suptitle. Measured on
@@ -130,23 +142,69 @@ def ink_rows(rgba: np.ndarray) -> tuple[int, int] | None:
     return None if painted.size == 0 else (int(painted[0]), int(painted[-1]))
 
 
-def stack_bands(shape: Sequence[int], bands: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:
-    """One image of `shape` from bands of the same figure, top to bottom: each
-    (first painted pixel row, its painted rows), on the white face.
+class BandImage(NamedTuple):
+    """A band's painted rows, as a worker hands them over: deflated where they
+    fill a chunk of report.png's stream (zenform/outputs/png.py), else as pixels."""
+
+    top: int  # its first painted row
+    stop: int  # the row after its last painted one
+    pieces: dict[int, Piece]  # chunk index: its piece, for the chunks wholly within
+    loose: list[tuple[int, np.ndarray]]  # (first row, RGB rows): its rows in no such chunk
+
+
+def band_image(rgba: np.ndarray, level: int = PNG_LEVEL) -> BandImage | None:
+    """The band a worker drew (the whole figure's (H, W, 4) pixels, painted in its
+    rows only), its chunks deflated here; None where it painted nothing.
+
+    Raises WorkerError for a band with transparent pixels: report.png is then
+    RGBA, which one process writes from the whole image.
+    """
+    ink = ink_rows(rgba)
+    if ink is None:
+        return None
+    if not opaque(rgba):
+        raise WorkerError("the band has transparent pixels")
+    h, px = rgba.shape[0], rgba[..., :3]
+    top, stop = ink[0], ink[1] + 1
+    inside = [(k, a, b) for k, (a, b) in enumerate(chunks(h)) if a >= top and b <= stop]
+    pieces = {k: deflate_piece(px[a:b], b == h, level) for k, a, b in inside}
+    first, last = (inside[0][1], inside[-1][2]) if inside else (stop, stop)
+    loose = [(r, np.ascontiguousarray(px[r:z])) for r, z in ((top, first), (last, stop)) if r < z]
+    return BandImage(top, stop, pieces, loose)
+
+
+def join_bands(
+    shape: Sequence[int], bands: Sequence[BandImage | None], level: int = PNG_LEVEL
+) -> list[Piece]:
+    """report.png's pieces from bands of the same figure, top to bottom, on the
+    white face: theirs where a band deflated a chunk, the others deflated here.
 
     Raises WorkerError where one band's ink reaches into the next one's rows
-    (the stacked image would differ from the one-pass image there).
+    (the image would differ from the one-pass image there), or a band is blank.
     """
-    out = np.full(tuple(shape), _WHITE, dtype=np.uint8)
+    h, w = shape[0], shape[1]
     end = 0
-    for i, (top, rows) in enumerate(bands):
-        if len(rows) == 0:
+    for i, band in enumerate(bands):
+        if band is None:
             raise WorkerError(f"band {i} is blank")
-        if top < end:
-            raise WorkerError(f"band {i - 1} paints down to row {end - 1}, band {i} from {top}")
-        out[top : top + len(rows)] = rows
-        end = top + len(rows)
-    return out
+        if band.top < end:
+            last = end - 1
+            raise WorkerError(f"band {i - 1} paints down to row {last}, band {i} from {band.top}")
+        end = band.stop
+    done = [b for b in bands if b is not None]
+    pieces = []
+    for k, (a, z) in enumerate(chunks(h)):
+        piece = next((b.pieces[k] for b in done if k in b.pieces), None)
+        if piece is None:  # rows of no band, or of two, or a band's first or last
+            px = np.full((z - a, w, 3), _WHITE, dtype=np.uint8)
+            for b in done:
+                for r, rows in b.loose:
+                    lo, hi = max(a, r), min(z, r + len(rows))
+                    if lo < hi:
+                        px[lo - a : hi - a] = rows[lo - r : hi - r]
+            piece = deflate_piece(px, z == h, level)
+        pieces.append(piece)
+    return pieces
 
 
 # what `take` sends for a trajectory the workers share already (ReportWorkers.shared)
@@ -179,9 +237,8 @@ def _draw_band(
     report.show_only(only)
     report.fig.canvas.draw()
     rgba = np.asarray(report.fig.canvas.buffer_rgba())
-    ink = ink_rows(rgba)
-    top, rows = (0, rgba[:0]) if ink is None else (ink[0], rgba[ink[0] : ink[1] + 1])
-    send(wfd, ("ok", rgba.shape, top, np.ascontiguousarray(rows), report.fig.dpi, SOFTWARE))
+    # deflated here, beside the other bands: the parent only joins the pieces
+    send(wfd, ("ok", rgba.shape, band_image(rgba), report.fig.dpi, SOFTWARE))
 
 
 def _serve(
@@ -350,8 +407,8 @@ class ReportWorkers:
                 if reply[0] != "ok":
                     raise WorkerError(reply[1])
                 bands.append(reply[1:])
-            shape, dpi, software = bands[0][0], bands[0][3], bands[0][4]
-            image = stack_bands(shape, [(top, rows_) for _, top, rows_, _, _ in bands])
+            shape, dpi, software = bands[0][0], bands[0][2], bands[0][3]
+            pieces = join_bands(shape, [band for _, band, _, _ in bands])
         except (WorkerError, OSError, EOFError, pickle.UnpicklingError) as exc:
             from zenform.outputs.report import write_report
 
@@ -360,7 +417,7 @@ class ReportWorkers:
             return write_report(tr, self.sc, path, *finished)
         finally:
             self.close()
-        return save_png(image, path, dpi, software)
+        return write_atomic(path, png_from_pieces(shape[1], shape[0], 3, pieces, dpi, software))
 
     def close(self, grace: float = 2.0) -> None:
         """Reap the workers: they exit by themselves once their pipes close (the
