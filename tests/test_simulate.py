@@ -238,6 +238,29 @@ def _free_case(rng, n=6, m=3):
     return pose, bodies, DensePairs(n, r, R).pairs(None), r, R
 
 
+def test_arc_step_is_integrate_unicycle_with_robots_that_do_not_turn():
+    """kinematics.ArcStep in place against integrate_unicycle, bit for bit, where
+    every robot turns, where some go straight (ω = 0, or |ω dt| at and just
+    within STRAIGHT_EPS) and where none turns."""
+    from zenform.law.kinematics import STRAIGHT_EPS, ArcStep, integrate_unicycle
+
+    rng = np.random.default_rng(11)
+    dt = 0.01
+    for case in range(300):
+        n = int(rng.integers(1, 16))
+        pose = np.column_stack([rng.uniform(-30, 30, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+        v, w = rng.normal(0, 3, n), rng.normal(0, 2, n)
+        still = rng.random(n) < [0.0, 0.2, 1.0][case % 3]
+        edge = STRAIGHT_EPS / dt * rng.choice([0.0, 1.0, 0.5, -1.0, 1.0 + 1e-6], n)
+        w[still] = edge[still]
+        buf = pose.copy()
+        arc = ArcStep(buf, dt)
+        np.cos(buf[:, 2], out=arc.cos_th)  # as FreeStep leaves them
+        np.sin(buf[:, 2], out=arc.sin_th)
+        arc(v, w)
+        assert buf.tobytes() == integrate_unicycle(pose, v, w, dt).tobytes(), case
+
+
 def test_free_step_equals_formation_step_and_declines_at_the_edge_of_range():
     """Random formations, and a body a few ulps either side of R from a robot:
     FreeStep gives formation_step's commands and ArcStep integrate_unicycle's
@@ -281,6 +304,6 @@ def test_free_step_equals_formation_step_and_declines_at_the_edge_of_range():
         assert not near
         taken += 1
         assert free.v.tobytes() == v.tobytes() and free.w.tobytes() == w.tobytes()
-        if arc(free.v, free.w):
-            assert buf.tobytes() == integrate_unicycle(pose, v, w, 0.01).tobytes()
+        arc(free.v, free.w)
+        assert buf.tobytes() == integrate_unicycle(pose, v, w, 0.01).tobytes()
     assert taken > 200 and declined > 100

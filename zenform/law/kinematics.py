@@ -105,10 +105,11 @@ class ArcStep:
     made once; x and y advanced as one (2, n) array).
 
     The caller leaves sin θ in `sin_th` and cos θ in `cos_th` before each call
-    (zenform.law.control.FreeStep computes them there). Only the case where
-    every robot turns (|ω·dt| > STRAIGHT_EPS, almost every step of a formation
-    under the law's excitation): `__call__` returns False, changing nothing,
-    otherwise.
+    (zenform.law.control.FreeStep computes them there). Robots that turn
+    (|ω·dt| > STRAIGHT_EPS, almost all of a formation under the law's
+    excitation) take the arc; the few that do not (one step in nine of the
+    paper's has one) the straight line at the mid heading, computed for them
+    alone: integrate_unicycle's two branches, element by element.
     """
 
     def __init__(self, pose: FloatArray, dt: float) -> None:
@@ -123,22 +124,28 @@ class ArcStep:
         self._abs, self._arc = np.empty(n), np.empty(n, dtype=bool)
         self._pi, self._two_pi = np.array(np.pi), np.array(2.0 * np.pi)
 
-    def __call__(self, v: FloatArray, w: FloatArray) -> bool:
+    def __call__(self, v: FloatArray, w: FloatArray) -> None:
         dth, th1, ratio, a, b = self._dth, self._th1, self._ratio, self._a, self._b
         np.multiply(w, self.dt, out=dth)
         np.abs(dth, out=self._abs)
         np.greater(self._abs, STRAIGHT_EPS, out=self._arc)
-        if count_nonzero(self._arc) != self._arc.size:
-            return False
         np.add(self._th, dth, out=th1)
         np.multiply(v, self.dt, out=ratio)  # v·dt/(ω·dt) = v/ω
+        straight = None
+        if count_nonzero(self._arc) != self._arc.size:
+            straight = np.flatnonzero(~self._arc)
+            vdt = ratio[straight]
+            mid = self._th[straight] + 0.5 * dth[straight]
+            dth[straight] = 1.0  # integrate_unicycle's np.where(arc, dth, 1.0)
         np.divide(ratio, dth, out=ratio)
         np.sin(th1, out=self._sin_th1)
         np.cos(th1, out=self._cos_th1)
         np.subtract(a, b, out=a)
         np.multiply(ratio, a, out=a)
+        if straight is not None:
+            a[0, straight] = vdt * np.cos(mid)
+            a[1, straight] = vdt * np.sin(mid)
         np.add(self._xy_T, a, out=self._xy_T)
         np.subtract(self._pi, th1, out=th1)  # wrap_angle
         np.mod(th1, self._two_pi, out=th1)
         np.subtract(self._pi, th1, out=self._th)
-        return True

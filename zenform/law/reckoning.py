@@ -487,7 +487,9 @@ class LawPredictor:
                 frozen_any, fast = bool(count_nonzero(state.frozen)), False
             if still:
                 v, w = np.where(moving, v, 0.0), np.where(moving, w, 0.0)
-            if not (fast and arc(v, w)):  # ArcStep needs FreeStep's sin θ, cos θ
+            if fast:  # ArcStep needs FreeStep's sin θ, cos θ
+                arc(v, w)
+            else:
                 pose[...] = integrate_unicycle(pose, v, w, dt)
             self._poses[(s + 1) % self.window] = pose
             self.step = s + 1

@@ -259,13 +259,13 @@ def simulate(
         ):
             v, w, ref, fast = free.v, free.w, live, True
         else:
-            out, state, v, w = formation_step(
+            step, state, v, w = formation_step(
                 pose, bodies, pairs, live, speeds[k], turns[k], state, t, params
             )
-            ref, fast = out.ref, False
+            ref, fast = step.ref, False
             frozen_any = bool(count_nonzero(state.frozen))
             if sensing is not None:
-                sensing.drove(out.v, out.w)
+                sensing.drove(step.v, step.w)
         if k % log_every == 0:
             s = k // log_every
             log_pose[s] = pose
@@ -273,7 +273,9 @@ def simulate(
             log_v[s] = v
             log_w[s] = w
             log_frozen[s] = state.frozen
-        if not (fast and arc(v, w)):  # ArcStep needs FreeStep's sin θ, cos θ
+        if fast:  # ArcStep needs FreeStep's sin θ, cos θ
+            arc(v, w)
+        else:
             pose[...] = integrate_unicycle(pose, v, w, sc.dt)
         if progress is not None and (k % report_every == 0 or k == k_total - 1):
             progress(k + 1, k_total)
