@@ -211,6 +211,34 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid
 
 
+def test_latency_ticks_are_plain_numbers_that_do_not_overlap() -> None:
+    """The distribution panels' log axes over one or two decades (the usual
+    sense→act span) and over five: labels as plain numbers, none overlapping
+    its neighbour (the default's 2×10⁰, 3×10⁰, ... did)."""
+    import itertools
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from zenform.outputs.report import _panel_distribution
+
+    for lo, hi in ((1.5, 64.0), (5.0, 9.0), (1e-3, 50.0)):
+        ratio = 1.01
+        first, last = (int(np.log(x / 1e-3) / np.log(ratio)) for x in (lo, hi))
+        k = np.arange(first, last)
+        bins = {"lo": 1e-3, "ratio": ratio, "index": k.tolist(), "count": [1] * k.size}
+        fig = Figure(figsize=(5.4, 4.5), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        _panel_distribution(ax, "sense→act", bins, "ms")
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        labels = [t for t in ax.get_xticklabels() + ax.get_xticklabels(minor=True) if t.get_text()]
+        assert labels and not any("times" in t.get_text() for t in labels), (lo, hi)
+        boxes = sorted((t.get_window_extent(renderer) for t in labels), key=lambda b: b.x0)
+        assert all(a.x1 <= b.x0 for a, b in itertools.pairwise(boxes)), (lo, hi)
+
+
 class _Viz:
     """A RerunLogger's calls, as the live view makes them: name, thread, args.
     `hold` (set by a test) keeps the view's thread in its first call."""

@@ -24,6 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
+from matplotlib.ticker import LogFormatter
 
 from zenform.config.scenario import Scenario
 from zenform.law.kinematics import FloatArray, wrap_angle
@@ -426,6 +427,10 @@ def _panel_distribution(ax: Axes, title: str, bins: Any, xlabel: str) -> None:
     edges = upper[0] / ratio * ratio ** (width * np.arange(dense.size + 1, dtype=np.float64))
     ax.stairs(dense / count.sum(), edges, fill=True, alpha=0.4, color="tab:blue")
     ax.set_xscale("log")
+    # ticks as plain numbers (2, 30, 1e−03): the default's 2×10⁰, 3×10⁰, ...
+    # on a span of one or two decades (the usual latencies) overlapped
+    ax.xaxis.set_major_formatter(LogFormatter(labelOnlyBase=False))
+    ax.xaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False))
     for q, x, ls in zip((50, 99), quantiles, ("--", ":"), strict=True):
         ax.axvline(x, color="crimson", ls=ls, lw=1.0, label=f"p{q} ≤ {x:.3g}")
     ax.plot([], [], " ", label=f"{int(count.sum())} samples, max < {float(upper[-1]):.3g}")
