@@ -37,18 +37,22 @@ from zenform.outputs.png import CHUNK_ROWS, png_bytes, png_from_pieces
 # workers into argv[2]. argv[3] "kill": the workers are killed before drawing;
 # "stop": they are stopped (SIGSTOP), and the parent gives up on them after 2 s;
 # "shared": the loop runs into the trajectory the workers share (no piping).
+# Only "stop" waits 2 s: the others wait as the command does (PATIENCE), since
+# the tiny run's loop ends before the workers have imported matplotlib, and a
+# busy machine may take them over 2 s from there to their bands.
 CHILD = textwrap.dedent(
     """
     import os, signal, sys, json, time
     from pathlib import Path
     from zenform.config.scenario import load_scenario
     from zenform.law.simulate import samples, simulate
-    from zenform.outputs.drawing import ReportWorkers
+    from zenform.outputs.drawing import PATIENCE, ReportWorkers
     from zenform.outputs.results import write_results
 
     sc = load_scenario(Path(sys.argv[1]))
     shared = sys.argv[3] == "shared"
-    workers = ReportWorkers.start(sc, patience=2.0, samples=samples(sc) if shared else 0)
+    patience = 2.0 if sys.argv[3] == "stop" else PATIENCE
+    workers = ReportWorkers.start(sc, patience=patience, samples=samples(sc) if shared else 0)
     assert workers is not None, "no workers in a fresh interpreter"
     pid = workers._pid
     mine = os.getpriority(os.PRIO_PROCESS, 0)
