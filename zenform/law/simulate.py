@@ -232,9 +232,9 @@ def simulate(
     robots, pose_xy = bodies[:n], pose[:, :2]  # views: the robots' rows of bodies, x and y
     log_pose, log_desired, log_v, log_w, log_frozen = tr.pose, tr.desired, tr.v, tr.w, tr.frozen
     params = sc.control
-    # the common step (nobody near, nobody frozen, everyone turning) in buffers
-    # bound to `pose`, which is then updated in place (control.FreeStep,
-    # kinematics.ArcStep); sensing's steps take the general path
+    # the common step (nobody near, nobody frozen) in buffers bound to `pose`,
+    # which is then updated in place (control.FreeStep, kinematics.ArcStep);
+    # sensing's steps take the general path
     arc = ArcStep(pose, sc.dt)
     # dt: only the loop's integration moves `pose`, so the pair test may skip steps
     free = FreeStep(pose, params, arc.cos_th, arc.sin_th, sc.dt) if sensing is None else None

@@ -183,15 +183,14 @@ def join_bands(
     (the image would differ from the one-pass image there), or a band is blank.
     """
     h, w = shape[0], shape[1]
-    end = 0
+    done: list[BandImage] = []
     for i, band in enumerate(bands):
         if band is None:
             raise WorkerError(f"band {i} is blank")
-        if band.top < end:
-            last = end - 1
+        if done and band.top < done[-1].stop:
+            last = done[-1].stop - 1
             raise WorkerError(f"band {i - 1} paints down to row {last}, band {i} from {band.top}")
-        end = band.stop
-    done = [b for b in bands if b is not None]
+        done.append(band)
     pieces = []
     for k, (a, z) in enumerate(chunks(h)):
         piece = next((b.pieces[k] for b in done if k in b.pieces), None)
