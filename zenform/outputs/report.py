@@ -1,6 +1,6 @@
 """The paper's Fig. 9, panels (a)–(k), rendered from a recorded run into one PNG.
 
-Everything is drawn on a `matplotlib.figure.Figure` with the Agg canvas, never
+Everything is drawn on a `matplotlib.figure.Figure` with the Agg canvas (canvas.py), never
 through pyplot's global state, so a report can be written from any process or
 thread (a launcher, a test worker) without a display.
 
@@ -20,7 +20,6 @@ from typing import Any
 import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
@@ -29,6 +28,7 @@ from matplotlib.ticker import LogFormatter
 from zenform.config.scenario import Scenario
 from zenform.law.kinematics import FloatArray, wrap_angle
 from zenform.law.simulate import Trajectory
+from zenform.outputs.canvas import Canvas
 from zenform.outputs.metrics import robot_distances
 from zenform.outputs.palette import robot_rgb
 from zenform.outputs.png import save_png
@@ -490,7 +490,7 @@ class Report:
         self.k: int | None = None
         # white whatever a matplotlibrc says: report workers stack bands on it (drawing.py)
         self.fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI, facecolor="white")
-        FigureCanvasAgg(self.fig)
+        Canvas(self.fig)
         grid = dict(GRID)
         grid["top"] = 1.0 - (1.0 - GRID["top"]) * 4 / rows  # the suptitle keeps its height
         self.axes = axes = self.fig.subplots(rows, 3, gridspec_kw=grid).ravel()
@@ -640,7 +640,7 @@ def build_figure(
     k, n = tr.pose.shape[0], tr.pose.shape[1]
     if k == 0:
         fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
-        FigureCanvasAgg(fig)
+        Canvas(fig)
         _suptitle(fig, sc, n, metrics)
         ax = fig.add_subplot(1, 1, 1)
         ax.axis("off")
