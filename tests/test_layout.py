@@ -185,3 +185,19 @@ def test_a_job_without_a_network_never_imports_zenoh(command: str) -> None:
     loaded = ast.literal_eval(out.stdout)
     assert "zenoh" not in loaded
     assert {"launch.offline", "launch.sweep"} & set(loaded)  # the job's module did load
+
+
+def test_an_agent_loads_none_of_what_only_other_jobs_use() -> None:
+    """An agent's modules, as its program loads them, leave out what only the
+    launcher, worldsim and the reports use: each is memory in every one of N
+    agent processes (README, "RSS": zipfile 0.3 MB, numpy.random with OpenSSL
+    5.8 MB, matplotlib or rerun many times that)."""
+    code = "import sys\nimport agent.main, zenform.nodes.program\nprint(sorted(sys.modules))\n"
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = set(ast.literal_eval(out.stdout))
+    assert "zenform.nodes.agent" in loaded  # the agent's own module did load
+    unused = ("matplotlib", "rich", "scipy", "rerun", "pyarrow", "zipfile", "numpy.random")
+    assert sorted(loaded & set(unused)) == []

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
-import zipfile
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +53,10 @@ class Trajectory:
         several times the cost of writing them; times, references, flags and
         the leader shrink 2 to 100 fold. A 64 kB probe of each array decides.
         """
+        # imported here: agents import this module (law_model) and never save a
+        # trajectory (zipfile is 0.3 MB of an agent's RSS, measured in a run)
+        import zipfile
+
         with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
             for f in self.FIELDS:
                 buf = io.BytesIO()
