@@ -59,6 +59,8 @@ def text_sampler(antialiased: bool) -> Figure:
     # one string in two sizes and two fonts: each laid out for its own
     for i, (size, family) in enumerate([(7, "sans-serif"), (12, "sans-serif"), (12, "serif")]):
         ax.text(0.6, 0.05 + 0.1 * i, "0.5225 m", fontsize=size, family=family, **kw)
+    # glyphs the first font lacks, drawn from the next one (font fallback)
+    ax.text(0.05, 0.45, "x αβγ Ω", family=["cmr10", "DejaVu Sans"], fontsize=11, **kw)
     fig.suptitle("paper: N = 15, M = 7 · settled at 56.01 s")
     return fig
 
@@ -82,3 +84,49 @@ def test_the_report_is_drawn_as_matplotlib_draws_it() -> None:
 
     theirs, ours = both(report)
     np.testing.assert_array_equal(ours, theirs)
+
+
+def test_a_figure_drawn_again_after_its_text_and_fonts_change_is_drawn_as_matplotlib_draws_it() -> (
+    None
+):
+    """The layouts kept for a draw do not survive into the next: a label
+    changed in between, and matplotlib's font cache emptied (a freed font's id
+    may be reused by another font), are drawn as on a fresh canvas."""
+    from matplotlib.font_manager import _get_font
+
+    def draw_twice(canvas: type[FigureCanvasAgg]) -> np.ndarray:
+        fig = text_sampler(True)
+        canvas(fig)
+        fig.canvas.draw()
+        fig.axes[0].set_title("the title drawn the second time", fontsize=11)
+        fig.axes[0].texts[0].set_fontsize(12)
+        _get_font.cache_clear()
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+    np.testing.assert_array_equal(draw_twice(Canvas), draw_twice(FigureCanvasAgg))
+    if FAST_GLYPHS:
+        fig = text_sampler(True)
+        Canvas(fig)
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        assert renderer._layouts  # kept within a draw (the same tick labels recur)
+        renderer.clear()
+        assert not renderer._layouts  # and dropped with the drawing
+
+
+def test_rules_given_as_a_generator_are_drawn_as_matplotlib_draws_them() -> None:
+    """TeX text (RendererAgg.draw_tex) hands its rules over as a generator."""
+    from matplotlib.backends.backend_agg import RendererAgg
+
+    images = []
+    for make in (RendererAgg, _GlyphRenderer):
+        r = make(60, 40, 72)
+        gc = r.new_gc()
+        r._draw_text_glyphs_and_boxes(
+            gc, 5, 30, 0, (), (b for b in [(1, 1, 20, 0.5), (3, 8, 9, 4)])
+        )
+        gc.restore()
+        images.append(np.asarray(r.buffer_rgba()).copy())
+    assert (images[0] != 0).any()  # something was drawn
+    np.testing.assert_array_equal(images[1], images[0])

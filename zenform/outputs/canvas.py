@@ -38,13 +38,22 @@ FAST_GLYPHS = _version(matplotlib.__version__) == (3, 11) and hasattr(
 class _GlyphRenderer(RendererAgg):
     """RendererAgg whose glyph loop sets a font's size and the text's matrix
     once per run of glyphs that share them, instead of once per glyph, and
-    which lays out a string in a font once: a report draws the same tick
-    labels on many axes, and a band redraws its frame's text."""
+    which lays out a string in a font once per draw: a report draws the same
+    tick labels on many axes."""
 
     def __init__(self, width: float, height: float, dpi: float) -> None:
         super().__init__(width, height, dpi)
-        # (font, size, string, flags, features, language) → its glyphs' places
-        self._layouts: dict[tuple[Any, ...], list[Any]] = {}
+        # (font, size, string, flags, features, language) → (the font, its glyphs'
+        # places). The entry holds the font: while it does, no other font can
+        # have its id(), which a font freed by matplotlib's font cache could pass
+        # on (the items alone may hold only fallback fonts).
+        self._layouts: dict[tuple[Any, ...], tuple[Any, list[Any]]] = {}
+
+    def clear(self) -> None:
+        # FigureCanvasAgg.draw clears the renderer before each draw: the layouts
+        # go too, so they never outlive the draw (nor hold fonts beyond it)
+        super().clear()
+        self._layouts.clear()
 
     def draw_text(
         self,
@@ -68,13 +77,14 @@ class _GlyphRenderer(RendererAgg):
         size, flags = prop.get_size_in_points(), get_hinting_flag()
         key = (id(font), size, s, flags, features, language)
         try:
-            items = self._layouts.get(key)
-        except TypeError:  # a language given as a list of ranges: laid out each time
-            key, items = None, None
-        if items is None:
-            items = font._layout(s, flags, features=features, language=language)
+            entry = self._layouts.get(key)
+        except TypeError:  # an unhashable features or language: laid out each time
+            key, entry = None, None
+        if entry is None:
+            entry = (font, font._layout(s, flags, features=features, language=language))
             if key is not None:
-                self._layouts[key] = items  # its items hold the font: id() stays its
+                self._layouts[key] = entry
+        items = entry[1]
         self._draw_text_glyphs_and_boxes(
             gc, x, y, angle, ((i.ft_object, size, i.glyph_index, 0, 1, i.x, i.y) for i in items), ()
         )
@@ -119,7 +129,8 @@ class _GlyphRenderer(RendererAgg):
             self._renderer.draw_text_image(
                 buffer, bitmap.left, int(height) - bitmap.top + buffer.shape[0], 0, gc
             )
-        if len(boxes):  # mathtext's rules: matplotlib's own code, no glyphs left
+        boxes = tuple(boxes)  # a generator from draw_tex
+        if boxes:  # mathtext's and TeX's rules: matplotlib's own code, no glyphs left
             super()._draw_text_glyphs_and_boxes(gc, x, y, angle, (), boxes)
 
 
