@@ -217,9 +217,9 @@ def test_latency_ticks_are_plain_numbers_that_do_not_overlap() -> None:
     its neighbour (the default's 2×10⁰, 3×10⁰, ... did)."""
     import itertools
 
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from zenform.outputs.canvas import Canvas
     from zenform.outputs.report import _panel_distribution
 
     for lo, hi in ((1.5, 64.0), (5.0, 9.0), (1e-3, 50.0)):
@@ -228,7 +228,7 @@ def test_latency_ticks_are_plain_numbers_that_do_not_overlap() -> None:
         k = np.arange(first, last)
         bins = {"lo": 1e-3, "ratio": ratio, "index": k.tolist(), "count": [1] * k.size}
         fig = Figure(figsize=(5.4, 4.5), dpi=100)
-        FigureCanvasAgg(fig)
+        Canvas(fig)  # the report's
         ax = fig.add_subplot()
         _panel_distribution(ax, "sense→act", bins, "ms")
         fig.canvas.draw()

@@ -7,8 +7,8 @@ paper's report that loop runs 1,348 times per band of rows, and those two
 repeated steps were 0.08 s of a band's 0.4 s draw (README, Performance). The
 renderer here makes the same FreeType calls with the same arguments in the
 same order, leaving out only the calls that would set what is set already, so
-every pixel is matplotlib's own (tests/test_canvas.py draws the paper's report
-both ways). The loop is matplotlib 3.11's private code, so the renderer is used
+every pixel is matplotlib's own (tests/test_canvas.py draws text of every
+kind, and a report, both ways). The loop is matplotlib 3.11's private code, so the renderer is used
 only with the versions it was written against (FAST_GLYPHS); with others the
 canvas is matplotlib's as it is.
 """
@@ -21,16 +21,10 @@ from typing import Any
 
 import matplotlib
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg, RendererAgg
-
-
-def _version(text: str) -> tuple[int, int]:
-    major, minor = text.split(".")[:2]
-    return int(major), int("".join(c for c in minor if c.isdigit()) or 0)
-
+from matplotlib.backends.backend_agg import FigureCanvasAgg, RendererAgg, get_hinting_flag
 
 # The matplotlib releases whose glyph loop this one reproduces.
-FAST_GLYPHS = _version(matplotlib.__version__) == (3, 11) and hasattr(
+FAST_GLYPHS = matplotlib.__version__.startswith("3.11.") and hasattr(
     RendererAgg, "_draw_text_glyphs_and_boxes"
 )
 
@@ -69,21 +63,16 @@ class _GlyphRenderer(RendererAgg):
         if ismath:
             super().draw_text(gc, x, y, s, prop, angle, ismath, mtext)
             return
-        from matplotlib.backends.backend_agg import get_hinting_flag
-
         font = self._prepare_font(prop)  # also sets the size the layout is measured at
         features = mtext.get_fontfeatures() if mtext is not None else None
         language = mtext.get_language() if mtext is not None else None
         size, flags = prop.get_size_in_points(), get_hinting_flag()
+        # Text keeps features and language as tuples (or a str, None): hashable
         key = (id(font), size, s, flags, features, language)
-        try:
-            entry = self._layouts.get(key)
-        except TypeError:  # an unhashable features or language: laid out each time
-            key, entry = None, None
+        entry = self._layouts.get(key)
         if entry is None:
             entry = (font, font._layout(s, flags, features=features, language=language))
-            if key is not None:
-                self._layouts[key] = entry
+            self._layouts[key] = entry
         items = entry[1]
         self._draw_text_glyphs_and_boxes(
             gc, x, y, angle, ((i.ft_object, size, i.glyph_index, 0, 1, i.x, i.y) for i in items), ()
@@ -92,8 +81,7 @@ class _GlyphRenderer(RendererAgg):
     def _draw_text_glyphs_and_boxes(
         self, gc: Any, x: float, y: float, angle: float, glyphs: Iterable[Any], boxes: Any
     ) -> None:
-        # Imported here: FAST_GLYPHS guarantees they exist, other versions never get here.
-        from matplotlib.backends.backend_agg import get_hinting_flag
+        # Imported here: FAST_GLYPHS guarantees it exists, other versions never get here.
         from matplotlib.ft2font import RenderMode
 
         cos, sin = math.cos(math.radians(angle)), math.sin(math.radians(angle))
