@@ -47,6 +47,7 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from launch.blas import single_threaded_blas
 from zenform.config.scenario import Scenario, load_scenario, parse_scenario
 from zenform.config.seeding import rng_for
 from zenform.law.simulate import simulate
@@ -159,10 +160,13 @@ def command_table(repeat: int) -> Table:
             rows.setdefault("whole command", []).append(_child([exe, *args]))
             one = [sys.executable, "-c", ONE_PROCESS, *args]
             rows.setdefault("whole command, report in one process", []).append(_child(one))
-            rows.setdefault("start + imports", []).append(_child([sys.executable, "-c", IMPORTS]))
+            # The parts in the environment the command gives itself (launch/blas.py).
+            env = dict(single_threaded_blas(dict(os.environ)))
+            imports = [sys.executable, "-c", IMPORTS]
+            rows.setdefault("start + imports", []).append(_child(imports, env=env))
             res = Path(tmp) / "parts.json"
             child = [sys.executable, __file__, "--parts-child", str(Path(tmp) / "parts"), str(res)]
-            _child(child)
+            _child(child, env=env)
             for name, wc in json.loads(res.read_text()).items():
                 rows.setdefault(name, []).append((wc[0], wc[1]))
     load.append(os.getloadavg()[0])

@@ -392,9 +392,7 @@ def run_case(case: Case, scenario: Path, root: Path, timeout: float, every: floa
     argv += ["--set", f"runtime.interest={str(case.interest).lower()}"]
     if case.mode == "realtime":
         argv += ["--batch" if case.publish == "batch" else "--no-batch"]
-    env = dict(os.environ)
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")  # as the launcher gives its children
+    env = dict(os.environ)  # BLAS single-threaded: the launcher sets it (launch/blas.py)
     env["COLUMNS"] = "200"  # rich in the launcher: long error lines unwrapped in its log
     rc: int | None = None
     with open(launcher_log, "wb") as log:

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 
+from launch.blas import single_threaded_blas
 from zenform.config.errors import ScenarioError
 from zenform.console import console, error
 
@@ -98,6 +100,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # Before any subcommand's module imports numpy, and inherited by every
+    # process this one starts (launch/blas.py).
+    single_threaded_blas(os.environ)
     args = list(sys.argv[1:] if argv is None else argv)
     ns = build_parser(args[0] if args and args[0] in COMMANDS else None).parse_args(args)
     ns.argv = args  # the command line, for a launcher that runs itself again (launch.proc)

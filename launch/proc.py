@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from launch.blas import single_threaded_blas
+
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
@@ -151,12 +153,9 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
 
 
 def child_env() -> dict[str, str]:
-    """The environment of a node process: numpy's BLAS single-threaded, since a
-    node's arrays are tiny and idle BLAS threads only compete for the cores."""
-    env = dict(os.environ)
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")
-    return env
+    """The environment of a node process: numpy's BLAS single-threaded (launch/blas.py),
+    whoever started the launcher."""
+    return dict(single_threaded_blas(dict(os.environ)))
 
 
 class Child:

@@ -1,11 +1,17 @@
 import json
+import os
+import subprocess
+import sys
 import tomllib
+from pathlib import Path
 
 import numpy as np
+import pytest
 import tomli_w
 
+from launch.blas import BLAS_THREAD_VARS, single_threaded_blas
 from launch.cli import build_parser, main
-from tests.conftest import small_raw
+from tests.conftest import ROOT, small_raw
 from zenform.law.simulate import Trajectory
 
 
@@ -64,3 +70,45 @@ def test_parser_knows_the_subcommands():
     ns = p.parse_args(["simulate", "x.toml", "--log-every", "5"])
     assert ns.command == "simulate" and ns.log_every == 5
     assert np.isscalar(ns.log_every)
+
+
+def test_blas_is_held_to_one_thread_unless_the_user_chose():
+    env = single_threaded_blas({"OMP_NUM_THREADS": "4"})
+    assert env == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "4", "MKL_NUM_THREADS": "1"}
+    assert set(env) == set(BLAS_THREAD_VARS)
+
+
+# A process that runs the console script's main (a subcommand that imports numpy,
+# stopped by --help) and then reports numpy's BLAS pool: the threads the process
+# has (OpenBLAS starts one per further core at import), and what the
+# environment handed on to its children says.
+_THREADS = """
+import os, sys
+from launch.cli import main
+try:
+    main(["simulate", "--help"])
+except SystemExit:
+    pass
+assert "numpy" in sys.modules, "simulate's arguments import numpy"
+status = open("/proc/self/status").read()
+threads = next(line.split()[1] for line in status.splitlines() if line.startswith("Threads:"))
+print(threads, os.environ.get("OPENBLAS_NUM_THREADS"))
+"""
+
+
+@pytest.mark.skipif(
+    not Path("/proc/self/status").exists() or (os.cpu_count() or 1) < 2,
+    reason="OpenBLAS starts no second thread on one core; the thread count is Linux's",
+)
+def test_the_console_script_starts_numpy_without_blas_threads():
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARS}
+    out = subprocess.run(
+        [sys.executable, "-c", _THREADS],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout.split()
+    assert out[-2:] == ["1", "1"], out

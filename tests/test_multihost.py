@@ -135,9 +135,6 @@ class Procs:
 
     def start(self, name: str, netns: str, args: list[str]) -> Launched:
         log = self.logs / f"{name}.log"
-        env = dict(os.environ)
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            env.setdefault(var, "1")
         with open(log, "wb") as f:
             # `ip netns exec` execs the command: the pid is the python process's
             proc = subprocess.Popen(
@@ -145,8 +142,7 @@ class Procs:
                 stdin=subprocess.DEVNULL,
                 stdout=f,
                 stderr=subprocess.STDOUT,
-                cwd=ROOT,
-                env=env,
+                cwd=ROOT,  # BLAS single-threaded: launch.cli sets it (launch/blas.py)
                 start_new_session=True,
             )
         launched = Launched(name, proc, log)
