@@ -32,11 +32,11 @@ import argparse
 import importlib
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -100,14 +100,26 @@ def timed(sc: Scenario, finder: str, log_every: int, repeat: int) -> float:
 def _child(
     argv: list[str], env: dict[str, str] | None = None, cwd: Path = ROOT
 ) -> tuple[float, float]:
-    """Wall and CPU seconds (user + system) of a child process."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
+    """Wall and CPU seconds (user + system) of a child process and its children.
+
+    Waited for with a blocking wait4, not subprocess's wait(timeout=...), which
+    polls in sleeps of up to 50 ms: every wall time came out up to 50 ms late,
+    in steps of 50 ms. A timer kills a child that runs over 300 s.
+    """
     quiet = subprocess.DEVNULL
-    subprocess.run(argv, check=True, stdout=quiet, stderr=quiet, cwd=cwd, env=env, timeout=300)
-    wall = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(argv, stdout=quiet, stderr=quiet, cwd=cwd, env=env)
+    killer = threading.Timer(300.0, proc.kill)
+    killer.start()
+    try:
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+    finally:
+        killer.cancel()
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped: Popen must not wait again
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, argv)
+    return wall, usage.ru_utime + usage.ru_stime
 
 
 def _timed_cpu(fn: Any) -> tuple[float, float, Any]:
