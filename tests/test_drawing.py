@@ -5,6 +5,7 @@ matplotlib, so they are started here in fresh interpreters."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -131,6 +132,60 @@ def test_failed_workers_fall_back_to_the_same_report_and_say_so(tmp_path, mode, 
     assert not told["left"]  # killed and reaped, stopped or not
     drawn = (tmp_path / "run" / "report.png").read_bytes()
     assert drawn == one_process_png(scenario, tmp_path / "one.png")
+
+
+# A fresh interpreter: workers started for the scenario at argv[1], each CPU
+# set they keep to while the loop runs (the lead's, and its copy's once it has
+# forked it) and once the trajectory is taken, then the report at argv[2].
+AFFINITY = textwrap.dedent(
+    """
+    import json, os, sys, time
+    from pathlib import Path
+    from zenform.config.scenario import load_scenario
+    from zenform.law.simulate import samples, simulate
+    from zenform.outputs.drawing import ReportWorkers, _children
+    from zenform.outputs.metrics import compute_metrics
+
+    sc = load_scenario(Path(sys.argv[1]))
+    workers = ReportWorkers.start(sc, samples=samples(sc))
+    pid = workers._pid
+    end = time.monotonic() + 60  # the lead forks its copy once the frame is built
+    while not _children(pid) and time.monotonic() < end:
+        time.sleep(0.01)
+    (copy,) = _children(pid)
+    cpus = lambda p: sorted(os.sched_getaffinity(p))
+    loop = [cpus(pid), cpus(copy)]
+    tr = simulate(sc, out=workers.shared)
+    workers.take(tr)
+    after = [cpus(pid), cpus(copy)]
+    workers.finish(compute_metrics(tr, sc), None)
+    workers.draw(Path(sys.argv[2]), warn=print)
+    print(json.dumps({"all": cpus(0), "loop": loop, "after": after}))
+    """
+)
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="CPU affinity is Linux's, and needs two CPUs to keep one off",
+)
+def test_workers_keep_off_one_cpu_until_the_loop_ends(tmp_path):
+    scenario = tiny_scenario(tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-c", AFFINITY, str(scenario), str(tmp_path / "report.png")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    *warned, last = proc.stdout.splitlines()
+    assert warned == []  # drawn by the workers, not in one process
+    told = json.loads(last)
+    every = told["all"]
+    assert told["loop"] == [every[1:], every[1:]]  # the lowest left to the loop
+    assert told["after"] == [every, every]
+    assert (tmp_path / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_no_workers_where_matplotlib_is_loaded_already():

@@ -7,8 +7,11 @@ imports matplotlib and builds the scenario's part of the figure (`Report(sc)`)
 on the other core while the loop runs, then forks one copy of itself per
 further band of rows (the frame is built once), and each lays its band's frame
 out once, unpainted, so that its text is measured by the time the data comes.
-The workers run WORKER_NICE below the parent: until the loop ends that work is
-ahead of need, and the loop's time is the command's. After the loop each draws
+The workers run WORKER_NICE below the parent and, until the loop ends, off one
+of the CPUs it may use (`loop_cpus`): until then their work is ahead of need,
+and the loop's time is the command's. On two cores the scheduler then leaves
+the loop a core of its own instead of putting a worker beside it (README,
+"Performance"). After the loop each draws
 its rows of panels and deflates the chunks of report.png's stream that its
 painted rows fill (zenform/outputs/png.py); the parent deflates the few other
 chunks (the white margins, the rows where one band ends and the next begins)
@@ -72,6 +75,32 @@ _LEN = struct.Struct("<Q")
 PATIENCE = 60.0
 _WHITE = 255  # the figure's face: every channel of an unpainted pixel
 WORKER_NICE = 5  # the workers' niceness above the parent's
+
+
+def loop_cpus() -> tuple[frozenset[int], frozenset[int]] | None:
+    """The CPUs this process may use, and those the workers keep to while the
+    loop runs (all but the lowest, which the scheduler then gives the loop);
+    None where affinity is not Linux's or there is one CPU to use."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = frozenset(os.sched_getaffinity(0))
+    return (cpus, cpus - {min(cpus)}) if len(cpus) > 1 else None
+
+
+def _keep_to(cpus: frozenset[int] | None, pid: int = 0) -> None:
+    if cpus:
+        # gone already, or a CPU set taken away meanwhile (cgroups): as it is
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(pid, cpus)
+
+
+def _children(pid: int) -> list[int]:
+    """The pids of a process's children (Linux's /proc; [] where it is missing)."""
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(p) for p in f.read().split()]
+    except (OSError, ValueError):
+        return []
 
 
 class WorkerError(RuntimeError):
@@ -211,9 +240,15 @@ SHARED = "shared"
 
 
 def _draw_band(
-    report: Any, band: Sequence[int], rfd: int, wfd: int, shared: Trajectory | None
+    report: Any,
+    band: Sequence[int],
+    rfd: int,
+    wfd: int,
+    shared: Trajectory | None,
+    cpus: frozenset[int] | None = None,
 ) -> None:
-    """One band: (trajectory, or SHARED), (metrics, latency) in; its painted rows out."""
+    """One band: (trajectory, or SHARED), (metrics, latency) in; its painted rows
+    out. `cpus`: those to use once the trajectory has come (the loop is over)."""
     from zenform.outputs.report import SOFTWARE
 
     only = panels_of(band)
@@ -226,6 +261,9 @@ def _draw_band(
     # set off need not walk them again (a worker's heap is the parent's too)
     gc.freeze()
     tr = receive(rfd)
+    # the loop is over: every CPU the parent may use (ReportWorkers.take has
+    # set it already where Linux's /proc lists the lead's copies)
+    _keep_to(cpus)
     if tr is None:  # the report is not wanted after all
         return
     if isinstance(tr, str) and tr == SHARED and shared is not None:
@@ -241,10 +279,15 @@ def _draw_band(
 
 
 def _serve(
-    sc: Scenario, rows: int, pipes: Sequence[tuple[int, int]], shared: Trajectory | None
+    sc: Scenario,
+    rows: int,
+    pipes: Sequence[tuple[int, int]],
+    shared: Trajectory | None,
+    cpus: frozenset[int] | None = None,
 ) -> NoReturn:
     """The lead worker: the frame once, then a forked copy per further band;
-    each draws its band (pipes[i]: its input and output fds)."""
+    each draws its band (pipes[i]: its input and output fds), on `cpus` once
+    the trajectory has come."""
     status, mine, kids = 1, 0, []
     try:
         from zenform.outputs.report import Report
@@ -262,7 +305,7 @@ def _serve(
             if j != mine:  # only its own pipe stays open: EOF reaches the others
                 for fd in fds:
                     os.close(fd)
-        _draw_band(report, BANDS[rows][mine], *pipes[mine], shared)
+        _draw_band(report, BANDS[rows][mine], *pipes[mine], shared, cpus)
         status = 0
     except BaseException as exc:  # told to the parent, which draws the report itself
         with contextlib.suppress(BaseException):  # else the parent has gone: none to tell
@@ -307,6 +350,8 @@ class ReportWorkers:
         self._taken: Trajectory | None = None
         self._finished: tuple[Mapping[str, Any] | None, Mapping[str, Any] | None] | None = None
         self._failed: BaseException | None = None
+        # (all, the workers' while the loop runs): see loop_cpus
+        self._cpus = cpus = loop_cpus()
         sys.stdout.flush()  # a forked child must not write the parent's buffers again
         sys.stderr.flush()
         theirs: list[tuple[int, int]] = []
@@ -329,13 +374,16 @@ class ReportWorkers:
                     for fds in self._fds:
                         for fd in fds:
                             os.close(fd)
-                    _serve(sc, rows, theirs, self.shared)
+                    _serve(sc, rows, theirs, self.shared, cpus and cpus[0])
                 finally:
                     os._exit(1)
             self._pid = pid
             # as the child does, whichever runs first: both calls succeed
             with contextlib.suppress(PermissionError, ProcessLookupError):
                 os.setpgid(pid, pid)
+            # set here, not by the child: take() widens it again, whenever the
+            # child runs (its copies inherit it)
+            _keep_to(cpus and cpus[1], pid)
         except BaseException:
             self.close()
             raise
@@ -364,6 +412,12 @@ class ReportWorkers:
         if self._taken is not None:
             raise ValueError("take() was called already")
         self._taken = tr
+        if self._cpus is not None and self._pid is not None:
+            # the loop is over: the lead, then the copies it has forked, on
+            # every CPU (one forked after the first call inherits it)
+            _keep_to(self._cpus[0], self._pid)
+            for pid in _children(self._pid):
+                _keep_to(self._cpus[0], pid)
         deadline = time.monotonic() + self.patience
         what: Trajectory | str = SHARED if tr is self.shared else tr
         for to_w, _ in self._fds:
