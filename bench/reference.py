@@ -23,7 +23,8 @@ paper's ratio) between its points; see `scaled_scenario`.
 Each row is the median of --repeat runs measured in this one process, dense
 and Verlet side by side so their ratio is meaningful on a noisy machine.
 
---against: the whole command only, alternately in this checkout and another.
+--against: the whole command only, alternately in this checkout and another,
+and the median of the paired differences with a bootstrap 95 % interval.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import argparse
 import importlib
 import json
 import os
+import random
 import statistics
 import subprocess
 import sys
@@ -227,6 +229,20 @@ def against_table(other: Path, repeat: int) -> Table:
         walls = " ".join(f"{w:.2f}" for w, _ in runs)
         wall, cpu = (statistics.median(x[j] for x in runs) for j in (0, 1))
         table.add_row(name, f"{wall:.3f}", walls, f"{cpu:.2f}")
+    # each run of this tree against the other's run beside it (the same minute
+    # of a host whose speed drifts): their differences' median, a bootstrap
+    # 95 % interval of it, and how many this tree won
+    this, that = rows.values()
+    diffs = [a[0] - b[0] for a, b in zip(this, that, strict=True)]
+    rng = random.Random(0)
+    boot = sorted(statistics.median(rng.choices(diffs, k=len(diffs))) for _ in range(2000))
+    won = sum(d < 0 for d in diffs)
+    table.add_row(
+        "paired: this − other",
+        f"{statistics.median(diffs):+.3f}",
+        f"95 % CI [{boot[50]:+.3f}, {boot[1949]:+.3f}]; this faster in {won} of {len(diffs)}",
+        "",
+    )
     return table
 
 
