@@ -169,13 +169,14 @@ def command_table(repeat: int) -> Table:
     load = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
+        # every row in the environment the command gives itself (launch/blas.py):
+        # the one-process row imports numpy before it calls the console script
+        env = dict(single_threaded_blas(dict(os.environ)))
         for _ in range(repeat):
             args = ["simulate", str(paper), "--out", str(out), "--force"]
-            rows.setdefault("whole command", []).append(_child([exe, *args]))
+            rows.setdefault("whole command", []).append(_child([exe, *args], env=env))
             one = [sys.executable, "-c", ONE_PROCESS, *args]
-            rows.setdefault("whole command, report in one process", []).append(_child(one))
-            # The parts in the environment the command gives itself (launch/blas.py).
-            env = dict(single_threaded_blas(dict(os.environ)))
+            rows.setdefault("whole command, report in one process", []).append(_child(one, env=env))
             imports = [sys.executable, "-c", IMPORTS]
             rows.setdefault("start + imports", []).append(_child(imports, env=env))
             res = Path(tmp) / "parts.json"

@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from launch.blas import CHOSEN_VARS
 from zenform.config.scenario import Scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,6 +38,19 @@ def small_raw(
         },
         "obstacles": [{"position": o, "radius": 0.3, "range": 1.2} for o in (obstacles or [])],
     }
+
+
+@pytest.fixture(autouse=True)
+def _blas_env_restored() -> Any:
+    """launch.cli.main sets the BLAS thread counts in os.environ (launch/blas.py):
+    a test that calls it in-process must not hand them to later tests' children."""
+    saved = {var: os.environ.get(var) for var in CHOSEN_VARS}
+    yield
+    for var, value in saved.items():
+        if value is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = value
 
 
 @pytest.fixture

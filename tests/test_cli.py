@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from launch.blas import BLAS_THREAD_VARS, single_threaded_blas
+from launch.blas import BLAS_THREAD_VARS, CHOSEN_VARS, single_threaded_blas
 from launch.cli import build_parser, main
 from tests.conftest import ROOT, small_raw
 from zenform.law.simulate import Trajectory
@@ -73,9 +73,14 @@ def test_parser_knows_the_subcommands():
 
 
 def test_blas_is_held_to_one_thread_unless_the_user_chose():
-    env = single_threaded_blas({"OMP_NUM_THREADS": "4"})
-    assert env == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "4", "MKL_NUM_THREADS": "1"}
-    assert set(env) == set(BLAS_THREAD_VARS)
+    assert single_threaded_blas({"PATH": "/bin"}) == {
+        "PATH": "/bin",
+        **dict.fromkeys(BLAS_THREAD_VARS, "1"),
+    }
+    # a count the user set in any variable a BLAS reads (OpenBLAS would take a
+    # 1 in OPENBLAS_NUM_THREADS before their OMP_NUM_THREADS or GOTO_NUM_THREADS)
+    for var in CHOSEN_VARS:
+        assert single_threaded_blas({var: "4"}) == {var: "4"}
 
 
 # A process that runs the console script's main (a subcommand that imports numpy,
@@ -97,11 +102,11 @@ print(threads, os.environ.get("OPENBLAS_NUM_THREADS"))
 
 
 @pytest.mark.skipif(
-    not Path("/proc/self/status").exists() or (os.cpu_count() or 1) < 2,
-    reason="OpenBLAS starts no second thread on one core; the thread count is Linux's",
+    not Path("/proc/self/status").exists() or len(os.sched_getaffinity(0)) < 2,
+    reason="OpenBLAS starts no second thread on one CPU; the thread count is Linux's",
 )
 def test_the_console_script_starts_numpy_without_blas_threads():
-    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARS}
+    env = {k: v for k, v in os.environ.items() if k not in CHOSEN_VARS}
     out = subprocess.run(
         [sys.executable, "-c", _THREADS],
         env=env,

@@ -166,8 +166,11 @@ AFFINITY = textwrap.dedent(
 
 
 @pytest.mark.skipif(
-    not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
-    reason="CPU affinity is Linux's, and needs two CPUs to keep one off",
+    not hasattr(os, "sched_getaffinity")
+    or len(os.sched_getaffinity(0)) < 2
+    or not Path(f"/proc/{os.getpid()}/task/{os.getpid()}/children").exists(),
+    reason="CPU affinity is Linux's, needs two CPUs to keep one off, and the "
+    "test finds the lead's copy in /proc (CONFIG_PROC_CHILDREN)",
 )
 def test_workers_keep_off_one_cpu_until_the_loop_ends(tmp_path):
     scenario = tiny_scenario(tmp_path)

@@ -88,6 +88,8 @@ def loop_cpus() -> tuple[frozenset[int], frozenset[int]] | None:
 
 
 def _keep_to(cpus: frozenset[int] | None, pid: int = 0) -> None:
+    # one thread's set (pid: a process's first thread): a worker starts no
+    # thread before it takes the set back, bar BLAS's with a user's thread count
     if cpus:
         # gone already, or a CPU set taken away meanwhile (cgroups): as it is
         with contextlib.suppress(OSError):
@@ -414,10 +416,12 @@ class ReportWorkers:
         self._taken = tr
         if self._cpus is not None and self._pid is not None:
             # the loop is over: the lead, then the copies it has forked, on
-            # every CPU (one forked after the first call inherits it)
-            _keep_to(self._cpus[0], self._pid)
+            # every CPU this process may use now (`taskset -p` may have changed
+            # them meanwhile; a copy forked after the first call inherits them)
+            cpus = frozenset(os.sched_getaffinity(0))
+            _keep_to(cpus, self._pid)
             for pid in _children(self._pid):
-                _keep_to(self._cpus[0], pid)
+                _keep_to(cpus, pid)
         deadline = time.monotonic() + self.patience
         what: Trajectory | str = SHARED if tr is self.shared else tr
         for to_w, _ in self._fds:
