@@ -171,7 +171,7 @@ def command_table(repeat: int) -> Table:
         out = Path(tmp) / "run"
         # every row in the environment the command gives itself (launch/blas.py):
         # the one-process row imports numpy before it calls the console script
-        env = dict(single_threaded_blas(dict(os.environ)))
+        env = single_threaded_blas(dict(os.environ))
         for _ in range(repeat):
             args = ["simulate", str(paper), "--out", str(out), "--force"]
             rows.setdefault("whole command", []).append(_child([exe, *args], env=env))

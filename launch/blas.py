@@ -13,6 +13,9 @@ user set, in any of the variables a BLAS reads, wins.
 from __future__ import annotations
 
 from collections.abc import MutableMapping
+from typing import TypeVar
+
+Env = TypeVar("Env", bound=MutableMapping[str, str])
 
 # The thread counts that numpy's BLAS builds read at load: OpenBLAS (numpy's
 # wheels), OpenMP-threaded builds, MKL.
@@ -23,7 +26,7 @@ BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"
 CHOSEN_VARS = (*BLAS_THREAD_VARS, "GOTO_NUM_THREADS")
 
 
-def single_threaded_blas(env: MutableMapping[str, str]) -> MutableMapping[str, str]:
+def single_threaded_blas(env: Env) -> Env:
     """Set the BLAS thread counts in `env` to 1 unless the user chose one
     (any of CHOSEN_VARS set: then `env` is left as it is); returns `env`."""
     if not any(var in env for var in CHOSEN_VARS):

@@ -155,7 +155,7 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
 def child_env() -> dict[str, str]:
     """The environment of a node process: numpy's BLAS single-threaded (launch/blas.py),
     whoever started the launcher."""
-    return dict(single_threaded_blas(dict(os.environ)))
+    return single_threaded_blas(dict(os.environ))
 
 
 class Child:

@@ -9,9 +9,10 @@ further band of rows (the frame is built once), and each lays its band's frame
 out once, unpainted, so that its text is measured by the time the data comes.
 The workers run WORKER_NICE below the parent and, until the loop ends, off one
 of the CPUs it may use (`loop_cpus`): until then their work is ahead of need,
-and the loop's time is the command's. On two cores the scheduler then leaves
-the loop a core of its own instead of putting a worker beside it (README,
-"Performance"). After the loop each draws
+and the loop's time is the command's. When another program keeps a core busy,
+the scheduler then no longer puts a worker beside the loop (README,
+"Performance"; with nothing else running it leaves the loop a core anyway).
+After the loop each draws
 its rows of panels and deflates the chunks of report.png's stream that its
 painted rows fill (zenform/outputs/png.py); the parent deflates the few other
 chunks (the white margins, the rows where one band ends and the next begins)
@@ -353,7 +354,8 @@ class ReportWorkers:
         self._finished: tuple[Mapping[str, Any] | None, Mapping[str, Any] | None] | None = None
         self._failed: BaseException | None = None
         # (all, the workers' while the loop runs): see loop_cpus
-        self._cpus = cpus = loop_cpus()
+        cpus = loop_cpus()
+        self._narrowed = cpus is not None  # take() widens the workers again
         sys.stdout.flush()  # a forked child must not write the parent's buffers again
         sys.stderr.flush()
         theirs: list[tuple[int, int]] = []
@@ -376,7 +378,7 @@ class ReportWorkers:
                     for fds in self._fds:
                         for fd in fds:
                             os.close(fd)
-                    _serve(sc, rows, theirs, self.shared, cpus and cpus[0])
+                    _serve(sc, rows, theirs, self.shared, None if cpus is None else cpus[0])
                 finally:
                     os._exit(1)
             self._pid = pid
@@ -385,7 +387,7 @@ class ReportWorkers:
                 os.setpgid(pid, pid)
             # set here, not by the child: take() widens it again, whenever the
             # child runs (its copies inherit it)
-            _keep_to(cpus and cpus[1], pid)
+            _keep_to(None if cpus is None else cpus[1], pid)
         except BaseException:
             self.close()
             raise
@@ -414,7 +416,7 @@ class ReportWorkers:
         if self._taken is not None:
             raise ValueError("take() was called already")
         self._taken = tr
-        if self._cpus is not None and self._pid is not None:
+        if self._narrowed and self._pid is not None:
             # the loop is over: the lead, then the copies it has forked, on
             # every CPU this process may use now (`taskset -p` may have changed
             # them meanwhile; a copy forked after the first call inherits them)
