@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
 # the robots' bases limited to 2 m/s, as real ones are: the unlimited law does not
-# always survive the recording's extra load (README, "Performance");
+# always survive the recording's extra load (docs/performance.md, "The consequence for the formation");
 # `make demo DEMO_SET=` runs the paper's unlimited law
 DEMO_SET ?= control.v_max=2.0
 

@@ -1,5 +1,5 @@
 """What one agent process costs per control tick, and why (the profile behind
-the README's "Performance" section).
+docs/performance.md).
 
     .venv/bin/python bench/agent_load.py [--rate 100] [--seconds 8] [--repeat 3] [--set KEY=VALUE]
 

@@ -8,7 +8,7 @@
 `run` is agent_load.py's part 2 (robot 3 of the paper scenario, its odometry,
 the leader and --neighbours neighbour poses per tick (14), thread CPU time of poll + tick)
 for one configuration; `parts` splits the samples of AgentNode.poll/tick of a
-py-spy raw profile into the parts of the README's table ("Performance"), each
+py-spy raw profile into the parts of the table in docs/performance.md ("The agent's tick"), each
 sample counted in the innermost frame that names a part, and scales the
 shares to --us. --nonblocking: a sampler that stops the process at every
 sample would itself make the caches cold.

@@ -10,7 +10,7 @@ scenario (`write_scenario`: the --set overrides applied, the random start
 poses drawn), not the source and its --set. The children then load the same
 scenario bit for bit, and none of them draws the start poses again: that draw
 imports numpy.random, and with it OpenSSL, 5.8 MB of every agent's RSS
-(README, "RSS"). `run` writes it as the results' scenario.toml, which worldsim
+(docs/performance.md, "Agents' RSS"). `run` writes it as the results' scenario.toml, which worldsim
 writes again at its start and end with the same text.
 """
 

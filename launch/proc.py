@@ -26,7 +26,7 @@ _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 # The node processes' scheduling priority in realtime runs (`--nice`): ahead of the
 # machine's other work, as robot controllers run. A formation at 100 Hz keeps both
 # cores of a small machine busy; at the same priority as a neighbour's busy loop its
-# ticks queue behind it (README, "Performance": one core kept busy, sense→act p99
+# ticks queue behind it (docs/performance.md: one core kept busy, sense→act p99
 # 311-724 ms and 0-6 collisions in 12 s at nice 0, against 39-58 ms and none at -10).
 NODE_NICE = -10
 _CAP_SYS_NICE = 23  # <linux/capability.h>
@@ -125,7 +125,7 @@ def run_in_own_session(argv: Sequence[str], nice: int) -> int:
     the caller's session (a terminal's, make's), it runs at nice 0 while the
     nodes it routes for run at `--nice`, each in its own session: when the
     nodes keep the cores busy, the router gets what is left, and every message
-    waits for it (README, "This round: the router's priority")."""
+    waits for it (docs/performance.md, "This round: the router's priority")."""
     env = {**os.environ, OWN_SESSION_ENV: "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "launch.cli", *argv],

@@ -190,7 +190,7 @@ def test_a_job_without_a_network_never_imports_zenoh(command: str) -> None:
 def test_an_agent_loads_none_of_what_only_other_jobs_use() -> None:
     """An agent's modules, as its program loads them, leave out what only the
     launcher, worldsim and the reports use: each is memory in every one of N
-    agent processes (README, "RSS": zipfile 0.3 MB, numpy.random with OpenSSL
+    agent processes (docs/performance.md, "Agents' RSS": zipfile 0.3 MB, numpy.random with OpenSSL
     5.8 MB, matplotlib or rerun many times that)."""
     code = "import sys\nimport agent.main, zenform.nodes.program\nprint(sorted(sys.modules))\n"
     out = subprocess.run(

@@ -256,7 +256,8 @@ def test_two_namespaces_never_cross(tmp_path: Path) -> None:
 # Unlimited, the paper's law commands 13 m/s through the barrier, and its APF
 # gradient grows without bound as two bodies near r: on this 2-core machine,
 # where 17 processes at 100 Hz see tens of ms of sense→act latency, one late
-# command near contact was seen to ask for 87 km/s (README, "Performance").
+# command near contact was seen to ask for 87 km/s (docs/performance.md,
+# "The consequence for the formation").
 # The reference simulator with the same limit has no collision (test_simulate).
 PAPER_REALTIME_V_MAX = 2.0
 

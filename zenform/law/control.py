@@ -349,7 +349,7 @@ class FreeStep:
     the same bits (tests/test_simulate.py), in fewer numpy calls: every array
     is a buffer or a view made once, and the commands are computed as one
     (2, n) array. numpy's call overhead is what a step of 15 robots costs
-    (README, "Performance").
+    (docs/performance.md).
 
     Args:
         pose: (n, 3) the loop's pose buffer, read at every call.
@@ -531,8 +531,8 @@ __all__ = [
 # vectorised functions above, written operation for operation in the same
 # order (sums in body order, as `repulsion`'s bincount adds them) on Python
 # floats, so that no array is built per tick: numpy's per-call overhead on
-# arrays of one robot was most of an agent's control step (README,
-# "Performance"). The transcendental functions are numpy's own, called on
+# arrays of one robot was most of an agent's control step (docs/performance.md,
+# "The agent's tick"). The transcendental functions are numpy's own, called on
 # floats: `math` (the C library) and numpy's SIMD kernels may round exp, expm1,
 # hypot and tanh differently in the last bit (seen on AVX-512), and one bit a
 # step grew to 7e-9 m over the paper's 250 s; with numpy's, the two paths are

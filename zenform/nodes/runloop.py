@@ -88,7 +88,7 @@ def serve(
         if now < deadline:
             # Between ticks the inbox only fills; it is handled at the tick. A plain
             # sleep: Event.wait's timed lock costs about twice its CPU per wake on
-            # this VM (README, "Performance"), once per tick in every node process.
+            # this VM (docs/performance.md), once per tick in every node process.
             sleep(min(deadline - now, idle_wait))
             continue
         late = now - deadline

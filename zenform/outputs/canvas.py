@@ -4,7 +4,7 @@ matplotlib 3.11 draws text one glyph at a time in Python
 (`RendererAgg._draw_text_glyphs_and_boxes`), and for every glyph sets the
 font's size again and builds the same rotation matrix again with numpy. On the
 paper's report that loop runs 1,348 times per band of rows, and those two
-repeated steps were 0.08 s of a band's 0.4 s draw (README, Performance). The
+repeated steps were 0.08 s of a band's 0.4 s draw (docs/performance.md). The
 renderer here makes the same FreeType calls with the same arguments in the
 same order, leaving out only the calls that would set what is set already, so
 every pixel is matplotlib's own (tests/test_canvas.py draws text of every

@@ -1,8 +1,8 @@
 """report.png drawn by worker processes forked before the run.
 
-`zenform simulate` spent as long drawing its report as simulating (README,
-Performance): matplotlib's import, the figure's frame, then one draw of twelve
-panels whose cost is their ticks and text. One worker forked before the loop
+`zenform simulate` spent as long drawing its report as simulating
+(docs/performance.md): matplotlib's import, the figure's frame, then one draw
+of twelve panels whose cost is their ticks and text. One worker forked before the loop
 imports matplotlib and builds the scenario's part of the figure (`Report(sc)`)
 on the other core while the loop runs, then forks one copy of itself per
 further band of rows (the frame is built once), and each lays its band's frame
@@ -10,13 +10,13 @@ out once, unpainted, so that its text is measured by the time the data comes.
 The workers run WORKER_NICE below the parent and, until the loop ends, off one
 of the CPUs it may use (`loop_cpus`): until then their work is ahead of need,
 and the loop's time is the command's. When another program keeps a core busy,
-the scheduler then no longer puts a worker beside the loop (README,
-"Performance"; with nothing else running it leaves the loop a core anyway).
-After the loop each draws
-its rows of panels and deflates the chunks of report.png's stream that its
-painted rows fill (zenform/outputs/png.py); the parent deflates the few other
-chunks (the white margins, the rows where one band ends and the next begins)
-and joins the pieces into the file.
+the scheduler then no longer puts a worker beside the loop (docs/performance.md,
+"three changes around the command"; with nothing else running it leaves the
+loop a core anyway). After the loop each draws its rows of panels and
+deflates the chunks of report.png's stream that its painted rows fill
+(zenform/outputs/png.py); the parent deflates the few other chunks (the
+white margins, the rows where one band ends and the next begins) and joins
+the pieces into the file.
 Given the number of samples, the workers share the run's trajectory with the
 parent (`ReportWorkers.shared`, memory mapped before the fork, which the loop
 writes into): after the loop they are told so, and no byte of it is piped.

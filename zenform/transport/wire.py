@@ -846,7 +846,7 @@ def _decode_bytes_fast(data: Any, lay: _FastLayout, cls: type[M], key: Any) -> M
 
     One frame, not three: every node decodes every message it hears, and on
     this machine each function a message passes through costs its cache
-    misses after the node's sleep between ticks (README, "The agent's tick")."""
+    misses after the node's sleep between ticks (docs/performance.md, "The agent's tick")."""
     if type(data) is not bytes or len(data) > MAX_PAYLOAD:
         return None
     try:

@@ -63,7 +63,7 @@ _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionCo
 # and tx for its links: a thread or more each), set only by this environment
 # variable (RON). A node process holds one session moving a few small messages per
 # tick: one thread for all of them wakes fewer threads per message, and at N = 15 on
-# two cores that cut the CPU and halved the sense→act p99 (README, "Performance").
+# two cores that cut the CPU and halved the sense→act p99 (docs/performance.md).
 # Set by the node programs (zenform.nodes.program.run_main), not for a process
 # of several sessions or a router: a DROP publication waits at
 # most 1 ms for its queue, and one thread busy with the other sessions' traffic

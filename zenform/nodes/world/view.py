@@ -50,10 +50,10 @@ class LiveView:
     Every rerun call runs on a thread of the view's own: a frame of the
     paper's 15 robots takes about 11 ms of them, longer than a step, and on
     worldsim's stepping thread it made the next odometry late, so that
-    odometry-triggered agents skipped a step at every frame (README, "This
+    odometry-triggered agents skipped a step at every frame (docs/performance.md, "This
     round: the live view off the stepping thread"). The stepping thread only
     copies a frame's arrays into the queue. Without a live viewer the frames'
-    geometry goes in columns, a chunk of simulation time at a time (README,
+    geometry goes in columns, a chunk of simulation time at a time (docs/performance.md,
     "This round: the recording in columns").
     """
 
