@@ -85,12 +85,32 @@ COMMANDS: dict[str, tuple[str, tuple[AddArgs, Handler]]] = {
 }
 
 
+class _Version(argparse.Action):
+    """--version, computed when asked for (it asks git: zenform/outputs/provenance.py)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: object) -> None:
+        super().__init__(
+            option_strings,
+            dest=argparse.SUPPRESS,
+            default=argparse.SUPPRESS,
+            nargs=0,
+            help="print zenform's version and source commit, and Python's, Zenoh's and numpy's",
+        )
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: object) -> None:
+        from zenform.outputs.provenance import version_line
+
+        print(version_line())  # on stdout, as argparse's own version action prints
+        parser.exit()
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; given `only`, the other subcommands are listed without their
     arguments (adding them imports their programs: 0.06 s of `zenform simulate`)."""
     parser = argparse.ArgumentParser(
         prog="zenform", description="Formation control of unicycle robots over Eclipse Zenoh."
     )
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, (add_args, _)) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)

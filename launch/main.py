@@ -431,6 +431,7 @@ def run(ns: argparse.Namespace) -> int:
     router = open_listening(config, listen)  # a failure leaves --out empty, ready for a retry
     # every child loads this one file ("One scenario file" above)
     resolved = write_scenario(sc, out / "scenario.toml")
+    _provenance(out, ns)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     connect = [_client_endpoint(listen[0])]
@@ -655,11 +656,23 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
 
     settings = settings_from_args(ns)
     prepare_out(ns.out, ns.force)
+    _provenance(ns.out, ns)
     world = run_inproc(
         sc, settings, ns.out, report=not ns.no_report, namespace=ns.namespace or "zenform/memory"
     )
     console.print(metrics_table(world.metrics, f"{sc.name}: in-memory, {settings.mode}"))
     return 0 if world.done else 1
+
+
+def _provenance(out: Path, ns: argparse.Namespace) -> None:
+    """out/provenance.json for this command (zenform/outputs/provenance.py); the
+    run goes on without it where it cannot be written, and says so."""
+    from zenform.outputs.provenance import write_provenance
+
+    try:
+        write_provenance(out, ["zenform", *getattr(ns, "argv", sys.argv[1:])])
+    except OSError as exc:
+        warn_all([f"{out / 'provenance.json'}: not written ({exc})"])
 
 
 class FaultRunner:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from zenform.config.args import add_scenario_args
@@ -33,7 +34,8 @@ def simulate(ns: argparse.Namespace) -> int:
     from zenform.law.simulate import reference_sensing, samples
     from zenform.law.simulate import simulate as run
     from zenform.outputs.drawing import ReportWorkers
-    from zenform.outputs.results import prepare_out, write_results
+    from zenform.outputs.provenance import write_provenance
+    from zenform.outputs.results import Background, prepare_out, write_results
 
     sc = load_scenario(ns.scenario, ns.overrides)
     prepare_out(ns.out, ns.force)  # before the run: its results only, never an earlier run's
@@ -43,6 +45,10 @@ def simulate(ns: argparse.Namespace) -> int:
     # the loop writes its samples where they read them (ReportWorkers.shared)
     k = samples(sc, ns.log_every) if ns.log_every >= 1 else 0
     workers = None if ns.no_report else ReportWorkers.start(sc, samples=k)
+    # beside the loop (after the fork: the workers start no thread's copy): its
+    # git calls take 10-30 ms (zenform/outputs/provenance.py)
+    command = ["zenform", *getattr(ns, "argv", sys.argv[1:])]
+    provenance = Background("write-provenance", write_provenance, ns.out, command)
     try:
         with progress_bar() as bar:
             task = bar.add_task(f"simulate {sc.name}", total=sc.n_steps, info="")
@@ -78,6 +84,9 @@ def simulate(ns: argparse.Namespace) -> int:
     finally:
         if workers is not None:
             workers.close()  # a failed or interrupted run leaves no worker behind
+        failed = provenance.join(reraise=False)
+        if failed is not None:  # the results stand without it; say so
+            warn_all([f"{ns.out / 'provenance.json'}: not written ({failed})"])
     if ns.rrd:
         from zenform.outputs.rerun_log import RerunLogger, new_recording_id
 

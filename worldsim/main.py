@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from zenform.nodes.program import (
     stop_on_signals,
 )
 from zenform.nodes.world import WorldNode
+from zenform.outputs.provenance import PROVENANCE, write_provenance
 from zenform.transport.wire import Keys
 from zenform.transport.zenoh_bus import ZenohConfig
 
@@ -52,6 +54,13 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
         viz=viz,
         run_token=ns.run_token,
     )
+
+    if not (ns.out / PROVENANCE).exists():  # no launcher wrote it: a hand-made deployment
+        try:
+            ns.out.mkdir(parents=True, exist_ok=True)
+            write_provenance(ns.out, sys.orig_argv)
+        except OSError as exc:  # the run does not need it
+            print(f"worldsim: {ns.out / PROVENANCE} not written ({exc})", file=sys.stderr)
 
     def keep_recording() -> None:
         if not node.done:  # the wind-down itself was cut short: keep what was recorded

@@ -114,12 +114,12 @@ def write_results(
             workers.close()
             workers = None
     write_scenario(sc, out / "scenario.toml")
-    saving: _Background | None = None
+    saving: Background | None = None
 
     def save() -> None:  # on a second thread: its deflating and CRCs run without the GIL
         nonlocal saving
         if save_trajectory:
-            saving = _Background(tr.save, out / "trajectory.npz")
+            saving = Background("write-trajectory", tr.save, out / "trajectory.npz")
 
     if workers is None:
         save()  # beside the metrics and the report
@@ -153,10 +153,10 @@ def write_results(
     return metrics
 
 
-class _Background:
+class Background:
     """fn(*args) on a thread started now; join() waits and re-raises its exception."""
 
-    def __init__(self, fn: Callable[..., object], *args: object) -> None:
+    def __init__(self, name: str, fn: Callable[..., object], *args: object) -> None:
         self._error: BaseException | None = None
 
         def run() -> None:
@@ -165,13 +165,15 @@ class _Background:
             except BaseException as exc:  # handed to join()
                 self._error = exc
 
-        self._thread = threading.Thread(target=run, name="write-trajectory", daemon=True)
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
         self._thread.start()
 
-    def join(self, reraise: bool = True) -> None:
+    def join(self, reraise: bool = True) -> BaseException | None:
+        """Wait for fn; its exception is raised, or returned with reraise=False."""
         self._thread.join()
         if reraise and self._error is not None:
             raise self._error
+        return self._error
 
 
 def read_latency(out: Path, warn: Callable[[str], None] = print) -> dict[str, Any] | None:
