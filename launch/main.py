@@ -441,7 +441,9 @@ def run(ns: argparse.Namespace) -> int:
     if ns.viewer:
         from zenform.outputs.rerun_log import spawn_viewer
 
-        viewer_url = spawn_viewer()
+        viewer_url, why = spawn_viewer()
+        if viewer_url is None:  # the run is what matters: it goes on, and says so
+            warn_all([f"--viewer: {why}; the run goes on without a live view"])
     rec_id = uuid.uuid4().hex
     use_rerun = not ns.no_rerun
     parts_dir = out / "rrd-parts"

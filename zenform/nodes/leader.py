@@ -75,7 +75,10 @@ class LeaderNode:
             _log.warning("leader: dropped messages by reason %s", self.drops.snapshot())
         self.subs.close()
         if self.viz is not None:
-            self.viz.close()
+            try:
+                self.viz.close()
+            except RuntimeError as exc:  # an unreachable viewer must not fail the leader
+                _log.warning("leader: live view not closed cleanly (%s)", exc)
 
     def poll(self, now: float) -> None:
         for kind, key, payload, _ in self.inbox.drain():

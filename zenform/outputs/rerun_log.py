@@ -41,7 +41,11 @@ Written against rerun-sdk 0.46 (`set_time(..., duration=)`, `rr.Scalars`,
 from __future__ import annotations
 
 import math
+import shutil
+import socket
+import sys
 import threading
+import time
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -285,10 +289,9 @@ class RerunLogger:
             self.save_path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(self.save_path))
         if spawn:
-            from rerun.sinks import spawn as spawn_viewer
-
-            spawn_viewer(port=port, connect=False, recording=rec)
-            connect_url = f"rerun+http://127.0.0.1:{port}/proxy"
+            connect_url, why = spawn_viewer(port)
+            if connect_url is None:
+                raise RuntimeError(f"RerunLogger: no viewer to show the recording: {why}")
         if connect_url is not None:
             sinks.append(rr.GrpcSink(connect_url))
         rec.set_sinks(*sinks)
@@ -825,10 +828,46 @@ def series_values(
     }
 
 
-def spawn_viewer(port: int = DEFAULT_PORT) -> str:
-    """Start a rerun viewer (rerun's own detached process); returns the URL to stream to."""
-    rr.spawn(port=port, connect=False)
-    return f"rerun+http://127.0.0.1:{port}/proxy"
+def viewer_executable() -> str | None:
+    """The rerun viewer of this environment: rerun-sdk installs it beside
+    Python (.venv/bin/rerun), which is on PATH only in an activated venv."""
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+def listening(port: int, host: str = "127.0.0.1") -> bool:
+    """Does anything accept TCP connections on host:port now?"""
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex((host, port)) == 0
+
+
+def spawn_viewer(port: int = DEFAULT_PORT, wait: float = 3.0) -> tuple[str | None, str]:
+    """Start a rerun viewer (rerun's own detached process) listening on `port`.
+
+    Returns (the URL to stream to, "") once it listens, or (None, why not). A
+    viewer that cannot start (no display, no executable) never listens, and a
+    live sink to it would hold each node's close for 30 s and then fail: the run
+    then goes on without a live view (run.rrd is recorded either way).
+    """
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    if listening(port):  # one is running already: rerun's spawn would reuse it too
+        return url, ""
+    exe = viewer_executable()
+    if exe is None:
+        return None, "no rerun executable beside Python or on PATH"
+    # rerun's spawn skips a process without an enabled recording: hand it one
+    rec = rr.RecordingStream(APPLICATION_ID)
+    try:
+        rr.spawn(port=port, connect=False, recording=rec, executable_path=exe)
+    except RuntimeError as exc:
+        return None, str(exc).splitlines()[0]
+    deadline = time.monotonic() + wait  # rerun's spawn already waited for the port
+    while not listening(port):
+        if time.monotonic() > deadline:
+            return None, f"no viewer listens on 127.0.0.1:{port} (no display?)"
+        time.sleep(0.1)
+    return url, ""
 
 
 def open_logger(recording_id: str | None, save: Path | None, url: str | None) -> RerunLogger | None:

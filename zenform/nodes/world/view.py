@@ -117,7 +117,10 @@ class LiveView:
             print(f"live view: {self.dropped_frames} frames dropped (behind)", file=sys.stderr)
         if self.error is not None:
             print(f"live view: stopped showing ({self.error})", file=sys.stderr)
-        self.viz.close()
+        try:
+            self.viz.close()
+        except RuntimeError as exc:  # an unreachable viewer: the run's results come first
+            print(f"live view: not closed cleanly ({exc})", file=sys.stderr)
 
     # --- the view's thread ------------------------------------------------------
 
