@@ -178,6 +178,30 @@ def test_run_into_an_earlier_runs_folder_is_refused(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.iterdir()) == before
 
 
+def test_force_clears_an_earlier_runs_results_and_nothing_else(tmp_path: Path) -> None:
+    """A slip of --out (the scenarios' folder, a thesis's) with --force must not
+    delete what no run wrote there: it is refused, naming the first such file."""
+    sc = _scenario(tmp_path)
+    out = tmp_path / "out"
+    assert zenform(["simulate", str(sc), "--out", str(out), "--no-report"])[0] == 0
+    (out / "thesis.tex").write_text("two years of work\n")
+    (out / "sub").mkdir()
+    (out / "sub" / "data.csv").write_text("1,2\n")
+    before = sorted(p.name for p in out.iterdir())
+    rc, _, err = zenform(["simulate", str(sc), "--out", str(out), "--force", "--no-report"])
+    assert rc == 2
+    _one_error_line(err, "--out", f'"{out}"', '"sub" and 1 more', "no zenform run writes")
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert (out / "thesis.tex").read_text() == "two years of work\n"
+    # with only a run's results (and a killed writer's temporary file) it clears them
+    for name in ("thesis.tex", "sub/data.csv", "sub"):
+        p = out / name
+        p.rmdir() if p.is_dir() else p.unlink()
+    (out / ".report.png.tmp").write_bytes(b"half")
+    assert zenform(["simulate", str(sc), "--out", str(out), "--force", "--no-report"])[0] == 0
+    assert not (out / ".report.png.tmp").exists()
+
+
 def test_failed_run_with_force_shows_no_stale_results_and_names_the_dead_child(
     tmp_path: Path,
 ) -> None:

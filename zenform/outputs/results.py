@@ -28,6 +28,37 @@ if TYPE_CHECKING:
 # The log a supervisor (launch/sweep.py) keeps inside the folder it hands a run:
 # the run neither counts it as an earlier result nor clears it.
 RUNNER_LOG = "runner.log"
+# What zenform writes into a result folder (simulate, run and its nodes, report);
+# `--force` clears these and nothing else: an --out that holds anything more is
+# not a result folder, and a slip of the flag must not delete a user's files.
+RESULT_FILES = frozenset(
+    {
+        "trajectory.npz",
+        "metrics.json",
+        "scenario.toml",
+        "report.png",
+        "provenance.json",
+        "latency.json",
+        "events.jsonl",
+        "run.rrd",
+        "run.mcap",
+        "pids.json",
+        ".write-test",
+        RUNNER_LOG,
+    }
+)
+RESULT_DIRS = frozenset({"record", "logs", "rrd-parts"})
+
+
+def _written_by_a_run(p: Path) -> bool:
+    """Is this entry of a folder one that zenform writes there? (A file's
+    temporary twin, left by a killed writer, counts: `.report.png.tmp`.)"""
+    if p.is_dir() and not p.is_symlink():
+        return p.name in RESULT_DIRS
+    name = p.name
+    return name in RESULT_FILES or (
+        name.endswith(".tmp") and any(f in name for f in RESULT_FILES if f != RUNNER_LOG)
+    )
 
 
 def prepare_out(out: Path, force: bool, flag: str = "--out") -> None:
@@ -50,6 +81,13 @@ def prepare_out(out: Path, force: bool, flag: str = "--out") -> None:
         target = out.resolve()
         if target in (Path.home().resolve(), *here.parents, here):
             raise ScenarioError(f"{where}: refusing to clear this folder; expected a result folder")
+        foreign = sorted(p.name for p in old if not _written_by_a_run(p))
+        if foreign:
+            more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+            raise ScenarioError(
+                f"{where}: holds {fmt(foreign[0])}{more}, which no zenform run writes; "
+                "--force clears only an earlier run's results: expected a result folder"
+            )
         for p in old:
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
