@@ -79,7 +79,11 @@ def raise_priority(nice: int) -> None:
             time.sleep(_AUTOGROUP_RETRY)  # another session set its nice < 100 ms ago
 
 
-def die_with_parent(nice: int = 0) -> Callable[[], None] | None:
+def _unblock_signals() -> None:
+    signal.pthread_sigmask(signal.SIG_SETMASK, ())
+
+
+def die_with_parent(nice: int = 0) -> Callable[[], None]:
     """A preexec_fn that has Linux send the child SIGTERM when its launcher dies.
 
     Each child leads its own process group, so a SIGKILLed launcher (no chance to
@@ -90,14 +94,20 @@ def die_with_parent(nice: int = 0) -> Callable[[], None] | None:
     when that thread is gone while others of the launcher live on, the kernel
     hands the child to one of them and signals it again when that one dies
     (zenform.nodes.program.stop_on_signals takes every repeat). A nonzero `nice`
-    also sets the child's priority (raise_priority). None off Linux.
+    also sets the child's priority (raise_priority). Off Linux it only clears
+    the signal mask (below).
+
+    A child starts with no signal held back, whatever the starting thread held
+    (the sweep holds SIGINT and SIGTERM around a start, launch/sweep.py): a mask
+    is kept across exec, and a child holding SIGTERM back could not be stopped.
     """
     if not sys.platform.startswith("linux"):
-        return None
+        return _unblock_signals
     prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up here, not after fork
     parent = os.getpid()
 
     def preexec() -> None:
+        _unblock_signals()
         prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         if os.getppid() != parent:  # the launcher died before prctl took effect
             os.kill(os.getpid(), signal.SIGTERM)
@@ -183,8 +193,8 @@ class Child:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            # preexec_fn only calls prctl, getppid, kill, setpriority and writes one /proc
-            # file: takes no lock a thread could hold
+            # preexec_fn only calls sigprocmask, prctl, getppid, kill, setpriority and
+            # writes one /proc file: takes no lock a thread could hold
             preexec_fn=die_with_parent(nice),
         )
 

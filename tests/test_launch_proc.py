@@ -237,3 +237,25 @@ def test_a_stop_signal_inside_the_stop_events_lock_does_not_hang():
         timeout=30,
     )
     assert out.returncode == 0 and out.stdout.strip() == "stopped", out.stderr
+
+
+def test_a_child_started_while_the_sweep_holds_signals_back_can_still_be_stopped(
+    tmp_path: Path,
+) -> None:
+    """The sweep holds SIGINT and SIGTERM back around a start (launch/sweep.py,
+    _signals_held); a signal mask is kept across exec, so its children could not
+    be stopped at a timeout or a Ctrl-C until each child starts with none held."""
+    from launch.sweep import _signals_held
+
+    with _signals_held():
+        child = Child("sleeper", [sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        status = Path(f"/proc/{child.pid}/status").read_text().splitlines()
+        held = int(next(ln for ln in status if ln.startswith("SigBlk:")).split()[1], 16)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            assert not held & (1 << (sig - 1)), f"{sig.name} held back: SigBlk {held:x}"
+        child.signal(signal.SIGTERM)
+        assert child.proc.wait(timeout=30) == -signal.SIGTERM
+    finally:
+        child.signal(signal.SIGKILL)
+        child.proc.wait(timeout=10)
