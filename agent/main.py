@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 
+from zenform.config.args import seconds
 from zenform.config.scenario import load_scenario
 from zenform.config.settings import RunSettings
 from zenform.nodes.agent import AgentNode, SlotsFull, claim_slot
@@ -26,7 +27,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--ready-timeout",
-        type=float,
+        type=seconds,
         default=60.0,
         help="give up if worldsim does not answer within this many seconds",
     )

@@ -46,7 +46,7 @@ from launch.proc import (
     run_in_own_session,
     stop_children,
 )
-from zenform.config.args import add_scenario_args
+from zenform.config.args import add_scenario_args, seconds
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario, write_scenario
@@ -185,6 +185,12 @@ def is_loopback(endpoint: str) -> bool:
 def check_listen(listen: list[str], secure: object, allow_open: bool) -> None:
     """Refuse an unauthenticated router reachable from other hosts unless --allow-open;
     with it, warn. A --secure run (mTLS + ACL) may listen anywhere."""
+    for e in listen:  # the form first: "garbage" is no address, loopback or not
+        if not re.fullmatch(r"[A-Za-z0-9+-]+/\S+", e):
+            raise ScenarioError(
+                f"--listen {fmt(e)}: expected a Zenoh endpoint <protocol>/<address>, "
+                "e.g. tcp/127.0.0.1:7447"
+            )
     exposed = [e for e in listen if not is_loopback(e)]
     if not exposed or secure is not None:
         return
@@ -213,6 +219,12 @@ def add_agents_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--robots", required=True, help="robot ids to run here, e.g. 8-14")
     p.add_argument("--log-dir", type=Path, default=None, help="per-agent logs")
+    p.add_argument(
+        "--ready-timeout",
+        type=seconds,
+        default=60.0,
+        help="each agent gives up if the router or worldsim does not answer within this many s",
+    )
     p.add_argument(
         "--run-mode",
         dest="run_mode",
@@ -810,22 +822,43 @@ def agents(ns: argparse.Namespace) -> int:
         resolved = write_scenario(sc, Path(tmp) / "scenario.toml")  # "One scenario file"
         congestion = "drop" if realtime else "block"
         common = _node_args(ns, resolved, ns.namespace, ns.connect, congestion, realtime)
+        logs = ns.log_dir or Path(tmp)  # kept only with --log-dir; read here on a failure
         children = [
             Child(
                 f"agent-{i}",
-                python_module("agent", [*common, "--robot", str(i)]),
-                ns.log_dir / f"agent-{i}.log" if ns.log_dir else None,
+                python_module(
+                    "agent", [*common, "--robot", str(i), "--ready-timeout", f"{ns.ready_timeout}"]
+                ),
+                logs / f"agent-{i}.log",
                 nice=ns.nice if realtime else 0,
             )
             for i in robots
         ]
         warn_priority(children)
+        console.print(
+            f"agents {ns.robots} joining {ns.namespace} at {', '.join(ns.connect)}"
+            + (f" (logs in {ns.log_dir})" if ns.log_dir else "")
+        )
         try:
             while any(c.alive() for c in children) and not stop.is_set():
                 time.sleep(0.2)
         finally:
             stop_children(children)
-    return 130 if stop.is_set() else 0
+        failed = [c for c in children if c.proc.returncode not in (0, None)]
+        if stop.is_set():
+            return 130
+        for c in failed:  # what each said last: a router not there, a bad flag
+            error(f"{c.name}: exit code {c.proc.returncode}: {_last_line(c.log_path)}")
+    return 1 if failed else 0
+
+
+def _last_line(log: Path | None) -> str:
+    """The last non-empty line of a child's log ("no output" where there is none)."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines()] if log else []
+    except OSError:
+        lines = []
+    return next((ln for ln in reversed(lines) if ln), "no output")
 
 
 def router(ns: argparse.Namespace) -> int:

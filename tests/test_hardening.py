@@ -433,3 +433,57 @@ def test_simulate_prints_the_obstacle_warning(tmp_path: Path) -> None:
     assert rc == 0
     lines = [ln for ln in err.splitlines() if ln.startswith("warning:")]
     assert len(lines) == 1 and "robots.poses[1]" in lines[0] and "obstacles[0]" in lines[0]
+
+
+# --- a router that is not there, a broken Zenoh config: one line, never a traceback ---
+
+
+def _no_router() -> str:
+    with socket.socket() as s:  # a port nothing listens on (bound, released)
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def test_an_agent_whose_router_is_not_there_says_so_in_one_line(tmp_path: Path) -> None:
+    sc, where = _scenario(tmp_path), _no_router()
+    args = ["agent", str(sc), "--robot", "1", "-m", "client", "-e", where, "--ready-timeout", "2"]
+    rc, _, err = zenform(args)
+    assert rc == 2
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("zenoh: ")]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("zenform: error: no Zenoh session to " + where), err
+    assert "Unable to connect" in lines[0] and "zenform router" in lines[0], err
+
+
+def test_agents_whose_router_is_not_there_fail_and_say_why(tmp_path: Path) -> None:
+    """`zenform agents` used to wait out its agents and exit 0 with nothing said
+    (their errors went to no log without --log-dir)."""
+    sc, where = _scenario(tmp_path), _no_router()
+    args = ["agents", str(sc), "--robots", "0-1", "-e", where, "--namespace", "zenform/gone"]
+    rc, out, err = zenform([*args, "--ready-timeout", "2"])
+    assert rc == 1, out + err
+    assert "Traceback" not in err, err
+    for i in (0, 1):
+        assert f"agent-{i}: exit code 2:" in err and "no Zenoh session to " + where in err, err
+
+
+@pytest.mark.parametrize("content", [None, "{mode: "])
+def test_a_zenoh_config_that_cannot_be_read_is_one_error_line(
+    tmp_path: Path, content: str | None
+) -> None:
+    sc, cfg = _scenario(tmp_path), tmp_path / "zenoh.json5"
+    if content is not None:
+        cfg.write_text(content)
+    rc, _, err = zenform(["run", str(sc), "--out", str(tmp_path / "out"), "-c", str(cfg)])
+    assert rc == 2
+    _one_error_line(err, "--config", f'"{cfg}"', "expected a Zenoh JSON5 config file")
+
+
+def test_a_listen_endpoint_that_is_no_endpoint_is_named_as_such(tmp_path: Path) -> None:
+    sc = _scenario(tmp_path)
+    for extra in ([], ["--allow-open"]):
+        args = ["run", str(sc), "--out", str(tmp_path / "o"), "--listen", "garbage", *extra]
+        rc, _, err = zenform(args)
+        assert rc == 2
+        _one_error_line(err, '--listen "garbage"', "expected a Zenoh endpoint")

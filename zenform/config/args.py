@@ -8,6 +8,7 @@ reference) take the same flags without importing Zenoh (tests/test_layout.py).
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 
@@ -22,3 +23,14 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     """The scenario file and its --set overrides (load_scenario's two arguments)."""
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     add_set_arg(p, "override a scenario value, e.g. --set control.c2=0.4 (repeatable)")
+
+
+def seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0, or an error quoting it."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f'"{text}": expected a finite number of seconds > 0')
+    return v

@@ -243,12 +243,20 @@ def node_config(ns: argparse.Namespace, identity: str) -> ZenohConfig:
 def open_node_bus(
     ns: argparse.Namespace, conf: ZenohConfig, connect_timeout: float = 60.0
 ) -> ZenohBus:
-    """The ZenohBus of a node process, as its flags say."""
-    from zenform.transport.zenoh_bus import open_bus
+    """The ZenohBus of a node process, as its flags say; OpenError (one line of
+    error, run_main) where nothing answered in `connect_timeout` s."""
+    from zenform.transport.zenoh_bus import OpenError, open_bus
 
-    return open_bus(
-        conf, congestion=ns.congestion, express=not ns.batch, connect_timeout=connect_timeout
-    )
+    try:
+        return open_bus(
+            conf, congestion=ns.congestion, express=not ns.batch, connect_timeout=connect_timeout
+        )
+    except OpenError as exc:
+        where = " ".join(ns.connect or ()) or "the configured endpoints"
+        raise OpenError(
+            f"no Zenoh session to {where} within {connect_timeout:g} s ({exc}); expected "
+            "the run's router there (zenform run or zenform router)"
+        ) from None
 
 
 def open_viz(ns: argparse.Namespace) -> Any:

@@ -31,7 +31,9 @@ import argparse
 import json
 import logging
 import os
+import re
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -446,14 +448,26 @@ def make_config(
     """
     if mode is not None and mode not in MODES:
         raise ValueError(f'--mode "{mode}": expected one of {", ".join(MODES)}')
-    conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
+    conf = zenoh.Config()
+    if config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as exc:
+            raise ValueError(
+                f'--config "{config_file}": {zenoh_reason(exc)}; expected a Zenoh JSON5 config file'
+            ) from None
     if mode is not None:
         conf.insert_json5("mode", json.dumps(mode))
     connect, listen = list(connect), list(listen)
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    for flag, key, endpoints in (("--connect", "connect", connect), ("--listen", "listen", listen)):
+        if endpoints:
+            try:
+                conf.insert_json5(f"{key}/endpoints", json.dumps(endpoints))
+            except zenoh.ZError as exc:
+                raise ValueError(
+                    f'{flag} "{" ".join(endpoints)}": {zenoh_reason(exc)}; '
+                    "expected e.g. tcp/127.0.0.1:7447"
+                ) from None
     if multicast is not None:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
     for k, v in (extra or {}).items():
@@ -491,24 +505,52 @@ def init_log() -> None:
         _log_ready = True
 
 
-# What a failed zenoh.open raises (an endpoint in use, a bad address): the launcher
-# catches it by this name, since only this module imports zenoh (tests/test_layout.py).
-OpenError = zenoh.ZError
+def zenoh_reason(exc: BaseException) -> str:
+    """A zenoh error's message for a user: without the Rust source locations
+    and the JSON5 wrapper that zenoh appends, on one line."""
+    text = str(exc)
+    inner = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)
+    if inner:
+        text = inner.group(1)
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", text)
+    return " ".join(text.split()).rstrip(".")
+
+
+class OpenError(ConnectionError):
+    """A Zenoh session that could not be opened (an endpoint in use or not
+    reachable, a bad address): zenoh's reason, as zenoh_reason says it. The
+    launcher and the node programs catch it by this name, since only this module
+    imports zenoh (tests/test_layout.py); as an OSError it is one line of error."""
 
 
 def open_bus(config: zenoh.Config, *, connect_timeout: float = 0.0, **bus_kwargs: Any) -> ZenohBus:
     """Open a session and wrap it; retry for up to connect_timeout (s) if the
-    session cannot reach its router/peers yet (a client fails at once)."""
+    session cannot reach its router/peers yet (a client fails at once).
+
+    Raises OpenError once the time is up. A wait of seconds is said once on
+    stderr, so that a process waiting for a router that is not there does not
+    look hung (a node started before its router, as docker compose may).
+    """
     init_log()
     deadline = time.monotonic() + connect_timeout
     delay = 0.05
+    said = False
     while True:
         try:
             session = zenoh.open(config)
             break
-        except zenoh.ZError:
+        except zenoh.ZError as exc:
             if time.monotonic() + delay > deadline:
-                raise
+                raise OpenError(zenoh_reason(exc)) from None
+            if not said and connect_timeout >= 5.0:
+                where = config.get_json("connect/endpoints")
+                print(
+                    f"zenoh: {zenoh_reason(exc)}; trying again for up to "
+                    f"{connect_timeout:g} s (connect endpoints: {where})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                said = True
             time.sleep(delay)
             delay = min(delay * 2, 0.5)
     return ZenohBus(session, **bus_kwargs)
