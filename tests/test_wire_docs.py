@@ -8,9 +8,9 @@ from dataclasses import fields
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, small_raw
 from zenform.config.settings import RunSettings
-from zenform.transport.wire import KINDS, REASONS, WIRE_VERSION, Keys
+from zenform.transport.wire import FUTURE, KINDS, REASONS, TOKEN, TOKEN_PARAM, WIRE_VERSION, Keys
 
 DOC = (ROOT / "docs" / "wire.md").read_text()
 README = (ROOT / "README.md").read_text()
@@ -84,7 +84,7 @@ def test_the_start_example_has_every_param():
     example = re.search(r'`\[1, 7, -1, 0, 0\.0, [0-9.]+, "start", (\{.*?\})\]`', DOC)
     assert example is not None
     keys = set(re.findall(r'"(\w+)":', example.group(1)))
-    assert keys == {*RunSettings().to_params(), "wall0"}
+    assert keys == {*RunSettings().to_params(), "wall0", "alive"}  # a run without a token
 
 
 def test_every_drop_reason_is_in_the_doc():
@@ -97,3 +97,101 @@ def test_readme_points_to_the_doc_with_the_commands_field_order():
     body = [n for n, _ in KINDS[2].BODY]
     shown = ", ".join(body).replace("w,", "ω,").replace("ref_theta", "ref_θ")
     assert f"Command (2): {shown}" in README
+
+
+# --- what a real run sends, against the doc ---------------------------------------
+
+NS = "zenform/wiredoc"
+
+
+def _heard(tmp_path, monkeypatch, runtime: dict, agent: dict) -> tuple[list, list]:
+    """Every message of a small in-memory lockstep run (key, decoded), heard
+    from the hub's creation on, and worldsim's world/run replies asked mid-run."""
+    import msgpack
+
+    from zenform.config.scenario import parse_scenario
+    from zenform.config.settings import RunSettings
+    from zenform.nodes import inproc
+    from zenform.transport.wire import decode
+
+    raw = small_raw(n=3, duration=1.0, dt=0.05)
+    raw["runtime"], raw["agent"] = runtime, agent
+    heard: list = []
+    replies: list = []
+    spy: list = []
+    create = inproc.InMemoryBus.create_hub
+
+    def hub_with_a_spy(**kwargs):
+        hub = create(**kwargs)
+        bus = inproc.InMemoryBus(hub)
+        bus.subscribe(f"{NS}/**", lambda key, payload: heard.append((key, payload)))
+        spy.append(bus)
+        return hub
+
+    monkeypatch.setattr(inproc.InMemoryBus, "create_hub", hub_with_a_spy)
+
+    def hook(now, world, agents, leader):
+        if world.phase == "running" and world.step >= 5 and not replies:
+            replies.extend(spy[0].query(Keys(NS).run_state()))
+
+    run_inproc = inproc.run_inproc
+    run_inproc(parse_scenario(raw), RunSettings(), tmp_path, namespace=NS, hook=hook)
+    msgs = [(k, decode(p, KINDS[msgpack.unpackb(p)[1]], k)) for k, p in heard]
+    answers = [decode(p, KINDS[7]) for p in replies]
+    return msgs, answers
+
+
+def _telemetry_key(k: str) -> str:
+    """A summary key as the doc's table writes it (per reason, kind and link)."""
+    k = re.sub(r"^lost_(\w+?)_from_\w+$", "lost_<kind>_from_<j>", k)
+    k = re.sub(r"^drop_\w+$", "drop_<reason>", k)
+    return re.sub(r"^lost_(?!total$)\w+$", "lost_<kind>", k)
+
+
+@pytest.mark.parametrize(
+    ("runtime", "agent"),
+    [({}, {}), ({"interest": False}, {"predict": "law"})],
+    ids=["interest", "no-interest-law"],
+)
+def test_every_param_and_telemetry_key_of_a_run_is_in_the_doc(
+    tmp_path, monkeypatch, runtime, agent
+):
+    msgs, answers = _heard(tmp_path, monkeypatch, runtime, agent)
+    control = [m for k, m in msgs if k == Keys(NS).control()]
+    status = [m for k, m in msgs if k == Keys(NS).status()]
+    start = [m for m in control if m.command == "start"]
+    assert len(start) == 1 and [m.command for m in control][-1] == "stop"
+    table = DOC.split("- `start`: the run begins.", 1)[1].split("- `stop`", 1)[0]
+    for p in start[0].params:
+        assert f"| `{p}` |" in table, f"start param {p} is not in docs/wire.md"
+    for m in control:
+        if m.command == "stop":
+            assert set(m.params) <= {TOKEN_PARAM}, m.params
+    said = DOC.split("On `<ns>/world/status`", 1)[1].split("## ", 1)[0]
+    assert status, "no status message heard"
+    for p in {p for m in status for p in m.params}:
+        assert f"`{p}`" in said, f"status param {p} is not in docs/wire.md"
+    # the world/run reply: the start, stamped with worldsim's step at the query
+    assert answers and answers[0].command == "start" and answers[0].step > 0
+    assert set(answers[0].params) == set(start[0].params)
+    tel = DOC.split("- **Telemetry**", 1)[1].split("- **Obstacles**", 1)[0]
+    keys = {_telemetry_key(k) for k, m in msgs if k.endswith("/telemetry") for k in m.values}
+    assert {"summary", "E_x", "poses_sent"} <= keys
+    if agent.get("predict") == "law":
+        assert "law_corrections" in keys
+    for k in keys:
+        assert f"`{k}`" in tel, f"telemetry key {k} is not in docs/wire.md"
+    # where zenform's agents publish their poses: under the cell with interest,
+    # on the plain key without it (the key table's claim)
+    poses = [k for k, m in msgs if k.endswith("/pose")]
+    cell = [k for k in poses if "/cell/" in k]
+    assert poses and (cell == poses if not runtime else not cell), sorted(set(poses))[:5]
+
+
+def test_every_drop_reason_the_code_counts_is_in_the_doc():
+    said = DOC.split("## Dropped messages", 1)[1]
+    code = "\n".join(p.read_text() for p in (ROOT / "zenform").rglob("*.py"))
+    counted = set(re.findall(r'\.count\(\s*"([a-z_]+)"', code)) | {FUTURE, TOKEN, *REASONS}
+    assert {"stale", "fault_report", "unknown_robot"} <= counted
+    for r in sorted(counted):
+        assert f"`{r}`" in said, f"drop reason {r} is not in docs/wire.md"
