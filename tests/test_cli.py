@@ -117,3 +117,23 @@ def test_the_console_script_starts_numpy_without_blas_threads():
         check=True,
     ).stdout.split()
     assert out[-2:] == ["1", "1"], out
+
+
+def test_the_zenoh_flags_are_where_the_readme_says() -> None:
+    """README, "What is here": the node programs take zenoh-python's examples'
+    flags; the launchers those that are theirs to choose."""
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert "The node programs (`agent`, `worldsim`, `leader`) take the Zenoh flags" in readme
+    node = {"-m", "--mode", "-e", "--connect", "-l", "--listen", "-c", "--config", "--cfg"}
+    node |= {"--multicast-scouting", "--no-multicast-scouting"}
+    want = {
+        **dict.fromkeys(("agent", "worldsim", "leader"), node),
+        "run": {"-l", "--listen", "-c", "--config", "--cfg"},
+        "router": {"-l", "--listen", "-c", "--config", "--cfg"},
+        "agents": {"-e", "--connect", "-c", "--config", "--cfg"},
+    }
+    zenoh_flags = node
+    for command, flags in want.items():
+        sub = build_parser(command)._subparsers._group_actions[0].choices[command]
+        has = {o for a in sub._actions for o in a.option_strings} & zenoh_flags
+        assert has == flags, (command, sorted(has ^ flags))

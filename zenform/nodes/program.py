@@ -95,7 +95,7 @@ def add_run_settings_args(p: argparse.ArgumentParser) -> None:
         choices=MODES,
         default=d.mode,
         help="the run's clock: lockstep (exact, waits for every agent) or realtime "
-        "(nothing waits); --mode is Zenoh's session mode",
+        "(nothing waits); -m/--mode, where a program has it, is Zenoh's session mode",
     )
     p.add_argument(
         "--speed", type=float, default=d.speed, help="sim seconds per wall second (realtime)"
