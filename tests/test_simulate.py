@@ -21,6 +21,25 @@ def test_free_formation_converges():
     assert np.abs(dth).max() < 0.05
 
 
+def test_a_run_that_ends_before_it_settles_has_no_settle_time_and_nothing_after():
+    """Its last sample would otherwise pass for a settle time, and a rate over
+    the one step after it for a pose rate (400 Hz from robots sending 100)."""
+    from zenform.outputs.metrics import pose_rates
+
+    sc = parse_scenario(small_raw(n=4, duration=3.0, dt=0.02))
+    m = compute_metrics(simulate(sc), sc)
+    assert m["settled"] is False and m["final_max_position_error"] > 0.1
+    assert m["settle_time_s"] is None and m["rms_error_after_settle"] is None
+    t = np.arange(0.0, 3.0, 0.05)
+    series = [(t, np.round(100 * (t + 0.05)))] * 4  # 100 poses/s, counted at 20 Hz
+    r = pose_rates(series, m["settle_time_s"], m["duration_s"])
+    assert r["pose_rate_hz_after_settle"] is None
+    assert r["pose_rate_hz_before_settle"] == pytest.approx(100.0, rel=0.01)
+    # settled 0.02 s before the end: too short a span for a rate
+    assert pose_rates(series, 2.98, 3.0)["pose_rate_hz_after_settle"] is None
+    assert pose_rates(series, 1.0, 3.0)["pose_rate_hz_after_settle"] == pytest.approx(100.0, 0.05)
+
+
 def test_seeded_runs_are_bit_for_bit_repeatable():
     sc = parse_scenario(small_raw(n=5, duration=20.0, obstacles=[[-2.0, 0.0]]))
     a, b = simulate(sc), simulate(sc)

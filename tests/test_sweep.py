@@ -212,6 +212,18 @@ def test_summarise_medians_sums_and_counts():
     assert "## Failed runs" in md and "boom \\| pipe" in md
 
 
+def test_the_overview_says_how_many_runs_did_not_settle():
+    """A run that ended before its formation settled has no settle time
+    (compute_metrics): the median is of the others, and the cell says so."""
+    varies = [("control.c2", [0.3])]
+    rows = [
+        _row(0.3, 0, settle_time_s=20.0),
+        _row(0.3, 1, settle_time_s=None),
+        _row(0.3, 2, settle_time_s=30.0),
+    ]
+    assert "| 0.3 | 3 | 0 | 0 | 1 | 25 (1 not settled) | – |" in sw.summarise(rows, varies)
+
+
 def test_plot_writes_a_png(tmp_path):
     varies = [("control.c2", [0.3, 0.5]), ("runtime.mode", ["lockstep", "realtime"])]
     rows = []

@@ -524,6 +524,10 @@ def summarise(rows: Sequence[Mapping[str, Any]], varies: Sequence[Vary]) -> str:
         for m in ("min_robot_distance", "settle_time_s", "rms_error_after_settle"):
             s = stats(r.get(m) for r in ok)
             cells.append(_g(s["median"] if s else None))
+        # a run that did not settle has no settle time: the median is of those that did
+        unsettled = sum(r.get("settle_time_s") is None for r in ok)
+        if unsettled:
+            cells[-2] += f" ({unsettled} not settled)"
         lines.append(
             "| "
             + " | ".join(

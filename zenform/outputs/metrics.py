@@ -103,8 +103,11 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
         out["diverged_time_s"] = float(tr.t[np.flatnonzero(~finite)[0]])
     err = position_error(tr, sc)
     bad = np.flatnonzero((~(err <= SETTLE_TOL)).any(axis=1)) if err.size else np.array([])
-    out["settle_time_s"] = float(tr.t[bad[-1]]) if bad.size else 0.0
     out["settled"] = bool(bad.size == 0 or bad[-1] < tr.t.size - 1) and not out["diverged"]
+    # a run that ends before its formation settles has no settle time (its last
+    # sample would pass for one), and nothing "after" it
+    settle = (float(tr.t[bad[-1]]) if bad.size else 0.0) if out["settled"] else None
+    out["settle_time_s"] = settle
     out["final_max_position_error"] = float(err[-1].max()) if err.size else None
     frozen = np.flatnonzero(tr.frozen.any(axis=1)) if tr.frozen.size else np.array([])
     out["last_freeze_time_s"] = float(tr.t[frozen[-1]]) if frozen.size else None
@@ -119,8 +122,9 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
             # where the speed peak happened: how far from the nearest obstacle
             dk = np.hypot(*(tr.pose[k, i, :2] - sc.obstacles).T)
             out["max_abs_v_obstacle_distance"] = float(dk.min())
-    after = tr.t >= out["settle_time_s"]
-    if after.any() and err.size:
+    out["rms_error_after_settle"] = None
+    if settle is not None and err.size:
+        after = tr.t >= settle
         out["rms_error_after_settle"] = float(np.sqrt(np.mean(err[after] ** 2)))
     return out
 
@@ -129,12 +133,21 @@ PoseSeries = Sequence[tuple[FloatArray, FloatArray]]
 """Per robot: (sim times s, poses sent by then), ascending."""
 
 
-def pose_rates(series: PoseSeries, settle_time: float, duration: float) -> dict[str, Any]:
+# the shortest span a pose rate is given for: agents report their counts at
+# 20 Hz of simulation time, so a rate over a shorter span is off by over 5 %
+MIN_RATE_SPAN = 1.0  # s
+
+
+def pose_rates(series: PoseSeries, settle_time: float | None, duration: float) -> dict[str, Any]:
     """Poses each robot sent per second, the mean over robots: over the run,
-    before the formation settled and after (None where that span is empty).
+    before the formation settled and after (None where that span is shorter
+    than MIN_RATE_SPAN). A run that never settled (settle_time None) is all
+    "before".
 
     The counts at settle_time are read from the series' last point before it
     (agents report theirs at 20 Hz of sim time: 0.05 s resolution)."""
+    if settle_time is None:
+        settle_time = duration
     total = before = 0.0
     n = 0
     for t, cum in series:
@@ -147,8 +160,12 @@ def pose_rates(series: PoseSeries, settle_time: float, duration: float) -> dict[
     if n == 0 or duration <= 0:
         return {}
     after_span = duration - settle_time
+
+    def rate(count: float, span: float) -> float | None:
+        return count / n / span if span >= MIN_RATE_SPAN else None
+
     return {
         "pose_rate_hz": total / n / duration,
-        "pose_rate_hz_before_settle": before / n / settle_time if settle_time > 0 else None,
-        "pose_rate_hz_after_settle": (total - before) / n / after_span if after_span > 0 else None,
+        "pose_rate_hz_before_settle": rate(before, settle_time),
+        "pose_rate_hz_after_settle": rate(total - before, after_span),
     }

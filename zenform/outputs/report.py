@@ -198,12 +198,10 @@ def summary_line(metrics: Mapping[str, Any]) -> str:
     d = metrics.get("min_robot_distance")
     parts.append(f"min robot distance: {_fmt(d)}{' m' if d is not None else ''}")
     s = metrics.get("settle_time_s")
-    settled = metrics.get("settled", True)
-    parts.append(
-        f"settle time: {_fmt(s)} s" + ("" if settled else " (not settled)")
-        if s is not None
-        else "settle time: —"
-    )
+    if metrics.get("settled", True) is False:
+        parts.append("settle time: not settled")
+    else:
+        parts.append(f"settle time: {_fmt(s)} s" if s is not None else "settle time: —")
     return "   |   ".join(parts)
 
 
