@@ -274,7 +274,9 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
     from zenform.config.scenario import ScenarioError, apply_overrides
 
     if ns.runner == "simulate" and ns.run_mode is not None:
-        raise sw.SweepError("--mode: expected only with --runner run (simulate has no mode)")
+        raise sw.SweepError(
+            "--run-mode: expected only with --runner run (simulate has no run mode)"
+        )
     if ns.timeout <= 0:
         raise sw.SweepError(f"--timeout {ns.timeout:g}: expected a positive number of seconds")
     if ns.jobs is not None and ns.jobs < 1:
@@ -301,6 +303,21 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
             apply_overrides(raw, [o])
         except ScenarioError as exc:
             raise sw.SweepError(str(exc)) from None
+    # every combination parsed here, once (seeds change only scenario.seed): an
+    # unknown key or a bad value is refused before any run starts or sweep.json
+    # is written, rather than failing every run of the grid
+    from zenform.config.scenario import load_scenario
+
+    for spec in {spec.params: spec for spec in specs}.values():
+        try:
+            load_scenario(ns.scenario, [*ns.overrides, *spec.overrides()])
+        except ScenarioError as exc:
+            try:  # the --set alone, or the varied values?
+                load_scenario(ns.scenario, ns.overrides)
+            except ScenarioError:
+                raise sw.SweepError(str(exc)) from None
+            where = ", ".join(f"{k}={sw.value_text(v)}" for k, v in spec.params)
+            raise sw.SweepError(f"{exc} (in the runs with {where})") from None
     sw.check_header(ns.out / sw.RESULTS, sw.columns(varies))
     _check_config(ns.out, _config(ns))
     return varies, specs

@@ -138,6 +138,11 @@ def test_csv_round_trip_and_torn_rows(tmp_path):
     sw.append_row(path, row, cols)
     back = sw.read_rows(path)
     assert back == [row]
+    # a string value is written as it was given, and still read back exactly
+    assert ",realtime," in path.read_text() and '"realtime"' not in path.read_text()
+    assert "| realtime |" in sw.summarise(back, varies)
+    for v in ("none", "true", "a b", "1", 0.05, True):
+        assert sw.parse_toml_scalar(sw.value_text(v)) == v
     with open(path, "a") as f:
         f.write("control.c2=0.5__seed=4,0.5,4,o")  # a crash mid-row
     sw.append_row(path, {**row, "status": "failed", "error": 'boom, "quoted"\nsecond'}, cols)
@@ -283,15 +288,19 @@ def test_sweep_end_to_end_resumes_and_records_failures(tmp_path, capsys):
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert len(sw.read_rows(out / sw.RESULTS)) == 4
 
-    # one bad value: a failed row with the scenario's error, the sweep carries on (exit 3)
+    # one bad value: refused before any run, naming it (nothing written)
     bad = tmp_path / "bad"
     rc = _sweep(str(f), "--vary", "scenario.dt=-1,0.05", "--out", str(bad))
+    assert rc == 2 and not bad.exists()
+    assert "scenario.dt = -1" in " ".join(capsys.readouterr().err.split())
+    # one run past its --timeout: a failed row that says so, the sweep carries on (exit 3)
+    slow = tmp_path / "slow"
+    rc = _sweep(str(f), "--vary", "scenario.duration=1,1e5", "--timeout", "15", "--out", str(slow))
     assert rc == EXIT_SOME_FAILED
-    by_dt = {r["scenario.dt"]: r for r in sw.read_rows(bad / sw.RESULTS)}
-    assert by_dt[0.05]["status"] == "ok" and by_dt[-1]["status"] == "failed"
-    assert "scenario.dt" in by_dt[-1]["error"] and "exit code 2" in by_dt[-1]["error"]
-    assert "Traceback" not in by_dt[-1]["error"]
-    assert "## Failed runs" in (bad / sw.SUMMARY).read_text()
+    by_d = {r["scenario.duration"]: r for r in sw.read_rows(slow / sw.RESULTS)}
+    assert by_d[1]["status"] == "ok" and by_d[1e5]["status"] == "failed"
+    assert "timeout: killed after 15 s" in by_d[1e5]["error"]
+    assert "## Failed runs" in (slow / sw.SUMMARY).read_text()
     assert "1 run(s) failed" in capsys.readouterr().err
 
 
@@ -351,3 +360,25 @@ def test_ctrl_c_stops_children_and_exits_130(tmp_path):
     assert _ours(str(out / sw.RUNS)) == []  # no child left behind
     assert sw.read_rows(out / sw.RESULTS) == []  # interrupted runs are not failures
     assert len(sw.pending(sw.expand([("control.c2", [0.3, 0.4, 0.5])], 1, 3), out)) == 3
+
+
+@pytest.mark.parametrize(
+    ("flags", "said"),
+    [
+        (["--vary", "control.cc2=1,2"], "control.cc2: unknown key"),
+        (["--vary", "control.c2=1,-2"], "expected a number > 0 (in the runs with control.c2=-2)"),
+        (["--set", "control.cc2=1", "--vary", "control.c2=1,2"], "control.cc2: unknown key"),
+    ],
+)
+def test_a_bad_key_or_value_is_refused_before_any_run_starts(tmp_path, capsys, flags, said):
+    """It used to start every run of the grid, each failing alike, and then lock
+    the folder to the bad --set (sweep.json) so that the corrected command was refused."""
+    from launch.cli import main
+
+    f = tmp_path / "s.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=2, duration=1.0, dt=0.05)))
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(f), *flags, "--out", str(out), "--quiet"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert said in err, err
+    assert not out.exists()  # nothing written: the corrected command runs into it

@@ -87,6 +87,19 @@ def toml_text(value: Any) -> str:
     return tomli_w.dumps({"v": value}).split("=", 1)[1].strip()
 
 
+def value_text(value: Any) -> str:
+    """A scalar as a person writes it after --vary: a string that reads back as
+    itself bare (`none`, `dead_reckoning`) without its TOML quotes, else TOML text;
+    `parse_toml_scalar` reads either back exactly."""
+    if isinstance(value, str):
+        try:
+            if parse_toml_scalar(value) == value:
+                return value
+        except ValueError:
+            pass
+    return toml_text(value)
+
+
 def parse_toml_scalar(text: str) -> Any:
     """A --vary value: read as --set reads it (config.scenario.parse_value), a scalar."""
     try:
@@ -320,7 +333,7 @@ def _cell(key: str, value: Any) -> str:
     if isinstance(value, float):
         return repr(value)
     if isinstance(value, bool | str) or "." in key:
-        return toml_text(value)  # a varied parameter: TOML text, read back exactly
+        return value_text(value)  # a varied parameter: read back exactly
     return str(value)
 
 
@@ -497,7 +510,7 @@ def _label(varies: Sequence[Vary], combo: Sequence[Any]) -> str:
     if not varies:
         return "(base scenario)"
     return ", ".join(
-        f"{k} = {toml_text(v) if v is not None else '?'}"
+        f"{k} = {value_text(v) if v is not None else '?'}"
         for (k, _), v in zip(varies, combo, strict=True)
     )
 
@@ -520,7 +533,7 @@ def summarise(rows: Sequence[Mapping[str, Any]], varies: Sequence[Vary]) -> str:
         g = _group(rows, varies, c)
         ok = [r for r in g if r["status"] == "ok"]
         coll = sum(int(r["collisions"] or 0) for r in ok)
-        cells = [toml_text(v) if v is not None else "?" for v in c]
+        cells = [value_text(v) if v is not None else "?" for v in c]
         for m in ("min_robot_distance", "settle_time_s", "rms_error_after_settle"):
             s = stats(r.get(m) for r in ok)
             cells.append(_g(s["median"] if s else None))
