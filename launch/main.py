@@ -207,6 +207,18 @@ def check_listen(listen: list[str], secure: object, allow_open: bool) -> None:
     )
 
 
+def check_secure_robots(where: Path, n_secured: int, robots: list[int]) -> None:
+    """Refuse, before any process starts, robots the secure dir has no identity
+    for: their agents would each be refused by the ACL one after the other."""
+    beyond = [i for i in robots if i >= n_secured]
+    if beyond:
+        raise ScenarioError(
+            f"--secure {fmt(str(where))}: made for {n_secured} robots (agent-0 to "
+            f"agent-{n_secured - 1}), and this starts robot {beyond[0]}; expected a secure "
+            f"dir for at least {max(robots) + 1} robots (zenform secure init --robots N)"
+        )
+
+
 def add_agents_args(p: argparse.ArgumentParser) -> None:
     _add_common(p)
     p.add_argument(
@@ -424,6 +436,7 @@ def run(ns: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
+        check_secure_robots(ns.secure, secure.n_robots, robots)
     namespace = ns.namespace or (secure.namespace if secure else None)
     namespace = namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
     check_namespace(namespace)
@@ -814,6 +827,10 @@ def agents(ns: argparse.Namespace) -> int:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2
     check_namespace(ns.namespace)
+    if ns.secure is not None:
+        from zenform.transport.security import SecureLayout
+
+        check_secure_robots(ns.secure, SecureLayout.load(ns.secure).n_robots, robots)
     stop = stop_on_signals()
     realtime = ns.run_mode == "realtime"
     if ns.log_dir:

@@ -590,3 +590,31 @@ def test_a_secured_lockstep_run_equals_an_open_one(tmp_path: Path) -> None:
         runs[name] = Trajectory.load(out / "trajectory.npz")
     for field in Trajectory.FIELDS:
         assert np.array_equal(getattr(runs["open"], field), getattr(runs["secure"], field)), field
+
+
+@pytest.mark.parametrize("command", ["run", "agents"])
+def test_a_secure_dir_for_fewer_robots_is_refused_before_any_process_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str
+) -> None:
+    """Its agents beyond would each be refused by the ACL, one after the other,
+    and the run found out only at its end."""
+    import tomli_w
+
+    from launch.cli import main
+
+    d = tmp_path / "sec"
+    p = argparse.ArgumentParser()
+    secure_cli.add_args(p)
+    assert secure_cli.main(p.parse_args(["init", str(d), "--robots", "2", "--namespace", NS])) == 0
+    f = tmp_path / "s.toml"
+    f.write_text(tomli_w.dumps(small_raw(n=3, duration=1.0, dt=0.05)))
+    argv = [command, str(f), "--secure", str(d), "--namespace", NS]
+    if command == "run":
+        argv += ["--out", str(tmp_path / "out")]
+    else:
+        argv += ["--robots", "0-2", "-e", "tls/127.0.0.1:7447"]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f'--secure "{d}": made for 2 robots' in err and "starts robot 2" in err, err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
