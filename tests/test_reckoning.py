@@ -259,6 +259,13 @@ def test_what_the_reference_cannot_model_is_said():
     _, notes = reference_sensing(parse_scenario(raw))
     assert any("jitter" in n for n in notes) and any("leader" in n for n in notes)
     assert reference_sensing(parse_scenario(_raw({})))[0] is None  # the paper's hearing
+    # the scripted faults are zenform run's to carry out: said, not silently dropped
+    raw = _raw({})
+    raw["faults"] = [{"kind": "kill_agent", "robot": 1, "at": 0.5}]
+    sensing, notes = reference_sensing(parse_scenario(raw))
+    assert sensing is None and notes == [
+        "[[faults]] (kill_agent) are not modelled: zenform run carries them out"
+    ]
 
 
 @pytest.mark.parametrize(

@@ -142,6 +142,9 @@ def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]
     for kind in KINDS:
         if kind != LINK_KIND and not net.params(kind, None, None).is_perfect:
             notes.append(f"[network] {kind} impairment is not modelled (only {LINK_KIND} delay)")
+    if sc.faults:
+        kinds = ", ".join(sorted({f.kind for f in sc.faults}))
+        notes.append(f"[[faults]] ({kinds}) are not modelled: zenform run carries them out")
     delay = max(0, math.ceil(pose.delay / sc.dt - LOCKSTEP_EPS))
     a = sc.agent
     if delay == 0 and a.is_paper:
