@@ -380,6 +380,8 @@ def _settings_args(settings: RunSettings) -> list[str]:
     args += ["--start-timeout", repr(settings.start_timeout)]
     if settings.control_rate is not None:
         args += ["--control-rate", repr(settings.control_rate)]
+    if settings.gather:
+        args += ["--gather", repr(settings.gather)]
     return args
 
 

@@ -34,6 +34,7 @@ FLAGS: dict[str, tuple[str, str, Any]] = {
     "--watchdog": ("watchdog", "0.7", 0.7),
     "--step-timeout": ("step_timeout", "3.5", 3.5),
     "--start-timeout": ("start_timeout", "45", 45.0),
+    "--gather": ("gather", "0.3", 0.3),
 }
 PROCESSES = ("leader", "agent-0", "agent-1")
 

@@ -124,6 +124,14 @@ def add_run_settings_args(p: argparse.ArgumentParser) -> None:
         default=d.start_timeout,
         help="wall seconds worldsim waits for every agent to come alive",
     )
+    p.add_argument(
+        "--gather",
+        type=float,
+        default=d.gather,
+        help="realtime, odometry-triggered agents: wait at most this fraction of a period "
+        "after the odometry for the step's leader state and expected neighbour poses "
+        f"(default {d.gather:g}: act at once)",
+    )
 
 
 def settings_from_args(ns: argparse.Namespace) -> RunSettings:
@@ -136,6 +144,7 @@ def settings_from_args(ns: argparse.Namespace) -> RunSettings:
             watchdog=ns.watchdog,
             step_timeout=ns.step_timeout,
             start_timeout=ns.start_timeout,
+            gather=ns.gather,
         )
     except ValueError as exc:
         raise ScenarioError(f"--{str(exc).replace('_', '-')}") from None
