@@ -411,9 +411,21 @@ def run(ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
     settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
     warn_all(sc.warnings)
-    if ns.mcap and ns.transport == "memory":
-        raise ScenarioError("--mcap records the Zenoh traffic; expected --transport zenoh")
     if ns.transport == "memory":
+        # what only a run of processes over Zenoh does: refused, never silently ignored
+        given = {
+            "--mcap": ns.mcap,
+            "--viewer": ns.viewer,
+            "--robots": ns.robots,
+            "--secure": ns.secure,
+            "--listen": ns.listen,
+        }
+        for flag, value in given.items():
+            if value:
+                raise ScenarioError(
+                    f"{flag}: only a run of processes over Zenoh has it; expected "
+                    "--transport zenoh (the default), or no such flag with --transport memory"
+                )
         return _run_in_memory(ns, sc)
     robots = parse_robots(ns.robots, sc.n_robots) if ns.robots else list(range(sc.n_robots))
     check_agent_count(ns.robots, len(robots))

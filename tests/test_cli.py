@@ -137,3 +137,19 @@ def test_the_zenoh_flags_are_where_the_readme_says() -> None:
         sub = build_parser(command)._subparsers._group_actions[0].choices[command]
         has = {o for a in sub._actions for o in a.option_strings} & zenoh_flags
         assert has == flags, (command, sorted(has ^ flags))
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [["--viewer"], ["--robots", "0"], ["--listen", "tcp/127.0.0.1:7447"], ["--mcap"]],
+)
+def test_an_in_memory_run_refuses_what_only_processes_over_zenoh_do(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str]
+) -> None:
+    """They were ignored without a word (`--robots 0` ran every robot)."""
+    f = _write(tmp_path, small_raw(n=3, duration=1.0, dt=0.05))
+    out = tmp_path / "out"
+    assert main(["run", str(f), "--transport", "memory", "--out", str(out), *flags]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"{flags[0]}: only a run of processes over Zenoh has it" in err, err
+    assert not out.exists()
