@@ -83,11 +83,11 @@ def _add_zenoh_config(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def _add_common(
+    p: argparse.ArgumentParser, namespace: str = "default zenform/run-<random>"
+) -> None:
     add_scenario_args(p)
-    p.add_argument(
-        "--namespace", default=None, help="key prefix of the run (default zenform/run-<random>)"
-    )
+    p.add_argument("--namespace", default=None, help=f"key prefix of the run ({namespace})")
     _add_zenoh_config(p)
 
 
@@ -220,7 +220,7 @@ def check_secure_robots(where: Path, n_secured: int, robots: list[int]) -> None:
 
 
 def add_agents_args(p: argparse.ArgumentParser) -> None:
-    _add_common(p)
+    _add_common(p, "required: the namespace of the run to join")
     p.add_argument(
         "-e",
         "--connect",
@@ -606,7 +606,8 @@ def run(ns: argparse.Namespace) -> int:
         )
         return 130 if interrupted else 1
     metrics = json.loads(metrics_path.read_text())
-    console.print(metrics_table(metrics, f"{sc.name}: {len(robots)} agents, {ns.run_mode}"))
+    agents = f"{len(robots)} agent{'s' if len(robots) != 1 else ''}"
+    console.print(metrics_table(metrics, f"{sc.name}: {agents}, {ns.run_mode}"))
     console.print(results_line(out))
     line = dropped_line(out / "latency.json")
     if line:

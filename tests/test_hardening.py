@@ -80,6 +80,7 @@ def _one_error_line(err: str, *needles: str) -> None:
     [
         ("--robots", "20-30", "expected ids in 0..14"),
         ("--robots", "x", "expected ids like 0-7,9"),
+        ("--robots", "5-3", "5-3 is empty; expected low-high, low <= high"),
         ("--namespace", "zenform/*/run", "no wildcards"),
         ("--namespace", "zenform//run", "non-empty chunks"),
     ],

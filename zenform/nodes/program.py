@@ -156,13 +156,14 @@ def parse_robots(text: str, n: int) -> list[int]:
     for part in text.split(","):
         part = part.strip()
         try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                out.extend(range(a, b + 1))
-            else:
-                out.append(int(part))
+            a, b = (int(x) for x in part.split("-", 1)) if "-" in part else (int(part),) * 2
         except ValueError:
             raise ScenarioError(f'--robots "{text}": expected ids like 0-7,9') from None
+        if a > b:
+            raise ScenarioError(
+                f'--robots "{text}": {part} is empty; expected low-high, low <= high'
+            )
+        out.extend(range(a, b + 1))
     bad = [i for i in out if not 0 <= i < n]
     if bad or not out:
         raise ScenarioError(f'--robots "{text}": expected ids in 0..{n - 1}')
