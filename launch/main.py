@@ -612,6 +612,14 @@ def run(ns: argparse.Namespace) -> int:
     line = dropped_line(out / "latency.json")
     if line:
         error(line, label="warning")
+    twice = metrics.get("duplicated_robots") or []
+    if twice:  # the run's robots fought over by two agents each: say which
+        error(
+            f"robot {', '.join(map(str, twice))}: commanded twice for one step, by two "
+            "agents for one robot (start an outside agent's robot with --robots leaving "
+            "it out); this run's results are not the formation's",
+            label="warning",
+        )
     if deaths.died:
         error(f"{', '.join(deaths.died)} died during the run: its results may be incomplete")
     return 130 if interrupted else (1 if deaths.died else 0)
@@ -624,7 +632,8 @@ def results_line(out: Path) -> str:
     line = f"results in [bold]{out}[/bold]"
     if not files:
         return line
-    opener = f"; open the recording with: rerun {out / 'run.rrd'}" if "run.rrd" in files else ""
+    rerun = Path(sys.executable).parent / "rerun"  # on PATH only in an activated venv
+    opener = f"; open the recording with: {rerun} {out / 'run.rrd'}" if "run.rrd" in files else ""
     return f"{line} ({', '.join(files)}{opener})"
 
 

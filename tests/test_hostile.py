@@ -121,7 +121,10 @@ def test_a_huge_command_is_clamped_to_v_max_and_touches_no_other_robot(tmp_path)
     k = 50
 
     def forge(world, evil):
-        cmd = Command(robot=0, step=world.step, t=world.step * sc.dt, v=1e9, w=1e-5, t_sense_wall=0)
+        # a step ahead: worldsim holds it over robot 0's own command of step k (a
+        # second command of the step held would be dropped as a duplicate)
+        s = world.step + 1
+        cmd = Command(robot=0, step=s, t=s * sc.dt, v=1e9, w=1e-5, t_sense_wall=0)
         evil.publish(KEYS.cmd(0), encode(cmd))
 
     world, _, _ = _lockstep(sc, tmp_path, _once(k, forge))
@@ -148,9 +151,8 @@ def test_a_command_of_1e308_without_v_max_stays_within_the_physical_bound(tmp_pa
     k = 40
 
     def forge(world, evil):
-        cmd = Command(
-            robot=2, step=world.step, t=world.step * sc.dt, v=1e308, w=1e-5, t_sense_wall=0
-        )
+        s = world.step + 1  # ahead of robot 2's own (test above)
+        cmd = Command(robot=2, step=s, t=s * sc.dt, v=1e308, w=1e-5, t_sense_wall=0)
         evil.publish(KEYS.cmd(2), encode(cmd))
 
     world, _, _ = _lockstep(sc, tmp_path, _once(k, forge))
@@ -396,3 +398,35 @@ def test_hostile_messages_on_a_real_run(tmp_path):
     for a in lat["agents"].values():
         assert a["summary_received"] and a["drops"].get("token") == 2  # the start and the stop
     assert re.search(r"results in", text)
+
+
+# --- two agents for one robot --------------------------------------------------------
+
+
+def test_a_second_agent_for_one_robot_is_named_not_silently_mixed_in(tmp_path):
+    """A user who starts an outside agent for a robot the run starts too: both
+    command its base. In lockstep an agent answers each step once, so a second
+    command of the step held is dropped (`duplicate`), the event recorded once,
+    and the run is not called deterministic."""
+    seen: dict[str, int] = {}
+
+    def second_agent(now, world, agents, leader, evil):
+        if world.step > seen.get("step", -1) and world.phase == "running":
+            seen["step"] = world.step
+            t = world.step * world.sc.dt
+            cmd = Command(robot=1, step=world.step, t=t, v=0.3, w=0.0, t_sense_wall=0.0)
+            evil.publish(KEYS.cmd(1), encode(cmd))
+
+    world, _, _ = _lockstep(_scenario(), tmp_path, second_agent)
+    assert world.duplicated == {1}
+    assert world.drops.snapshot().get("duplicate", 0) > 10
+    dup = [e for e in _events(tmp_path) if e["kind"] == "duplicate_commands"]
+    assert len(dup) == 1 and dup[0]["robot"] == 1
+    assert world.metrics["deterministic"] is False
+    assert world.metrics["duplicated_robots"] == [1]
+
+
+def test_an_undisturbed_lockstep_run_has_no_duplicate(tmp_path):
+    world, _, _ = _lockstep(_scenario(), tmp_path)
+    assert world.duplicated == set() and "duplicate" not in world.drops.snapshot()
+    assert world.metrics["deterministic"] is True

@@ -104,4 +104,5 @@ def test_the_results_line_names_only_the_files_the_run_wrote(tmp_path):
     (tmp_path / "run.rrd").write_bytes(b"")
     (tmp_path / "report.png").write_bytes(b"")
     line = results_line(tmp_path)
-    assert "(report.png, run.rrd, latency.json; open the recording with: rerun" in line
+    rerun = Path(sys.executable).parent / "rerun"  # the venv's: works without activating it
+    assert f"(report.png, run.rrd, latency.json; open the recording with: {rerun} " in line

@@ -92,6 +92,7 @@ class WorldNode:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
         self._odom_keys = [keys.odom(i) for i in range(sc.n_robots)]
         self.run_token = run_token  # put in every control / status message (wire.py)
+        self.duplicated: set[int] = set()  # robots commanded twice for one step (lockstep)
         self.out = Path(out)
         self.n = sc.n_robots
         self.expected = set(range(self.n)) if expected is None else set(expected)
@@ -274,6 +275,15 @@ class WorldNode:
     def _latch(self, msg: Command, now: float) -> None:
         if self.settings.mode == "lockstep":
             self.gaps.see("command", msg.robot, msg.step)
+            if msg.step == self.physics.cmd_step[msg.robot]:
+                # an agent answers each step once: a second command of the step
+                # held is a second sender driving the robot (two agents started
+                # for one robot), whose commands would fight over its base
+                self.drops.count("duplicate")
+                if msg.robot not in self.duplicated:
+                    self.duplicated.add(msg.robot)
+                    self._event(msg.t, "duplicate_commands", robot=msg.robot, step=msg.step)
+                return
         # realtime: the command takes over at the simulation time it arrived
         at = None
         if self.settings.mode == "realtime" and self.phase == RUNNING:
@@ -567,7 +577,9 @@ class WorldNode:
             # lockstep is reproducible only if no step had to go on without someone
             "deterministic": self.settings.mode == "lockstep"
             and self.step_timeouts == 0
+            and not self.duplicated
             and not any(s.get("waits_timed_out") for s in self.summaries.values()),
+            "duplicated_robots": sorted(self.duplicated),
             "lost_messages": lat["lost_total"],
             "commands_clamped": lat["commands_clamped"],
         }
