@@ -106,6 +106,11 @@ def add_report_args(p: argparse.ArgumentParser) -> None:
 def report(ns: argparse.Namespace) -> int:
     from zenform.outputs.results import rebuild
 
+    if not ns.run_dir.is_dir():
+        raise ScenarioError(
+            f"run_dir {fmt(str(ns.run_dir))}: no such folder; expected a folder written by "
+            "zenform simulate or zenform run"
+        )
     if not (ns.run_dir / "scenario.toml").is_file():
         raise ScenarioError(
             f"run_dir {fmt(str(ns.run_dir))}: no scenario.toml; expected a folder written by "

@@ -488,3 +488,10 @@ def test_a_listen_endpoint_that_is_no_endpoint_is_named_as_such(tmp_path: Path) 
         rc, _, err = zenform(args)
         assert rc == 2
         _one_error_line(err, '--listen "garbage"', "expected a Zenoh endpoint")
+
+
+def test_report_of_a_folder_that_is_not_there_says_so(tmp_path: Path) -> None:
+    gone = tmp_path / "gone"
+    rc, _, err = zenform(["report", str(gone)])
+    assert rc == 2
+    _one_error_line(err, f'run_dir "{gone}": no such folder')

@@ -465,7 +465,8 @@ def init_secure_dir(
         raise ValueError(f"dir = {str(dir)!r}: exists and is not a directory")
     if (root / MANIFEST).exists() and not overwrite:
         raise FileExistsError(
-            f"{root / MANIFEST}: already initialised (overwrite=True or --force to redo)"
+            f"{root / MANIFEST}: already initialised; expected a new folder, or "
+            "zenform secure init --force to make new keys (the old ones stop working)"
         )
     root.mkdir(parents=True, exist_ok=True)
     os.chmod(root, 0o700)
