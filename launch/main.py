@@ -708,10 +708,28 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     settings = settings_from_args(ns)
     prepare_out(ns.out, ns.force)
     _provenance(ns.out, ns)
-    world = run_inproc(
-        sc, settings, ns.out, report=not ns.no_report, namespace=ns.namespace or "zenform/memory"
-    )
-    console.print(metrics_table(world.metrics, f"{sc.name}: in-memory, {settings.mode}"))
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM (a sweep's timeout) ends it as Ctrl-C does
+
+    before = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        world = run_inproc(
+            sc,
+            settings,
+            ns.out,
+            report=not ns.no_report,
+            namespace=ns.namespace or "zenform/memory",
+        )
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    title = f"{sc.name}: in-memory, {settings.mode}"
+    if world.stop_reason is not None:
+        title += f" ({world.stop_reason} at t = {world.step * sc.dt:g} s)"
+    console.print(metrics_table(world.metrics, title))
+    if world.stop_reason is not None:
+        console.print("[yellow]interrupted[/yellow]: the results are those of the run so far")
+        return 130
     return 0 if world.done else 1
 
 

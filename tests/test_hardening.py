@@ -495,3 +495,30 @@ def test_report_of_a_folder_that_is_not_there_says_so(tmp_path: Path) -> None:
     rc, _, err = zenform(["report", str(gone)])
     assert rc == 2
     _one_error_line(err, f'run_dir "{gone}": no such folder')
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_in_memory_run_stopped_midway_writes_its_results(tmp_path: Path, sig: int) -> None:
+    """As a run of processes does: Ctrl-C, or a sweep's timeout (SIGTERM), ends
+    the run, and its folder holds what it ran (it held only the record)."""
+    sc = _scenario(tmp_path, duration=600.0)
+    out = tmp_path / "out"
+    p = _start(["run", str(sc), "--out", str(out), "--transport", "memory", "--no-report"])
+    try:
+        deadline = time.monotonic() + 60
+        while not list((out / "record").glob("chunk-*.npz")):  # it is running
+            assert time.monotonic() < deadline and p.poll() is None, "the run did not start"
+            time.sleep(0.1)
+        p.send_signal(sig)
+        rc, out_text, err = _finish(p, timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert rc == 130, out_text + err
+    assert "Traceback" not in err
+    assert "interrupted: the results are those of the run so far" in out_text + err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0 < metrics["samples"] < 600 / 0.05
+    assert (out / "trajectory.npz").is_file()
+    kinds = [json.loads(ln)["kind"] for ln in (out / "events.jsonl").read_text().splitlines()]
+    assert "run_interrupted" in kinds

@@ -196,6 +196,32 @@ def run_inproc(
         cast.carry_out()
         call_hook()
 
+    try:
+        _run_all(world, cast, sc, settings, clock, start, max_wall, poll_all, call_hook)
+    except KeyboardInterrupt:  # Ctrl-C: the run ends as a run of processes does
+        world.stop(clock[0], "interrupted")  # stop to everyone, then the results
+        end = clock[0] + 60.0  # fake seconds: worldsim's wait for the summaries is 2
+        while not world.done and clock[0] < end:
+            poll_all()
+            clock[0] += 1e-3
+    for node in cast.every():
+        node.close()
+    cast.reporter.close()
+    return world
+
+
+def _run_all(
+    world: WorldNode,
+    cast: _Cast,
+    sc: Scenario,
+    settings: RunSettings,
+    clock: list[float],
+    start: float,
+    max_wall: float,
+    poll_all: Callable[[], None],
+    call_hook: Callable[[], None],
+) -> None:
+    """run_inproc's rounds until worldsim is done (or max_wall fake seconds)."""
     if settings.mode == "lockstep":
         while not world.done and clock[0] - start < max_wall:
             poll_all()
@@ -231,7 +257,3 @@ def run_inproc(
                     node.poll(clock[0])
                 clock[0] += 1e-3
             call_hook()
-    for node in cast.every():
-        node.close()
-    cast.reporter.close()
-    return world

@@ -93,6 +93,7 @@ class WorldNode:
         self._odom_keys = [keys.odom(i) for i in range(sc.n_robots)]
         self.run_token = run_token  # put in every control / status message (wire.py)
         self.duplicated: set[int] = set()  # robots commanded twice for one step (lockstep)
+        self.stop_reason: str | None = None  # why the run ended early (stop), if it did
         self.out = Path(out)
         self.n = sc.n_robots
         self.expected = set(range(self.n)) if expected is None else set(expected)
@@ -217,6 +218,7 @@ class WorldNode:
         """End the run early (SIGINT/SIGTERM): tell everyone, then write results."""
         if self.phase in (DRAINING, DONE):
             return
+        self.stop_reason = reason
         self._event(self.step * self.sc.dt, "run_interrupted", reason=reason)
         self.bus.publish(self.keys.control(), self._control("stop"))
         self.phase, self.phase_since = DRAINING, now
