@@ -607,7 +607,8 @@ def run(ns: argparse.Namespace) -> int:
         return 130 if interrupted else 1
     metrics = json.loads(metrics_path.read_text())
     agents = f"{len(robots)} agent{'s' if len(robots) != 1 else ''}"
-    console.print(metrics_table(metrics, f"{sc.name}: {agents}, {ns.run_mode}"))
+    title = f"{sc.name}: {agents}, {ns.run_mode}" + (" (interrupted)" if interrupted else "")
+    console.print(metrics_table(metrics, title))
     console.print(results_line(out))
     line = dropped_line(out / "latency.json")
     if line:

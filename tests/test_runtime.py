@@ -124,6 +124,7 @@ def test_ctrl_c_leaves_no_process_and_a_readable_recording(tmp_path: Path) -> No
     assert "run_interrupted" in [e["kind"] for e in read_events(out)]
     m = json.loads((out / "metrics.json").read_text())
     assert m["samples"] == tr.t.size  # worldsim wrote results from what it had
+    assert "(interrupted)" in log  # the summary says its figures are of part of a run
 
 
 def _parent(pid: int) -> int:
