@@ -403,6 +403,13 @@ def main(ns: argparse.Namespace) -> int:
         f"results in [bold]{out / sw.RESULTS}[/bold], summary [bold]{out / sw.SUMMARY}"
         f"[/bold], figure [bold]{out / sw.FIGURE}[/bold], runs in {out / sw.RUNS}"
     )
+    ids = {s.run_id for s in specs}
+    others = [rid for rid in sw.latest(sw.read_rows(out / sw.RESULTS)) if rid not in ids]
+    if others:  # an earlier, larger grid's rows: kept (a sweep resumes), not summarised
+        console.print(
+            f"{out / sw.RESULTS} also holds {len(others)} run(s) of an earlier grid "
+            f"(e.g. {others[0]}), left out of the summary and the figure"
+        )
     if bad:
         console.print(
             f"[yellow]warning:[/yellow] {len(bad)} run(s) failed (exit {EXIT_SOME_FAILED}); "

@@ -382,3 +382,15 @@ def test_a_bad_key_or_value_is_refused_before_any_run_starts(tmp_path, capsys, f
     err = " ".join(capsys.readouterr().err.split())
     assert said in err, err
     assert not out.exists()  # nothing written: the corrected command runs into it
+
+
+def test_a_smaller_grid_into_a_sweep_folder_says_what_it_leaves_out(tmp_path, capsys):
+    """results.csv keeps every run a folder has had (a sweep resumes, and may grow);
+    the summary covers this grid: the command says that the file holds more."""
+    f, out = _scenario(tmp_path, duration=0.5), tmp_path / "sweep"
+    assert _sweep(str(f), "--vary", "control.c2=0.4,0.5", "--out", str(out)) == 0
+    capsys.readouterr()
+    assert _sweep(str(f), "--vary", "control.c2=0.4", "--out", str(out)) == 0
+    said = " ".join(capsys.readouterr().err.split())
+    assert "also holds 1 run(s) of an earlier grid (e.g. control.c2=0.5__seed=" in said, said
+    assert "1 runs: 1 ok" in (out / sw.SUMMARY).read_text()
