@@ -117,5 +117,6 @@ def report(ns: argparse.Namespace) -> int:
             "zenform simulate or zenform run"
         )
     metrics = rebuild(ns.run_dir, report=not ns.no_report, warn=lambda w: warn_all([w]))
-    console.print(metrics_table(metrics, str(ns.run_dir)))
+    name = load_scenario(ns.run_dir / "scenario.toml").name  # read already: rebuild needed it
+    console.print(metrics_table(metrics, f"{name}: {ns.run_dir}"))
     return 0

@@ -169,6 +169,8 @@ def test_every_param_and_telemetry_key_of_a_run_is_in_the_doc(
             assert set(m.params) <= {TOKEN_PARAM}, m.params
     said = DOC.split("On `<ns>/world/status`", 1)[1].split("## ", 1)[0]
     assert status, "no status message heard"
+    # the last step's status is always sent: a watcher's progress reaches the end
+    assert status[-1].params["step"] == status[-1].params["steps"] == 20
     for p in {p for m in status for p in m.params}:
         assert f"`{p}`" in said, f"status param {p} is not in docs/wire.md"
     # the world/run reply: the start, stamped with worldsim's step at the query

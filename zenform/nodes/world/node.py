@@ -494,7 +494,8 @@ class WorldNode:
         self.recorder.append(
             t, done.pose, done.desired, cmd[:, 0], cmd[:, 1], done.frozen, self.leader
         )
-        if self.status.due(now):
+        # the last step's status always: a watcher's figures are then the run's end's
+        if self.status.due(now) or self.step >= self.n_steps:
             self._publish_status()
         if self.step >= self.n_steps:
             self.bus.publish(
