@@ -5,9 +5,10 @@ robots), so BLAS never has work for a second thread. OpenBLAS starts one per
 core when numpy is imported all the same, and each spins for a while after
 start and after every call: on this project's 2-core machine `import numpy`
 alone took 0.19-0.26 s of CPU instead of 0.09-0.11 s, CPU the other processes
-of a formation, or the report workers of `zenform simulate`, needed (README,
-"Performance"). It must be set before numpy is imported; a thread count the
-user set, in any of the variables a BLAS reads, wins.
+of a formation, or the report workers of `zenform simulate`, needed
+(docs/performance.md, "three changes around the command"). It must be set
+before numpy is imported; a thread count the user set, in any of the variables
+a BLAS reads, wins.
 """
 
 from __future__ import annotations

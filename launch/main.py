@@ -39,6 +39,7 @@ from launch.proc import (
     NODE_NICE,
     OWN_SESSION_ENV,
     Child,
+    child_env,
     in_own_session,
     may_take_nice,
     python_module,
@@ -59,6 +60,8 @@ from zenform.nodes.program import (
     settings_from_args,
     stop_on_signals,
 )
+from zenform.outputs.executables import rerun_executable
+from zenform.outputs.provenance import PROVENANCE_WRITTEN_ENV
 from zenform.outputs.results import prepare_out
 
 
@@ -390,7 +393,9 @@ def merge_rrd(parts: list[Path], out: Path) -> bool:
     parts = [p for p in parts if p.exists() and p.stat().st_size > 0]
     if not parts:
         return False
-    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    exe = rerun_executable()
+    if exe is None:
+        return False
     try:
         subprocess.run(
             [exe, "rrd", "merge", *map(str, parts), "-o", str(out)],
@@ -419,6 +424,9 @@ def run(ns: argparse.Namespace) -> int:
             "--robots": ns.robots,
             "--secure": ns.secure,
             "--listen": ns.listen,
+            "--allow-open": ns.allow_open,
+            "--config": ns.config,
+            "--cfg": ns.cfg,
         }
         for flag, value in given.items():
             if value:
@@ -459,7 +467,7 @@ def run(ns: argparse.Namespace) -> int:
     listen = ns.listen or [f"{proto}/127.0.0.1:{free_tcp_port()}"]
     check_listen(listen, secure, ns.allow_open)
     out: Path = ns.out
-    prepare_out(out, ns.force)  # the last check: with --force it clears the folder
+    prepare_out(out, ns.force, scenario=ns.scenario)  # the last check: --force clears it
     extra: dict[str, Any] = {"scouting/delay": 0}
     if secure is not None:
         extra.update(secure_overrides(secure, "router", "router"))
@@ -538,7 +546,12 @@ def run(ns: argparse.Namespace) -> int:
     nice = ns.nice if settings.mode == "realtime" else 0  # lockstep waits, whatever the load
     try:
         world = Child(
-            "worldsim", python_module("worldsim", world_args), logs / "worldsim.log", nice=nice
+            "worldsim",
+            python_module("worldsim", world_args),
+            logs / "worldsim.log",
+            # this launcher wrote the folder's provenance.json (worldsim alone writes it)
+            env={**child_env(), PROVENANCE_WRITTEN_ENV: "1"},
+            nice=nice,
         )
         children.append(world)
         leader_args = [
@@ -633,7 +646,7 @@ def results_line(out: Path) -> str:
     line = f"results in [bold]{out}[/bold]"
     if not files:
         return line
-    rerun = Path(sys.executable).parent / "rerun"  # on PATH only in an activated venv
+    rerun = rerun_executable() or "rerun"  # the venv's: on PATH only in an activated venv
     opener = f"; open the recording with: {rerun} {out / 'run.rrd'}" if "run.rrd" in files else ""
     return f"{line} ({', '.join(files)}{opener})"
 
@@ -704,10 +717,10 @@ class DeathWatch:
 
 def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     """worldsim, leader and agents as nodes of this process over the in-memory bus."""
-    from zenform.nodes.inproc import run_inproc
+    from zenform.nodes.inproc import Interrupted, run_inproc
 
     settings = settings_from_args(ns)
-    prepare_out(ns.out, ns.force)
+    prepare_out(ns.out, ns.force, scenario=ns.scenario)
     _provenance(ns.out, ns)
 
     def interrupt(signum: int, frame: object) -> None:
@@ -722,6 +735,8 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
             report=not ns.no_report,
             namespace=ns.namespace or "zenform/memory",
         )
+    except Interrupted as stopped:  # the results of the run so far are written
+        world = stopped.world
     finally:
         signal.signal(signal.SIGTERM, before)
     title = f"{sc.name}: in-memory, {settings.mode}"

@@ -38,7 +38,8 @@ def simulate(ns: argparse.Namespace) -> int:
     from zenform.outputs.results import Background, prepare_out, write_results
 
     sc = load_scenario(ns.scenario, ns.overrides)
-    prepare_out(ns.out, ns.force)  # before the run: its results only, never an earlier run's
+    # before the run: its results only, never an earlier run's
+    prepare_out(ns.out, ns.force, scenario=ns.scenario)
     warn_all(sc.warnings)
     # forked before any thread (the progress bar's) starts: they build the
     # report's frame on the other core while the loop runs (zenform/outputs/drawing.py)

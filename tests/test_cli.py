@@ -141,7 +141,14 @@ def test_the_zenoh_flags_are_where_the_readme_says() -> None:
 
 @pytest.mark.parametrize(
     "flags",
-    [["--viewer"], ["--robots", "0"], ["--listen", "tcp/127.0.0.1:7447"], ["--mcap"]],
+    [
+        ["--viewer"],
+        ["--robots", "0"],
+        ["--listen", "tcp/127.0.0.1:7447"],
+        ["--mcap"],
+        ["--allow-open"],
+        ["--cfg", "transport/unicast/max_links:2"],
+    ],
 )
 def test_an_in_memory_run_refuses_what_only_processes_over_zenoh_do(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str]

@@ -201,6 +201,20 @@ def test_force_clears_an_earlier_runs_results_and_nothing_else(tmp_path: Path) -
     (out / ".report.png.tmp").write_bytes(b"half")
     assert zenform(["simulate", str(sc), "--out", str(out), "--force", "--no-report"])[0] == 0
     assert not (out / ".report.png.tmp").exists()
+    # inside a folder a run writes, only what it writes there
+    (out / "record").mkdir()
+    (out / "record" / "chunk-000000.npz").write_bytes(b"")
+    (out / "record" / "notes.txt").write_text("mine\n")
+    rc, _, err = zenform(["simulate", str(sc), "--out", str(out), "--force", "--no-report"])
+    assert rc == 2 and (out / "record" / "notes.txt").exists()
+    _one_error_line(err, '"record/notes.txt", which no zenform run writes')
+    # the scenario being run, kept in its own results folder: never cleared
+    (out / "record" / "notes.txt").unlink()
+    mine = out / "scenario.toml"
+    mine.write_text(sc.read_text() + "# my notes\n")
+    rc, _, err = zenform(["simulate", str(mine), "--out", str(out), "--force", "--no-report"])
+    assert rc == 2 and mine.read_text().endswith("# my notes\n")
+    _one_error_line(err, "holds the scenario being run")
 
 
 def test_failed_run_with_force_shows_no_stale_results_and_names_the_dead_child(
@@ -453,7 +467,7 @@ def test_an_agent_whose_router_is_not_there_says_so_in_one_line(tmp_path: Path) 
     assert "Traceback" not in err, err
     lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("zenoh: ")]
     assert len(lines) == 1, err
-    assert lines[0].startswith("zenform: error: no Zenoh session to " + where), err
+    assert lines[0].startswith("zenform: error: could not open a Zenoh session to " + where), err
     assert "Unable to connect" in lines[0] and "zenform router" in lines[0], err
 
 
@@ -465,8 +479,9 @@ def test_agents_whose_router_is_not_there_fail_and_say_why(tmp_path: Path) -> No
     rc, out, err = zenform([*args, "--ready-timeout", "2"])
     assert rc == 1, out + err
     assert "Traceback" not in err, err
+    assert err.count("could not open a Zenoh session to " + where) == 2, err
     for i in (0, 1):
-        assert f"agent-{i}: exit code 2:" in err and "no Zenoh session to " + where in err, err
+        assert f"agent-{i}: exit code 2:" in err, err
 
 
 @pytest.mark.parametrize("content", [None, "{mode: "])

@@ -430,3 +430,13 @@ def test_an_undisturbed_lockstep_run_has_no_duplicate(tmp_path):
     world, _, _ = _lockstep(_scenario(), tmp_path)
     assert world.duplicated == set() and "duplicate" not in world.drops.snapshot()
     assert world.metrics["deterministic"] is True
+
+
+def test_the_networks_own_duplicates_are_no_second_agent(tmp_path):
+    """`[network] duplicate` delivers a command twice, byte for byte, on purpose:
+    the same message again is nothing new, and lockstep stays deterministic."""
+    raw = small_raw(n=3, duration=1.0)
+    raw["network"] = {"kinds": {"command": {"duplicate": 0.5}}}
+    world = run_inproc(parse_scenario(raw), RunSettings(mode="lockstep"), tmp_path)
+    assert world.duplicated == set() and "duplicate" not in world.drops.snapshot()
+    assert world.metrics["deterministic"] is True

@@ -17,6 +17,7 @@ import tomli_w
 from launch.main import dropped_line, results_line
 from tests.conftest import ROOT, finish_run, launch_run, small_raw
 from zenform.law.simulate import Trajectory
+from zenform.outputs.executables import rerun_executable
 from zenform.transport.zenoh_bus import loopback_endpoint
 
 pytestmark = pytest.mark.zenoh
@@ -104,5 +105,5 @@ def test_the_results_line_names_only_the_files_the_run_wrote(tmp_path):
     (tmp_path / "run.rrd").write_bytes(b"")
     (tmp_path / "report.png").write_bytes(b"")
     line = results_line(tmp_path)
-    rerun = Path(sys.executable).parent / "rerun"  # the venv's: works without activating it
+    rerun = rerun_executable()  # the venv's: works without activating it
     assert f"(report.png, run.rrd, latency.json; open the recording with: {rerun} " in line

@@ -142,8 +142,11 @@ def test_simulate_and_an_in_memory_run_write_it(tmp_path: Path) -> None:
 def test_worldsim_alone_writes_it_where_no_launcher_did(tmp_path: Path) -> None:
     """A hand-made deployment (docker compose): worldsim is the one process
     that knows the result folder. It writes provenance.json before waiting for
-    anyone, with its own command line."""
+    anyone, with its own command line, over an earlier run's (compose reuses
+    its volume); under a launcher it leaves the launcher's (test_runtime)."""
     f, out = _scenario(tmp_path), tmp_path / "out"
+    out.mkdir()
+    (out / PROVENANCE).write_text('{"command": ["an earlier run"]}')  # compose reuses /data
     argv = [sys.executable, "-m", "worldsim", str(f), "--out", str(out), "--mode", "peer"]
     argv += ["--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--no-multicast-scouting"]
     argv += ["--start-timeout", "30", "--no-report"]
@@ -152,10 +155,10 @@ def test_worldsim_alone_writes_it_where_no_launcher_did(tmp_path: Path) -> None:
     )
     try:
         deadline = time.monotonic() + 60
-        while not (out / PROVENANCE).exists() and proc.poll() is None:
+        while "an earlier run" in (out / PROVENANCE).read_text() and proc.poll() is None:
             assert time.monotonic() < deadline, "no provenance.json within 60 s"
             time.sleep(0.05)
-        written = (out / PROVENANCE).exists()
+        written = "an earlier run" not in (out / PROVENANCE).read_text()
         p = json.loads((out / PROVENANCE).read_text()) if written else {}
     finally:
         with contextlib.suppress(ProcessLookupError):  # it may have ended by itself

@@ -66,6 +66,8 @@ def test_lockstep_run_equals_the_reference_simulator(tmp_path: Path, tiny: Path)
     assert np.array_equal(tr.frozen, ref.frozen) and np.allclose(tr.desired, ref.desired, atol=1e-9)
     lat = json.loads((out / "latency.json").read_text())
     assert lat["step_timeouts"] == 0 and lat["sense_act_ms"]["count"] == 4 * 300
+    # the launcher's provenance.json, which the worldsim it started leaves alone
+    assert json.loads((out / "provenance.json").read_text())["command"][:2] == ["zenform", "run"]
     # each agent measured its clock against worldsim's over Zenoh: one host, so
     # worldsim's stamp lies within the round trip and the offset is exactly 0
     # (however long the round trip took on a busy machine)

@@ -27,6 +27,7 @@ from zenform.transport.zenoh_bus import free_tcp_port
 NO_DISPLAY = ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="no display: Linux's variables")
 def test_a_run_whose_viewer_cannot_start_goes_on_and_writes_its_results(tmp_path: Path) -> None:
     if listening(9876):
         pytest.skip("something listens on rerun's port 9876 already: it would be the viewer")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ from zenform.nodes.program import (
     stop_on_signals,
 )
 from zenform.nodes.world import WorldNode
-from zenform.outputs.provenance import PROVENANCE, write_provenance
+from zenform.outputs.provenance import PROVENANCE, PROVENANCE_WRITTEN_ENV, write_provenance
 from zenform.transport.wire import Keys
 from zenform.transport.zenoh_bus import ZenohConfig
 
@@ -55,7 +56,7 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
         run_token=ns.run_token,
     )
 
-    if not (ns.out / PROVENANCE).exists():  # no launcher wrote it: a hand-made deployment
+    if not os.environ.get(PROVENANCE_WRITTEN_ENV):  # no launcher wrote it: a hand-made run
         try:
             ns.out.mkdir(parents=True, exist_ok=True)
             write_provenance(ns.out, sys.orig_argv)

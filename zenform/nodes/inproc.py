@@ -197,17 +197,29 @@ def run_inproc(
         call_hook()
 
     try:
-        _run_all(world, cast, sc, settings, clock, start, max_wall, poll_all, call_hook)
-    except KeyboardInterrupt:  # Ctrl-C: the run ends as a run of processes does
-        world.stop(clock[0], "interrupted")  # stop to everyone, then the results
-        end = clock[0] + 60.0  # fake seconds: worldsim's wait for the summaries is 2
-        while not world.done and clock[0] < end:
-            poll_all()
-            clock[0] += 1e-3
-    for node in cast.every():
-        node.close()
-    cast.reporter.close()
+        try:
+            _run_all(world, cast, sc, settings, clock, start, max_wall, poll_all, call_hook)
+        except KeyboardInterrupt:  # Ctrl-C: the run ends as a run of processes does
+            world.stop(clock[0], "interrupted")  # stop to everyone, then the results
+            end = clock[0] + 60.0  # fake seconds: worldsim's wait for the summaries is 2
+            while not world.done and clock[0] < end:
+                poll_all()
+                clock[0] += 1e-3
+            raise Interrupted(world) from None  # its caller stops too, the results written
+    finally:
+        for node in cast.every():
+            node.close()
+        cast.reporter.close()
     return world
+
+
+class Interrupted(KeyboardInterrupt):
+    """An in-memory run stopped by Ctrl-C (or SIGTERM where its caller makes that
+    one): `world` wrote the results of the run so far."""
+
+    def __init__(self, world: WorldNode) -> None:
+        super().__init__("interrupted")
+        self.world = world
 
 
 def _run_all(

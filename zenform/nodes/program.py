@@ -264,8 +264,8 @@ def open_node_bus(
     except OpenError as exc:
         where = " ".join(ns.connect or ()) or "the configured endpoints"
         raise OpenError(
-            f"no Zenoh session to {where} within {connect_timeout:g} s ({exc}); expected "
-            "the run's router there (zenform run or zenform router)"
+            f"could not open a Zenoh session to {where}: {exc}; expected the run's router "
+            "listening there (zenform run or zenform router) and a config it accepts"
         ) from None
 
 

@@ -165,7 +165,7 @@ def pose_rates(series: PoseSeries, settle_time: float | None, duration: float) -
         return count / n / span if span >= MIN_RATE_SPAN else None
 
     return {
-        "pose_rate_hz": total / n / duration,
+        "pose_rate_hz": rate(total, duration),
         "pose_rate_hz_before_settle": rate(before, settle_time),
         "pose_rate_hz_after_settle": rate(total - before, after_span),
     }

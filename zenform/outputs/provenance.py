@@ -5,10 +5,11 @@ scenario.toml (what was run) this file says with what and how: zenform's
 version and, from a source checkout, its git commit and whether tracked files
 differed from it; the versions of the packages the results depend on; Python,
 the platform, the host and its CPUs; the environment variables that change
-what is measured (README, "Performance": this machine sets RUST_BACKTRACE=1,
-users usually do not); the command line, the working folder and when it started
-(UTC). `zenform simulate` and `zenform run` write it (worldsim too, where no
-launcher did: a hand-made deployment); `zenform report` leaves it as the run
+what is measured (RUST_BACKTRACE=1, which this machine's environment sets and
+users' usually do not: docs/performance.md, "RUST_BACKTRACE"); the command
+line, the working folder and when it started (UTC). `zenform simulate` and
+`zenform run` write it (worldsim too, where no launcher started it: a
+hand-made deployment, docker compose); `zenform report` leaves it as the run
 wrote it. README, "Layout", lists its fields.
 """
 
@@ -27,6 +28,10 @@ from pathlib import Path
 from typing import Any
 
 PROVENANCE = "provenance.json"
+# set by the launcher for the worldsim it starts: the folder's provenance.json is
+# the launcher's (its command); a worldsim started by hand or by docker compose,
+# whose folder may hold an earlier run's, writes its own
+PROVENANCE_WRITTEN_ENV = "ZENFORM_PROVENANCE_WRITTEN"
 SCHEMA = 1  # provenance.json's "schema": raised when a field changes meaning
 
 # what the results depend on, by distribution name (pyproject's dependencies)

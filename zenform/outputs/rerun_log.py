@@ -41,9 +41,7 @@ Written against rerun-sdk 0.46 (`set_time(..., duration=)`, `rr.Scalars`,
 from __future__ import annotations
 
 import math
-import shutil
 import socket
-import sys
 import threading
 import time
 import uuid
@@ -59,6 +57,7 @@ import rerun.blueprint as rrb
 from zenform.config.scenario import Scenario
 from zenform.law.kinematics import FloatArray, wrap_angle
 from zenform.law.simulate import Trajectory
+from zenform.outputs.executables import rerun_executable
 from zenform.outputs.palette import robot_rgb
 
 APPLICATION_ID = "zenform"
@@ -828,13 +827,6 @@ def series_values(
     }
 
 
-def viewer_executable() -> str | None:
-    """The rerun viewer of this environment: rerun-sdk installs it beside
-    Python (.venv/bin/rerun), which is on PATH only in an activated venv."""
-    beside = Path(sys.executable).parent / "rerun"
-    return str(beside) if beside.is_file() else shutil.which("rerun")
-
-
 def listening(port: int, host: str = "127.0.0.1") -> bool:
     """Does anything accept TCP connections on host:port now?"""
     with socket.socket() as s:
@@ -853,7 +845,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, wait: float = 3.0) -> tuple[str | Non
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if listening(port):  # one is running already: rerun's spawn would reuse it too
         return url, ""
-    exe = viewer_executable()
+    exe = rerun_executable()
     if exe is None:
         return None, "no rerun executable beside Python or on PATH"
     # rerun's spawn skips a process without an enabled recording: hand it one

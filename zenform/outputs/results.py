@@ -8,6 +8,7 @@ scenario can be compared file by file.
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import json
 import math
 import shutil
@@ -47,27 +48,46 @@ RESULT_FILES = frozenset(
         RUNNER_LOG,
     }
 )
-RESULT_DIRS = frozenset({"record", "logs", "rrd-parts"})
+# each folder a run writes, and what it writes in it
+RESULT_DIRS = {
+    "record": ("chunk-*.npz", ".chunk-*.tmp.npz"),
+    "logs": ("*.log",),
+    "rrd-parts": ("*.rrd",),
+}
 
 
-def _written_by_a_run(p: Path) -> bool:
-    """Is this entry of a folder one that zenform writes there? (A file's
-    temporary twin, left by a killed writer, counts: `.report.png.tmp`.)"""
+def _foreign(p: Path) -> str | None:
+    """The first thing at `p` (an entry of a result folder) that no zenform run
+    writes, as a path under the folder; None where it is all a run's. (A file's
+    temporary twin, left by a killed writer, is a run's: `.report.png.tmp`.)"""
     if p.is_dir() and not p.is_symlink():
-        return p.name in RESULT_DIRS
+        kinds = RESULT_DIRS.get(p.name)
+        if kinds is None:
+            return p.name
+        for q in sorted(p.iterdir()):
+            if not (q.is_file() and any(fnmatch.fnmatch(q.name, k) for k in kinds)):
+                return f"{p.name}/{q.name}"
+        return None
     name = p.name
-    return name in RESULT_FILES or (
+    ours = name in RESULT_FILES or (
         name.endswith(".tmp") and any(f in name for f in RESULT_FILES if f != RUNNER_LOG)
     )
+    return None if ours else name
 
 
-def prepare_out(out: Path, force: bool, flag: str = "--out") -> None:
+def prepare_out(out: Path, force: bool, flag: str = "--out", scenario: Path | None = None) -> None:
     """Make `out` an empty, writable result folder, or raise a ScenarioError naming `flag`.
 
     A folder holding an earlier run's files is refused unless `force`, which
     clears it first: results left from another run must never pass for this one's.
+    `scenario`, the file being run, is never cleared: a folder holding it is refused.
     """
     where = f"{flag} {fmt(str(out))}"
+    if scenario is not None and out.resolve() in scenario.resolve().parents:
+        raise ScenarioError(
+            f"{where}: holds the scenario being run ({fmt(str(scenario))}); expected "
+            "another folder for the results"
+        )
     if out.exists() and not out.is_dir():
         raise ScenarioError(f"{where}: is a file; expected a folder for the results")
     old = [p for p in out.iterdir() if p.name != RUNNER_LOG] if out.is_dir() else []
@@ -81,7 +101,7 @@ def prepare_out(out: Path, force: bool, flag: str = "--out") -> None:
         target = out.resolve()
         if target in (Path.home().resolve(), *here.parents, here):
             raise ScenarioError(f"{where}: refusing to clear this folder; expected a result folder")
-        foreign = sorted(p.name for p in old if not _written_by_a_run(p))
+        foreign = sorted(f for p in old if (f := _foreign(p)) is not None)
         if foreign:
             more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
             raise ScenarioError(

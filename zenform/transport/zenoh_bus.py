@@ -540,7 +540,10 @@ def open_bus(config: zenoh.Config, *, connect_timeout: float = 0.0, **bus_kwargs
             session = zenoh.open(config)
             break
         except zenoh.ZError as exc:
-            if time.monotonic() + delay > deadline:
+            # only a router not there (yet) is worth waiting for: a bad certificate
+            # or config is no better in a minute
+            unreachable = zenoh_reason(exc).startswith("Unable to connect")
+            if not unreachable or time.monotonic() + delay > deadline:
                 raise OpenError(zenoh_reason(exc)) from None
             if not said and connect_timeout >= 5.0:
                 where = config.get_json("connect/endpoints")

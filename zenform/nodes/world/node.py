@@ -94,6 +94,7 @@ class WorldNode:
         self.run_token = run_token  # put in every control / status message (wire.py)
         self.duplicated: set[int] = set()  # robots commanded twice for one step (lockstep)
         self.stop_reason: str | None = None  # why the run ended early (stop), if it did
+        self._held: dict[int, Command] = {}  # each robot's command latched last, as sent
         self.out = Path(out)
         self.n = sc.n_robots
         self.expected = set(range(self.n)) if expected is None else set(expected)
@@ -278,7 +279,9 @@ class WorldNode:
         if self.settings.mode == "lockstep":
             self.gaps.see("command", msg.robot, msg.step)
             if msg.step == self.physics.cmd_step[msg.robot]:
-                # an agent answers each step once: a second command of the step
+                if msg == self._held.get(msg.robot):
+                    return  # the same message again ([network] duplicate): nothing new
+                # an agent answers each step once: another command of the step
                 # held is a second sender driving the robot (two agents started
                 # for one robot), whose commands would fight over its base
                 self.drops.count("duplicate")
@@ -293,6 +296,7 @@ class WorldNode:
         if not self.physics.latch(msg, now, at):
             self.drops.count("stale")
             return
+        self._held[msg.robot] = msg
         # one event per robot per burst of clamped commands; physics counts each
         if self.physics.last_clamped and msg.robot not in self._clamping:
             self._clamping.add(msg.robot)
