@@ -16,7 +16,6 @@ wrote it. README, "Layout", lists its fields.
 from __future__ import annotations
 
 import datetime
-import json
 import os
 import platform
 import re
@@ -151,9 +150,9 @@ def provenance(
 
 
 def write_provenance(out: Path, command: Sequence[str]) -> Path:
-    """out/provenance.json for `command`; returns its path."""
+    """out/provenance.json for `command` (written whole or not at all); returns its path."""
+    from zenform.outputs.results import write_json  # numpy and the law: only when writing
+
     path = out / PROVENANCE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(provenance(command), indent=2) + "\n")
-    tmp.replace(path)  # never a half-written file
+    write_json(path, provenance(command))
     return path

@@ -33,7 +33,6 @@ import logging
 import os
 import re
 import socket
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -547,11 +546,11 @@ def open_bus(config: zenoh.Config, *, connect_timeout: float = 0.0, **bus_kwargs
                 raise OpenError(zenoh_reason(exc)) from None
             if not said and connect_timeout >= 5.0:
                 where = config.get_json("connect/endpoints")
-                print(
-                    f"zenoh: {zenoh_reason(exc)}; trying again for up to "
-                    f"{connect_timeout:g} s (connect endpoints: {where})",
-                    file=sys.stderr,
-                    flush=True,
+                log.warning(
+                    "zenoh: %s; trying again for up to %g s (connect endpoints: %s)",
+                    zenoh_reason(exc),
+                    connect_timeout,
+                    where,
                 )
                 said = True
             time.sleep(delay)

@@ -278,8 +278,9 @@ class WorldNode:
     def _latch(self, msg: Command, now: float) -> None:
         if self.settings.mode == "lockstep":
             self.gaps.see("command", msg.robot, msg.step)
-            if msg.step == self.physics.cmd_step[msg.robot]:
-                if msg == self._held.get(msg.robot):
+            held = self._held.get(msg.robot)
+            if held is not None and msg.step == held.step:
+                if msg == held:
                     return  # the same message again ([network] duplicate): nothing new
                 # an agent answers each step once: another command of the step
                 # held is a second sender driving the robot (two agents started
