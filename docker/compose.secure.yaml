@@ -113,7 +113,7 @@ services:
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
       --mode client --connect tls/router:7447 --congestion drop --batch --no-multicast-scouting
       --secure /secure
-      --out /data/${ZENFORM_RUN:-run}
+      --out /data/${ZENFORM_RUN:-run} --force
       --run-mode realtime --speed ${ZENFORM_SPEED:-1}
       --start-timeout ${ZENFORM_START_TIMEOUT:-120}
     volumes:

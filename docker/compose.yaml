@@ -51,7 +51,7 @@ services:
       --set ${ZENFORM_SET:-control.v_max=2.0}
       --namespace ${ZENFORM_NAMESPACE:-zenform/demo}
       --mode client --connect tcp/router:7447 --congestion drop --batch --no-multicast-scouting
-      --out /data/${ZENFORM_RUN:-run}
+      --out /data/${ZENFORM_RUN:-run} --force
       --run-mode realtime --speed ${ZENFORM_SPEED:-1}
       --start-timeout ${ZENFORM_START_TIMEOUT:-120}
     # the image's user owns the `runs` volume (it takes /data's owner when first

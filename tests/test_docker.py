@@ -589,8 +589,10 @@ print("ARGVS" + json.dumps(seen))
 # launcher's random token; only these containers are on the compose network),
 # robot (claimed), out (/data), start_timeout/ready_timeout (15 containers start
 # slower than 15 processes), secure/identity (compared in the secure file),
-# overrides (the launcher hands on the resolved scenario instead: checked below)
+# overrides (the launcher hands on the resolved scenario instead: checked below),
+# force (the launcher clears --out itself; compose's worldsim clears its volume's)
 DIFFERENT = {
+    "force",
     "scenario",
     "overrides",
     "connect",
@@ -629,6 +631,8 @@ def test_nodes_get_what_the_launcher_gives_its_own_in_realtime(tmp_path, label):
         diff = {k: (got.get(k), want.get(k)) for k in keys if got.get(k) != want.get(k)}
         assert not diff, f"{label}:{name} (compose, launcher): {diff}"
         assert ns.batch and ns.congestion == "drop"  # the point of the comparison
+    # a second `up` reuses the volume: without --force worldsim would refuse it
+    assert world.force, f"{label}: worldsim without --force"
     if label == "secure":
         assert all(ns.secure == Path("/secure") for ns in ours.values())
 

@@ -142,12 +142,16 @@ def test_simulate_and_an_in_memory_run_write_it(tmp_path: Path) -> None:
 def test_worldsim_alone_writes_it_where_no_launcher_did(tmp_path: Path) -> None:
     """A hand-made deployment (docker compose): worldsim is the one process
     that knows the result folder. It writes provenance.json before waiting for
-    anyone, with its own command line, over an earlier run's (compose reuses
-    its volume); under a launcher it leaves the launcher's (test_runtime)."""
+    anyone, with its own command line, in place of an earlier run's (compose
+    reuses its volume, and passes --force); under a launcher it leaves the
+    launcher's (test_runtime)."""
     f, out = _scenario(tmp_path), tmp_path / "out"
-    out.mkdir()
+    (out / "record").mkdir(parents=True)
     (out / PROVENANCE).write_text('{"command": ["an earlier run"]}')  # compose reuses /data
-    argv = [sys.executable, "-m", "worldsim", str(f), "--out", str(out), "--mode", "peer"]
+    stale = out / "record" / "chunk-000099.npz"  # a longer earlier run's last chunk
+    stale.write_bytes(b"earlier")
+    argv = [sys.executable, "-m", "worldsim", str(f), "--out", str(out), "--force"]
+    argv += ["--mode", "peer"]
     argv += ["--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--no-multicast-scouting"]
     argv += ["--start-timeout", "30", "--no-report"]
     proc = subprocess.Popen(
@@ -155,10 +159,16 @@ def test_worldsim_alone_writes_it_where_no_launcher_did(tmp_path: Path) -> None:
     )
     try:
         deadline = time.monotonic() + 60
-        while "an earlier run" in (out / PROVENANCE).read_text() and proc.poll() is None:
+
+        def fresh() -> bool:  # --force cleared the earlier one, and worldsim wrote its own
+            with contextlib.suppress(FileNotFoundError):
+                return "an earlier run" not in (out / PROVENANCE).read_text()
+            return False
+
+        while not fresh() and proc.poll() is None:
             assert time.monotonic() < deadline, "no provenance.json within 60 s"
             time.sleep(0.05)
-        written = "an earlier run" not in (out / PROVENANCE).read_text()
+        written = fresh()
         p = json.loads((out / PROVENANCE).read_text()) if written else {}
     finally:
         with contextlib.suppress(ProcessLookupError):  # it may have ended by itself
@@ -166,3 +176,19 @@ def test_worldsim_alone_writes_it_where_no_launcher_did(tmp_path: Path) -> None:
         _, err = proc.communicate(timeout=10)
     assert written, f"worldsim exited without it:\n{err.decode()[-2000:]}"
     assert p["command"] == [sys.executable, *argv[1:]]
+    assert not stale.exists(), "an earlier run's chunk was left to pass for this run's"
+
+
+def test_worldsim_alone_refuses_an_earlier_run_without_force(tmp_path: Path) -> None:
+    """By hand, worldsim owns its folder as `zenform run` does: an earlier run's
+    results are refused, named, and left as they were."""
+    f, out = _scenario(tmp_path), tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")
+    argv = [sys.executable, "-m", "worldsim", str(f), "--out", str(out), "--mode", "peer"]
+    argv += ["--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--no-multicast-scouting"]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr  # a usage error, as for any bad flag
+    assert "folder is not empty (holds metrics.json" in proc.stderr
+    assert "--force" in proc.stderr and "Traceback" not in proc.stderr
+    assert sorted(q.name for q in out.iterdir()) == ["metrics.json"]

@@ -21,6 +21,7 @@ from zenform.nodes.program import (
 )
 from zenform.nodes.world import WorldNode
 from zenform.outputs.provenance import PROVENANCE, PROVENANCE_WRITTEN_ENV, write_provenance
+from zenform.outputs.results import prepare_out
 from zenform.transport.wire import Keys
 from zenform.transport.zenoh_bus import ZenohConfig
 
@@ -31,6 +32,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="result folder")
     p.add_argument("--robots", default=None, help="robots expected, e.g. 0-14 (default all)")
     p.add_argument("--no-report", action="store_true", help="skip report.png")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="clear an earlier run's results from --out first (docker compose reuses its volume)",
+    )
 
 
 def identity(ns: argparse.Namespace) -> str:
@@ -41,6 +47,11 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)
     expected = set(parse_robots(ns.robots, sc.n_robots)) if ns.robots else None
     settings = settings_from_args(ns)
+    launched = bool(os.environ.get(PROVENANCE_WRITTEN_ENV))  # the launcher prepared --out
+    if not launched:
+        # A hand-made run owns its folder as `zenform run` does: an earlier run's
+        # record/ chunks or run.rrd must not pass for this one's.
+        prepare_out(ns.out, ns.force, scenario=ns.scenario)
     stop = stop_on_signals()
     bus = open_node_bus(ns, conf)
     viz = open_viz(ns)
@@ -56,9 +67,8 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
         run_token=ns.run_token,
     )
 
-    if not os.environ.get(PROVENANCE_WRITTEN_ENV):  # no launcher wrote it: a hand-made run
+    if not launched:  # no launcher wrote it
         try:
-            ns.out.mkdir(parents=True, exist_ok=True)
             write_provenance(ns.out, sys.orig_argv)
         except OSError as exc:  # the run does not need it
             print(f"worldsim: {ns.out / PROVENANCE} not written ({exc})", file=sys.stderr)
