@@ -308,9 +308,19 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
     # is written, rather than failing every run of the grid
     from zenform.config.scenario import load_scenario
 
+    if ns.runner == "simulate":
+        from zenform.law.simulate import reference_sensing, unmodelled_key
+
+        for key, _ in varies:  # its runs would differ only where the simulator looks
+            why = unmodelled_key(key)
+            if why is not None:
+                raise sw.SweepError(
+                    f"--vary {key}: {why}; expected --runner run, or a key it models"
+                )
+    notes: dict[str, None] = {}  # what the reference simulator leaves out, in order
     for spec in {spec.params: spec for spec in specs}.values():
         try:
-            load_scenario(ns.scenario, [*ns.overrides, *spec.overrides()])
+            sc = load_scenario(ns.scenario, [*ns.overrides, *spec.overrides()])
         except ScenarioError as exc:
             try:  # the --set alone, or the varied values?
                 load_scenario(ns.scenario, ns.overrides)
@@ -318,6 +328,10 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
                 raise sw.SweepError(str(exc)) from None
             where = ", ".join(f"{k}={sw.value_text(v)}" for k, v in spec.params)
             raise sw.SweepError(f"{exc} (in the runs with {where})") from None
+        if ns.runner == "simulate":
+            notes.update(dict.fromkeys(reference_sensing(sc)[1]))
+    for note in notes:  # said once here, not only in each run's log
+        print(f"zenform sweep: simulate: {note}", file=sys.stderr)
     sw.check_header(ns.out / sw.RESULTS, sw.columns(varies))
     _check_config(ns.out, _config(ns))
     return varies, specs

@@ -19,6 +19,7 @@ from launch.sweep import main as sweep_main
 from tests.conftest import ROOT, small_raw
 from zenform.config.scenario import apply_overrides
 from zenform.experiments import sweep as sw
+from zenform.law.simulate import unmodelled_key
 
 # --- parse_vary -------------------------------------------------------------------
 
@@ -368,6 +369,16 @@ def test_ctrl_c_stops_children_and_exits_130(tmp_path):
         (["--vary", "control.cc2=1,2"], "control.cc2: unknown key"),
         (["--vary", "control.c2=1,-2"], "expected a number > 0 (in the runs with control.c2=-2)"),
         (["--set", "control.cc2=1", "--vary", "control.c2=1,2"], "control.cc2: unknown key"),
+        # what the reference simulator (the default runner) never reads: rows
+        # that differ by their seeds alone would say the rate does not matter
+        (
+            ["--vary", "runtime.control_rate=10,20"],
+            "--vary runtime.control_rate: [runtime] is the distributed runtime's",
+        ),
+        (
+            ["--vary", "network.kinds.neighbour_pose.loss=0.1,0.2"],
+            "models only neighbour_pose delay of [network]; expected --runner run",
+        ),
     ],
 )
 def test_a_bad_key_or_value_is_refused_before_any_run_starts(tmp_path, capsys, flags, said):
@@ -382,6 +393,18 @@ def test_a_bad_key_or_value_is_refused_before_any_run_starts(tmp_path, capsys, f
     err = " ".join(capsys.readouterr().err.split())
     assert said in err, err
     assert not out.exists()  # nothing written: the corrected command runs into it
+
+
+def test_a_simulate_sweep_says_once_what_its_runs_leave_out(tmp_path, capsys):
+    f, out = _scenario(tmp_path, duration=0.5), tmp_path / "sweep"
+    args = ["--set", "runtime.control_rate=10", "--vary", "control.c2=0.4,0.5"]
+    assert _sweep(str(f), *args, "--out", str(out)) == 0
+    said = " ".join(capsys.readouterr().err.split())
+    assert said.count("simulate: [runtime] control rates and agents' own clocks") == 1, said
+    # what it models may be varied
+    assert unmodelled_key("network.kinds.neighbour_pose.delay") is None
+    assert unmodelled_key("network.delay") is None and unmodelled_key("agent.predict") is None
+    assert unmodelled_key("faults.0.t") is not None
 
 
 def test_a_smaller_grid_into_a_sweep_folder_says_what_it_leaves_out(tmp_path, capsys):

@@ -127,6 +127,25 @@ def live_desired(leader_pose: FloatArray, displacements: FloatArray) -> FloatArr
     return out
 
 
+# the [network] keys the reference simulator models: neighbour poses' fixed delay
+_MODELLED_NETWORK = {"network.delay", f"network.kinds.{LINK_KIND}.delay"}
+
+
+def unmodelled_key(key: str) -> str | None:
+    """Why the reference simulator reads nothing of scenario key `key` (a
+    --set/--vary path), or None where it does: a sweep over such a key with
+    it would give runs that differ by their seeds alone."""
+    if key.startswith("runtime."):
+        return (
+            "[runtime] is the distributed runtime's (the law runs every step, on the run's clock)"
+        )
+    if key == "faults" or key.startswith("faults."):
+        return "the reference simulator does not carry out [[faults]]"
+    if key.startswith("network.") and key not in _MODELLED_NETWORK:
+        return f"the reference simulator models only {LINK_KIND} delay of [network]"
+    return None
+
+
 def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]:
     """How the reference simulator hears neighbours: None (as the paper, every
     pose current) unless the scenario delays neighbour poses or sets [agent]
@@ -145,6 +164,14 @@ def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]
     if sc.faults:
         kinds = ", ".join(sorted({f.kind for f in sc.faults}))
         notes.append(f"[[faults]] ({kinds}) are not modelled: zenform run carries them out")
+    rt = sc.runtime
+    if rt.control_rate is not None or rt.agents:
+        # the law runs at every physics step on the run's clock here; the agents'
+        # rates and clocks are the distributed runtime's (zenform/config/runtime.py)
+        notes.append(
+            "[runtime] control rates and agents' own clocks are not modelled "
+            "(the law runs every step, on the run's clock): zenform run carries them out"
+        )
     delay = max(0, math.ceil(pose.delay / sc.dt - LOCKSTEP_EPS))
     a = sc.agent
     if delay == 0 and a.is_paper:
