@@ -20,7 +20,12 @@ def add_simulate_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="clear a non-empty --out folder first (refused without it: stale results)",
     )
-    p.add_argument("--log-every", type=int, default=1, help="record every k-th step")
+    p.add_argument(
+        "--log-every",
+        type=int,
+        default=1,
+        help="record every k-th step (the metrics are then those of the samples kept)",
+    )
     p.add_argument(
         "--pairs", choices=["auto", "dense", "verlet"], default="auto", help="APF pair finder"
     )

@@ -211,6 +211,32 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid
 
 
+def test_a_lockstep_run_s_injected_delay_shows_in_its_pose_ages_and_report(tmp_path: Path) -> None:
+    """Its wall-clock ages said only how fast the run went (4.1 ms at p50, p99
+    and max under a 0.2 s delay): the simulation-time ones say the delay."""
+    import json
+
+    from zenform.config.settings import RunSettings
+    from zenform.nodes.inproc import run_inproc
+    from zenform.outputs.histogram import bin_edges
+    from zenform.outputs.report import LOCKSTEP_AGE_TITLE, build_figure
+    from zenform.outputs.results import read_latency
+
+    raw = small_raw(n=3, duration=1.0, dt=0.02)
+    raw["network"] = {"kinds": {"neighbour_pose": {"delay": 0.2}}}
+    sc = parse_scenario(raw)
+    run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    lower, upper, count = bin_edges(lat["distributions"]["pose_age_sim_ms"])
+    # every pose used is 10 steps old; the first 10 steps had none yet
+    assert count.sum() > 0 and lower[0] <= 200.0 <= upper[-1] and upper[-1] < 200.0 * 1.02
+    assert lat["pose_age_sim_ms_p99_max_over_agents"] == pytest.approx(200.0, rel=0.02)
+    fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
+    assert fig.axes[13].get_title(loc="left") == LOCKSTEP_AGE_TITLE
+    assert "simulation time" in fig.axes[13].get_xlabel()
+    assert "ms of sim time]: 200" in fig.axes[14].texts[0].get_text()
+
+
 def test_latency_ticks_are_plain_numbers_that_do_not_overlap() -> None:
     """The distribution panels' log axes over one or two decades (the usual
     sense→act span) and over five: labels as plain numbers, none overlapping

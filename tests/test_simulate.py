@@ -21,6 +21,17 @@ def test_free_formation_converges():
     assert np.abs(dth).max() < 0.05
 
 
+def test_duration_is_the_run_s_in_whole_steps_at_any_sample_rate():
+    """It was t[-1] + dt: 2.91 s for a 3 s run sampled every 10th step, and a
+    float residue (3.0000000000000004) at every step."""
+    sc = parse_scenario(small_raw(n=2, duration=3.0, dt=0.01))
+    for k in (1, 10, 7):
+        assert compute_metrics(simulate(sc, log_every=k), sc)["duration_s"] == 3.0, k
+    cut = simulate(sc)  # an interrupted run: through the step after its last sample
+    part = Trajectory(**{f: getattr(cut, f)[:150] for f in Trajectory.__dataclass_fields__})
+    assert compute_metrics(part, sc)["duration_s"] == 1.5
+
+
 def test_a_run_that_ends_before_it_settles_has_no_settle_time_and_nothing_after():
     """Its last sample would otherwise pass for a settle time, and a rate over
     the one step after it for a pose rate (400 Hz from robots sending 100)."""

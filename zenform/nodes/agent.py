@@ -882,7 +882,7 @@ class AgentNode:
         ids = tuple(sorted(heard if law is None else law))
         radii, obstacles = self._pairs(ids)
         bodies: list[Body1] = []
-        oldest = 0.0
+        oldest = oldest_sim = 0.0
         for j, (r, R) in zip(ids, radii, strict=True):
             if law is not None:
                 bodies.append((*law[j], r, R))
@@ -892,6 +892,7 @@ class AgentNode:
             if law is None:
                 bodies.append((*self._neighbour_xy(j, p, t_run), r, R))
             self.stats.pose_age_sim.add(t - p.t)
+            oldest_sim = max(oldest_sim, t - p.t)
             if p.t_wall is not None:
                 age = now + self.offset.offset - p.t_wall  # both on worldsim's clock
                 self.stats.pose_age_wall.add(age)
@@ -940,6 +941,7 @@ class AgentNode:
                     "e_theta": out.e_theta,
                     "neighbours": len(ids),
                     "pose_age_ms": 1e3 * oldest,
+                    "pose_age_sim_ms": 1e3 * oldest_sim,
                     "poses_sent": self.stats.poses_sent,
                 },
             )

@@ -60,6 +60,17 @@ def _entries(inside: np.ndarray) -> int:
     return int(np.count_nonzero(inside & ~prev))
 
 
+def _duration(t: FloatArray, dt: float, n_steps: int) -> float:
+    """The simulated time a trajectory covers: through the step after its last
+    sample, in whole steps (no float residue), one sample step apart when it
+    was recorded every k-th step (`--log-every`), and never past the run's end."""
+    if not t.size:
+        return 0.0
+    last = round(float(t[-1]) / dt)
+    stride = max(1, round(float(t[1] - t[0]) / dt)) if t.size > 1 else 1
+    return min(last + stride, n_steps) * dt
+
+
 def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
     """Metrics of a run (README, "The paper's Section 5").
 
@@ -72,7 +83,7 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
     """
     n = sc.n_robots
     out: dict[str, Any] = {"samples": int(tr.t.shape[0]), "robots": n, "obstacles": sc.n_obstacles}
-    out["duration_s"] = float(tr.t[-1] + sc.dt) if tr.t.size else 0.0
+    out["duration_s"] = _duration(tr.t, sc.dt, sc.n_steps)
     collisions = contacts = 0
     min_rr = min_ro = float("inf")
     if n > 1 and tr.t.size:

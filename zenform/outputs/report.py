@@ -61,6 +61,9 @@ LATENCY_TITLES = (
     "l) Sense→act latency (worldsim's clock)",
     "m) Pose age of the oldest neighbour (on worldsim's clock)",
 )
+# panel m of a lockstep run: its delays are whole steps of simulation time, and
+# its wall clock says only how fast the run went (latency.json's pose_age_sim_ms)
+LOCKSTEP_AGE_TITLE = "m) Pose age of the oldest neighbour (simulation time)"
 
 INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
 LATENCY_INFO_LABEL = "latency info"
@@ -435,23 +438,44 @@ def _panel_distribution(ax: Axes, title: str, bins: Any, xlabel: str) -> None:
     ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
 
 
+def _lockstep(lat: Mapping[str, Any]) -> bool:
+    """A lockstep run whose latency.json has simulation-time pose ages (those of
+    earlier versions have only wall-clock ones, drawn as before)."""
+    dist = lat.get("distributions")
+    return lat.get("mode") == "lockstep" and isinstance(dist, Mapping) and "pose_age_sim_ms" in dist
+
+
 def _panel_latency_info(ax: Axes, lat: Mapping[str, Any]) -> None:
     ax.set_label(LATENCY_INFO_LABEL)
     ax.axis("off")
+    if _lockstep(lat):
+        age = "pose age p99, max over agents [ms of sim time]: "
+        age += _fmt(lat.get("pose_age_sim_ms_p99_max_over_agents"))
+        about = [
+            "Pose ages: the agent's step time minus the pose's",
+            "stamp, in simulation time (an injected delay shows",
+            "here; wall-clock ages: latency.json pose_age_ms).",
+        ]
+    else:
+        age = "pose age p99, max over agents [ms]: "
+        age += _fmt(lat.get("pose_age_ms_p99_max_over_agents"))
+        about = [
+            "Pose ages: an agent's wall clock minus the sender's",
+            "stamp, both corrected to worldsim's clock by offsets",
+            "measured at the start (latency.json agents.<i>.clock).",
+        ]
     lines = [f"mode: {lat.get('mode')}, speed: {_fmt(lat.get('speed'))}", ""]
     for key, name in (("sense_act_ms", "sense→act [ms]"),):
         q = lat.get(key) or {}
         lines.append(f"{name}: p50 {_fmt(q.get('p50'))}, p99 {_fmt(q.get('p99'))}, "
                      f"max {_fmt(q.get('max'))}")  # fmt: skip
     lines += [
-        f"pose age p99, max over agents [ms]: {_fmt(lat.get('pose_age_ms_p99_max_over_agents'))}",
+        age,
         f"missed deadlines: {_fmt(lat.get('missed_deadlines_total'))}",
         f"step timeouts: {_fmt(lat.get('step_timeouts'))}",
         f"in range, unheard: {_fmt(lat.get('in_range_unheard_total'))}",
         "",
-        "Pose ages: an agent's wall clock minus the sender's",
-        "stamp, both corrected to worldsim's clock by offsets",
-        "measured at the start (latency.json agents.<i>.clock).",
+        *about,
     ]
     # at the bottom of its cell: a long metrics list above may reach into the row
     ax.text(0.0, 0.0, "\n".join(lines), va="bottom", ha="left", family="monospace", fontsize=9,
@@ -595,8 +619,19 @@ class Report:
             if want(12):
                 _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
             if want(13):
-                xlabel = "ms (on worldsim's clock)"
-                _panel_distribution(axes[13], LATENCY_TITLES[1], dist.get("pose_age_ms"), xlabel)
+                if _lockstep(latency):
+                    title, key, xlabel = (
+                        LOCKSTEP_AGE_TITLE,
+                        "pose_age_sim_ms",
+                        "ms of simulation time",
+                    )
+                else:
+                    title, key, xlabel = (
+                        LATENCY_TITLES[1],
+                        "pose_age_ms",
+                        "ms (on worldsim's clock)",
+                    )
+                _panel_distribution(axes[13], title, dist.get(key), xlabel)
             if want(14):
                 _panel_latency_info(axes[14], latency)
         return self.fig

@@ -31,6 +31,9 @@ class Latency:
         self.sense_act_robot = [Histogram() for _ in range(n)]
         # the oldest neighbour pose of each telemetry sample (20 Hz of sim time)
         self.pose_age = Histogram()
+        # the same poses' age in simulation time: in lockstep an injected delay
+        # is whole steps of it, while the wall clock says only how fast the run went
+        self.pose_age_sim = Histogram()
         # each robot's poses sent so far, as its telemetry said: (sim time s, count)
         self.poses_sent: list[list[tuple[float, int]]] = [[] for _ in range(n)]
 
@@ -41,9 +44,10 @@ class Latency:
     def telemetry(self, values: dict[str, Any], robot: int, t: float) -> None:
         """An agent's telemetry values: its oldest neighbour's pose age (ms, raw)
         and how many poses it has sent."""
-        age = values.get("pose_age_ms")
-        if isinstance(age, int | float) and not isinstance(age, bool):
-            self.pose_age.add(1e-3 * float(age))
+        for key, hist in (("pose_age_ms", self.pose_age), ("pose_age_sim_ms", self.pose_age_sim)):
+            age = values.get(key)
+            if isinstance(age, int | float) and not isinstance(age, bool):
+                hist.add(1e-3 * float(age))
         sent = values.get("poses_sent")
         if isinstance(sent, int) and not isinstance(sent, bool) and 0 <= robot < self.n:
             self.poses_sent[robot].append((t, sent))
@@ -104,6 +108,11 @@ class Latency:
                 "summary_received": bool(s),
             }
         age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]
+        sim_p99 = [
+            a["pose_age_sim_ms"]["p99"]
+            for a in agents.values()
+            if a["pose_age_sim_ms"]["p99"] is not None
+        ]
         return {
             "mode": mode,
             "speed": speed,
@@ -118,8 +127,15 @@ class Latency:
                     "offsets (agents.<i>.clock; an offset within its error bound is 0)",
                     "sampled": "the oldest neighbour pose of each telemetry message",
                 },
+                "pose_age_sim_ms": {
+                    **self.pose_age_sim.bins(),
+                    "clock": "the run's simulation time: the agent's time minus the "
+                    "pose's stamp (in lockstep an injected delay shows here)",
+                    "sampled": "the oldest neighbour pose of each telemetry message",
+                },
             },
             "pose_age_ms_p99_max_over_agents": max(age_p99) if age_p99 else None,
+            "pose_age_sim_ms_p99_max_over_agents": max(sim_p99) if sim_p99 else None,
             "missed_deadlines_total": sum(a["missed_deadlines"] or 0 for a in agents.values()),
             # robots within R that an agent had not heard (spatial interest; 0 is exact)
             "in_range_unheard_total": sum(a["in_range_unheard"] or 0 for a in agents.values()),
