@@ -437,8 +437,24 @@ def test_obstacle_on_a_start_pose_is_a_warning() -> None:
     assert len(sc.warnings) == 1
     w = sc.warnings[0]
     assert w.startswith("robots.poses[1] = [0.0, 0.0, 0.0] is 0.4 m from obstacles[0]"), w
-    assert "0.6 m: they collide at t = 0" in w
+    # a body contact, not a collision (metrics.json counts collisions at l < r = 0.3 m)
+    assert "0.6 m: their bodies overlap at t = 0 (a body contact)" in w
     assert parse_scenario(small_raw(n=2)).warnings == ()
+
+
+def test_robots_on_each_other_at_the_start_are_a_warning() -> None:
+    """Two robots on one pose collided at t = 0 (collisions 1, commands at the
+    bases' bound) with no word of warning; one on an obstacle was warned of."""
+    from zenform.config.scenario import parse_scenario
+
+    raw = small_raw(n=3, duration=1.0)
+    del raw["robots"]["random_poses"]  # type: ignore[attr-defined]
+    raw["robots"]["poses"] = [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.65, 0.0, 0.0]]  # type: ignore[index]
+    w = parse_scenario(raw).warnings
+    assert len(w) == 2, w  # 0-1 (0.1 m) and 1-2 (0.55 m); 0-2 are 0.65 m apart
+    assert w[0].startswith("robots.poses[0] = [0.0, 0.0, 0.0] and robots.poses[1] = [0.1, 0.0")
+    assert "0.1 m apart" in w[0] and "a collision too" in w[0]
+    assert "0.55 m apart" in w[1] and "collision" not in w[1]
 
 
 def test_simulate_prints_the_obstacle_warning(tmp_path: Path) -> None:

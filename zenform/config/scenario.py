@@ -325,21 +325,50 @@ def _parse_obstacles(raw: Mapping[str, Any]) -> tuple[FloatArray, FloatArray, Fl
 def start_overlaps(
     poses: FloatArray, radius: FloatArray, obstacles: FloatArray, obstacle_radius: FloatArray
 ) -> list[str]:
-    """Warnings for obstacles on start poses: centre distance < r_robot + r_obstacle,
-    a collision at t = 0. At most 5 listed, then how many more."""
-    if not (poses.shape[0] and obstacles.shape[0]):
-        return []
-    d = np.hypot(*(poses[:, None, :2] - obstacles[None]).transpose(2, 0, 1))
-    reach = radius[:, None] + obstacle_radius[None]
-    hits = np.argwhere(d < reach)
-    out = [
-        f"robots.poses[{i}] = {poses[i].round(3).tolist()} is {d[i, j]:.3g} m from "
-        f"obstacles[{j}].position = {obstacles[j].round(3).tolist()}, less than robot "
-        f"radius + obstacle radius = {reach[i, j]:.3g} m: they collide at t = 0"
-        for i, j in hits[:5]
-    ]
-    if len(hits) > 5:
-        out.append(f"... and {len(hits) - 5} more robots on obstacles at t = 0")
+    """Warnings for start poses whose bodies overlap an obstacle's or another
+    robot's: centre distance < the two radii's sum, a body contact at t = 0
+    (metrics.json `body_contacts`), and a collision too where it is < r, the
+    collision radius `collisions` counts (zenform/outputs/metrics.py). At most
+    5 listed, then how many more."""
+    out: list[str] = []
+    hits = 0
+
+    def said(where: str, d: float, reach: float, what: str, r: float) -> None:
+        """`where` holds {d}, the distance."""
+        nonlocal hits
+        hits += 1
+        if len(out) < 5:
+            also = f"; closer than r = {r:.3g} m, a collision too" if d < r else ""
+            out.append(
+                f"{where.format(d=f'{d:.3g}')}, less than {what} = {reach:.3g} m: their "
+                f"bodies overlap at t = 0 (a body contact{also})"
+            )
+
+    def pose(i: int) -> str:
+        return f"robots.poses[{i}] = {poses[i].round(3).tolist()}"
+
+    if poses.shape[0] and obstacles.shape[0]:
+        d = np.hypot(*(poses[:, None, :2] - obstacles[None]).transpose(2, 0, 1))
+        reach = radius[:, None] + obstacle_radius[None]
+        for i, j in np.argwhere(d < reach):
+            where = f"{pose(i)} is {{d}} m from obstacles[{j}].position = "
+            where += str(obstacles[j].round(3).tolist())
+            said(where, d[i, j], reach[i, j], "robot radius + obstacle radius", obstacle_radius[j])
+    n = poses.shape[0]
+    if n > 1:
+        iu, ju = np.triu_indices(n, 1)
+        d = np.hypot(*(poses[iu, :2] - poses[ju, :2]).T)
+        for k in np.flatnonzero(d < radius[iu] + radius[ju]):
+            i, j = int(iu[k]), int(ju[k])
+            said(
+                f"{pose(i)} and {pose(j)} are {{d}} m apart",
+                d[k],
+                radius[i] + radius[j],
+                "the sum of their radii",
+                max(radius[i], radius[j]),
+            )
+    if hits > 5:
+        out.append(f"... and {hits - 5} more overlaps at t = 0")
     return out
 
 
