@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
 from pathlib import Path
 
 from zenform.config.args import add_scenario_args
@@ -122,7 +123,27 @@ def report(ns: argparse.Namespace) -> int:
             f"run_dir {fmt(str(ns.run_dir))}: no scenario.toml; expected a folder written by "
             "zenform simulate or zenform run"
         )
-    metrics = rebuild(ns.run_dir, report=not ns.no_report, warn=lambda w: warn_all([w]))
+    npz = ns.run_dir / "trajectory.npz"
+    if npz.exists():  # read once here, so that a damaged file is named as such
+        from zenform.law.simulate import Trajectory
+
+        try:
+            Trajectory.load(npz)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            again = (
+                " (delete it to rebuild from record/)" if (ns.run_dir / "record").is_dir() else ""
+            )
+            raise ScenarioError(
+                f"{fmt(str(npz))}: unreadable ({exc}); expected the arrays zenform writes{again}"
+            ) from None
+    try:
+        metrics = rebuild(ns.run_dir, report=not ns.no_report, warn=lambda w: warn_all([w]))
+    except FileNotFoundError:  # neither trajectory.npz nor a readable record/ chunk
+        raise ScenarioError(
+            f"run_dir {fmt(str(ns.run_dir))}: no trajectory.npz and no readable chunk in "
+            "record/ (a run stopped before it recorded anything?); expected a folder "
+            "holding a run's samples"
+        ) from None
     name = load_scenario(ns.run_dir / "scenario.toml").name  # read already: rebuild needed it
     console.print(metrics_table(metrics, f"{name}: {ns.run_dir}"))
     return 0

@@ -528,6 +528,21 @@ def test_report_of_a_folder_that_is_not_there_says_so(tmp_path: Path) -> None:
     _one_error_line(err, f'run_dir "{gone}": no such folder')
 
 
+def test_report_of_a_folder_without_samples_or_with_a_damaged_npz_says_so(tmp_path: Path) -> None:
+    """Both were tracebacks (FileNotFoundError from record/, or numpy's)."""
+    sc, out = _scenario(tmp_path), tmp_path / "out"
+    assert zenform(["simulate", str(sc), "--out", str(out), "--no-report"])[0] == 0
+    npz = out / "trajectory.npz"
+    npz.write_bytes(npz.read_bytes()[:100])  # cut short
+    rc, _, err = zenform(["report", str(out)])
+    assert rc == 2
+    _one_error_line(err, f'"{npz}": unreadable', "expected the arrays zenform writes")
+    npz.unlink()  # and no record/ to rebuild from (a simulate folder has none)
+    rc, _, err = zenform(["report", str(out)])
+    assert rc == 2
+    _one_error_line(err, "no trajectory.npz and no readable chunk in record/")
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_an_in_memory_run_stopped_midway_writes_its_results(tmp_path: Path, sig: int) -> None:
     """As a run of processes does: Ctrl-C, or a sweep's timeout (SIGTERM), ends
