@@ -408,6 +408,25 @@ def merge_rrd(parts: list[Path], out: Path) -> bool:
     return True
 
 
+def unused_settings(settings: RunSettings) -> list[str]:
+    """Warnings for the flags set away from their defaults that this run's mode
+    does not use: they are recorded in latency.json, so they must not pass for
+    settings that acted. (Lockstep goes as fast as its slowest node and waits
+    for every pose and command; realtime waits for nobody.)"""
+    d, said = RunSettings(), []
+    unused = {
+        "lockstep": (("speed", "a lockstep run has no speed: it goes as fast as its nodes"),
+                     ("gather", "lockstep agents wait for every pose of the step"),
+                     ("watchdog", "lockstep waits for each command (--step-timeout)")),
+        "realtime": (("step_timeout", "a realtime run waits for no step (--watchdog)"),),
+    }  # fmt: skip
+    for field, why in unused[settings.mode]:
+        value = getattr(settings, field)
+        if value != getattr(d, field):
+            said.append(f"--{field.replace('_', '-')} {value:g}: {why}; it does nothing here")
+    return said
+
+
 def run(ns: argparse.Namespace) -> int:
     from zenform.experiments.faults import fault_report
     from zenform.transport.wire import Control, Keys, encode, safe_decode, with_token
@@ -416,6 +435,7 @@ def run(ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)  # fail here, not in N children
     settings = settings_from_args(ns)  # likewise: every flag checked before a child starts
     warn_all(sc.warnings)
+    warn_all(unused_settings(settings))
     if ns.transport == "memory":
         # what only a run of processes over Zenoh does: refused, never silently ignored
         given = {

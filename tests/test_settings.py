@@ -108,3 +108,16 @@ def test_a_bad_flag_is_named_before_any_process_starts(tmp_path: Path) -> None:
         assert code == 2, out
         assert flag in out and value in out, out
         assert not (tmp_path / "r" / "logs").exists()  # nothing was started
+
+
+def test_a_setting_the_run_mode_does_not_use_is_warned_of() -> None:
+    """`--speed 3` in lockstep was recorded in latency.json and did nothing, unsaid."""
+    from launch.main import unused_settings
+
+    said = unused_settings(RunSettings(mode="lockstep", speed=3.0, gather=0.3, step_timeout=5.0))
+    assert [w.split(":")[0] for w in said] == ["--speed 3", "--gather 0.3"]
+    said = unused_settings(RunSettings(mode="realtime", speed=3.0, step_timeout=5.0))
+    assert said == [
+        "--step-timeout 5: a realtime run waits for no step (--watchdog); it does nothing here"
+    ]
+    assert unused_settings(RunSettings(mode="realtime")) == unused_settings(RunSettings()) == []
