@@ -175,3 +175,18 @@ def test_process_faults_for_real(tmp_path: Path) -> None:
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+def test_a_fault_after_the_run_s_end_is_a_warning() -> None:
+    """It never happened, and nothing said so (events.jsonl records only what did)."""
+    from zenform.config.scenario import parse_scenario
+
+    raw = small_raw(n=2, duration=3.0)
+    raw["faults"] = [
+        {"at": 100.0, "kind": "kill_agent", "robot": 1},
+        {"at": 1.0, "kind": "stop_agent", "robot": 0, "duration": 0.5},
+    ]
+    assert parse_scenario(raw).warnings == (
+        "[[faults]] kill_agent robot 1 at t=100 s: at or after the run's end "
+        "(scenario.duration = 3 s); it will not happen",
+    )

@@ -13,7 +13,7 @@ import math
 import os
 import re
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -430,8 +430,19 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
         runtime=runtime,
         agent=agent,
         sections={k: copy.deepcopy(raw[k]) for k in _EXTRA_SECTIONS if k in raw},
-        warnings=tuple(start_overlaps(poses, radius, obs, orad)),
+        warnings=(*start_overlaps(poses, radius, obs, orad), *late_faults(faults, duration)),
     )
+
+
+def late_faults(faults: Sequence[Fault], duration: float) -> list[str]:
+    """Warnings for scripted faults at or after the run's end: they never happen
+    (and no event says so, since events record only what happened)."""
+    return [
+        f"[[faults]] {f.describe()}: at or after the run's end "
+        f"(scenario.duration = {duration:g} s); it will not happen"
+        for f in faults
+        if f.at >= duration
+    ]
 
 
 _BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
