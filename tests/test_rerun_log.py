@@ -329,3 +329,23 @@ def test_trail_pieces_show_last_points() -> None:
         xs = np.unique(np.concatenate([s[:, 0] for s in shown.values()]))
         assert xs[-1] == k and np.all(np.diff(xs) == 1)
         assert min(size, k + 1) <= xs.size <= size + 2 * piece, (k, xs.size)
+
+
+@pytest.mark.parametrize("m", [3, 4])
+def test_three_or_four_obstacles_log_without_rerun_s_ambiguity_warning(
+    tmp_path: Path, m: int
+) -> None:
+    """A list of 3 or 4 packed colours reads to rerun as one RGB(A) colour too:
+    it warned in every worldsim.log of a scenario with 3 obstacles."""
+    import warnings
+
+    raw = small_raw(n=2, duration=0.2, obstacles=[[5.0 + 3 * j, 5.0] for j in range(m)])
+    sc = parse_scenario(raw)
+    log = RerunLogger(new_recording_id(), save_path=tmp_path / "o.rrd")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        log.log_static_world(sc)
+    log.close()
+    rrd = Rrd(tmp_path / "o.rrd")
+    assert len(rrd.static("/world/obstacles/body", "Points2D:colors")) == m
+    assert len(rrd.static("/world/obstacles/range", "Ellipses2D:colors")) == m

@@ -459,7 +459,7 @@ class RerunLogger:
             rr.Points2D(
                 sc.obstacles,
                 radii=sc.obstacle_radius,
-                colors=[OBSTACLE_COLOR] * m,
+                colors=np.full(m, OBSTACLE_COLOR, dtype=np.uint32),  # a list of 3 or 4 is ambiguous
                 labels=labels,
                 show_labels=False,
             ),
@@ -470,7 +470,7 @@ class RerunLogger:
             rr.Ellipses2D(
                 centers=sc.obstacles,
                 half_sizes=np.repeat(sc.obstacle_range[:, None], 2, axis=1),
-                colors=[OBSTACLE_RANGE_COLOR] * m,
+                colors=np.full(m, OBSTACLE_RANGE_COLOR, dtype=np.uint32),
                 line_radii=[LINE_WIDTH] * m,
                 labels=labels,
                 show_labels=False,
