@@ -156,3 +156,24 @@ def test_every_predict_the_parser_takes_the_schema_takes():
         raw["agent"]["publish_delta"] = 0.0  # predict = "law" needs every pose
         assert [e.message for e in VALIDATOR.iter_errors(raw)] == []
         assert parse_scenario(raw).agent.predict == predict
+
+
+@pytest.mark.parametrize(
+    ("name", "change", "said"),
+    [
+        ("seed 7.0", lambda r: _set(r, "scenario.seed", 7.0), "integers written as integers"),
+        (
+            "a radius per robot, one short",
+            lambda r: _set(r, "robots.radius", [0.3] * 3),  # _full has 4 robots
+            "radius and range lists as long as the robot count",
+        ),
+    ],
+)
+def test_what_only_the_parser_refuses_the_schema_s_description_names(name, change, said):
+    """JSON Schema cannot hold these (7.0 is an integer to it; a list's length
+    cannot follow another list's): the schema passes them, so it must say so."""
+    raw = change(_full())
+    assert not list(VALIDATOR.iter_errors(raw)), f"the schema now refuses {name}: drop it here"
+    with pytest.raises(ScenarioError):
+        parse_scenario(raw)
+    assert said in SCHEMA["description"]
