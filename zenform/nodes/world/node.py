@@ -559,7 +559,9 @@ class WorldNode:
             sent, span = a.get("poses_sent"), self.step * self.sc.dt
             a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
             lost_total += int(s.get("lost_total", 0))
-        lat["lost_total"] = lost_total
+        # realtime streams carry no guarantee of one message per step to count
+        # gaps against (README, "Latency, loss and faults"): not counted is null, not 0
+        lat["lost_total"] = lost_total if self.settings.mode == "lockstep" else None
         return lat
 
     def _finish(self, now: float) -> None:
