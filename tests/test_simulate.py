@@ -30,6 +30,8 @@ def test_duration_is_the_run_s_in_whole_steps_at_any_sample_rate():
     cut = simulate(sc)  # an interrupted run: through the step after its last sample
     part = Trajectory(**{f: getattr(cut, f)[:150] for f in Trajectory.__dataclass_fields__})
     assert compute_metrics(part, sc)["duration_s"] == 1.5
+    assert compute_metrics(part, sc)["complete"] is False
+    assert compute_metrics(cut, sc)["complete"] is True
 
 
 def test_a_run_that_ends_before_it_settles_has_no_settle_time_and_nothing_after():

@@ -84,6 +84,8 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
     n = sc.n_robots
     out: dict[str, Any] = {"samples": int(tr.t.shape[0]), "robots": n, "obstacles": sc.n_obstacles}
     out["duration_s"] = _duration(tr.t, sc.dt, sc.n_steps)
+    # false for a run stopped, killed or cut short (its record rebuilt by `report`)
+    out["complete"] = bool(tr.t.size) and out["duration_s"] >= sc.n_steps * sc.dt
     collisions = contacts = 0
     min_rr = min_ro = float("inf")
     if n > 1 and tr.t.size:
