@@ -96,6 +96,25 @@ def test_overrides():
         apply_overrides(small_raw(), ["control.c2"])
 
 
+def test_an_override_reaches_into_arrays_by_index():
+    """obstacles.1.radius failed with "obstacles is not a table": no sweep could
+    vary one obstacle, a leader segment or a start pose."""
+    raw = small_raw(n=2, obstacles=[[5.0, 5.0], [9.0, 9.0]])
+    raw["leader"]["segments"].append({"duration": 2.0, "v": 0.1, "w": 0.05})
+    del raw["robots"]["random_poses"]
+    raw["robots"]["poses"] = [[-6.0, 0.0, 0.0], [-8.0, 0.0, 0.0]]
+    sets = ["obstacles.1.radius=0.45", "leader.segments.1.v=0.2", "robots.poses.0=[-7, 1, 0]"]
+    sc = parse_scenario(apply_overrides(raw, sets))
+    assert sc.obstacle_radius.tolist() == [0.3, 0.45]
+    assert sc.poses[0].tolist() == [-7.0, 1.0, 0.0] and sc.poses[1].tolist() == [-8.0, 0.0, 0.0]
+    assert sc.leader.segments[1].v == 0.2
+    assert raw["obstacles"][1]["radius"] == 0.3  # a copy: the raw mapping is as it was
+    with pytest.raises(ScenarioError, match=r"obstacles is an array of 2; \"2\" is not an index"):
+        apply_overrides(raw, ["obstacles.2.radius=0.4"])
+    with pytest.raises(ScenarioError, match=r"expected an index 0\.\.1, e\.g\. obstacles\.0"):
+        apply_overrides(raw, ["obstacles.radius=0.4"])
+
+
 @pytest.mark.parametrize(
     ("path", "value", "message"),
     [

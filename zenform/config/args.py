@@ -22,7 +22,11 @@ def add_set_arg(p: argparse.ArgumentParser, help_text: str) -> None:
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     """The scenario file and its --set overrides (load_scenario's two arguments)."""
     p.add_argument("scenario", type=Path, help="scenario TOML file")
-    add_set_arg(p, "override a scenario value, e.g. --set control.c2=0.4 (repeatable)")
+    add_set_arg(
+        p,
+        "override a scenario value, e.g. --set control.c2=0.4, an array's element by its "
+        "index: --set obstacles.1.radius=0.4 (repeatable)",
+    )
 
 
 def seconds(text: str) -> float:

@@ -472,15 +472,38 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> dict[str, 
         if len(parts) < 2 or not all(parts):
             raise ScenarioError(f"--set {fmt(item)}: expected a dotted key like control.c2")
         node: Any = out
+        where = ""  # the key so far, for the errors
         for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ScenarioError(f"--set {fmt(item)}: {p} is not a table")
+            node = _child(node, p, where, item, create=True)
+            where = f"{where}.{p}" if where else p
+            if not isinstance(node, dict | list):
+                raise ScenarioError(f"--set {fmt(item)}: {where} is not a table")
+        last = parts[-1]
         try:
-            node[parts[-1]] = parse_value(text.strip())
+            value = parse_value(text.strip())
         except ScenarioError as exc:
             raise ScenarioError(f"--set {fmt(item)}: {exc}") from None
+        if isinstance(node, list):  # an element of an array: obstacles.1.radius, poses.0
+            _child(node, last, where, item, create=False)
+            node[int(last)] = value
+        else:
+            node[last] = value
     return out
+
+
+def _child(node: dict[str, Any] | list[Any], part: str, where: str, item: str, create: bool) -> Any:
+    """`node[part]` for an override's key: a table's key (made if `create`), or
+    an array's element by its index (obstacles.1 is the file's second [[obstacles]])."""
+    if isinstance(node, dict):
+        return node.setdefault(part, {}) if create else node[part]
+    n = len(node)
+    if not (part.isdigit() and int(part) < n):
+        expected = f"an index 0..{n - 1}" if n else "nothing: the array is empty"
+        raise ScenarioError(
+            f"--set {fmt(item)}: {where} is an array of {n}; {fmt(part)} is not an index "
+            f"of it (expected {expected}, e.g. {where}.0)"
+        )
+    return node[int(part)]
 
 
 def load_scenario(path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
