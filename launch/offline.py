@@ -100,7 +100,8 @@ def simulate(ns: argparse.Namespace) -> int:
         log = RerunLogger(new_recording_id(), save_path=ns.out / "run.rrd")
         log.log_trajectory(tr, sc)
         log.close()
-    console.print(metrics_table(metrics, f"{sc.name}: {sc.n_robots} robots, {sc.duration:g} s"))
+    robots = "1 robot" if sc.n_robots == 1 else f"{sc.n_robots} robots"
+    console.print(metrics_table(metrics, f"{sc.name}: {robots}, {sc.duration:g} s"))
     console.print(f"results in [bold]{ns.out}[/bold]")
     return 0
 
