@@ -136,3 +136,22 @@ def test_every_event_kind_is_in_the_table(runs: dict[str, Path]) -> None:
             )
             fields = set(re.findall(r"`([a-z_]+)`", row.split("|")[2]))
             assert set(e) - {"t", "wall", "kind"} == fields, (e, row)
+
+
+def test_a_sweep_folder_is_as_the_tables_say(tmp_path: Path) -> None:
+    from launch.cli import main
+    from zenform.experiments import sweep as sw
+
+    f = tmp_path / "s.toml"
+    write_scenario(parse_scenario(small_raw(n=2, duration=0.5, dt=0.05)), f)
+    out = tmp_path / "sweep"
+    args = ["sweep", str(f), "--vary", "control.c2=0.4,0.5", "--seeds", "1", "--out", str(out)]
+    assert main([*args, "--quiet"]) == 0
+    section = _section("## A sweep folder")
+    files = _names(section, stop="`results.csv`'s columns")
+    assert sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir()) == sorted(files)
+    run = next((out / sw.RUNS).iterdir())
+    assert (run / "runner.log").is_file() and (run / "metrics.json").is_file()
+    columns = _names(section[section.index("`results.csv`'s columns") :])
+    header = sw.read_header(out / sw.RESULTS)
+    assert [c for c in header if c != "control.c2"] == columns
