@@ -21,10 +21,8 @@ import tomli_w
 from tests.conftest import ROOT, small_raw
 from zenform.config.scenario import parse_scenario
 from zenform.nodes.world.view import LiveView
-from zenform.outputs.rerun_log import RerunLogger, listening
+from zenform.outputs.rerun_log import DISPLAY_VARIABLES, RerunLogger, listening
 from zenform.transport.zenoh_bus import free_tcp_port
-
-NO_DISPLAY = ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="no display: Linux's variables")
@@ -34,7 +32,7 @@ def test_a_run_whose_viewer_cannot_start_goes_on_and_writes_its_results(tmp_path
     f = tmp_path / "tiny.toml"
     f.write_text(tomli_w.dumps(small_raw(n=2, duration=1.0, dt=0.05)))
     out = tmp_path / "out"
-    env = {k: v for k, v in os.environ.items() if k not in NO_DISPLAY}  # as on a CI host
+    env = {k: v for k, v in os.environ.items() if k not in DISPLAY_VARIABLES}  # as on a CI host
     argv = [sys.executable, "-m", "launch.cli", "run", str(f), "--out", str(out), "--viewer"]
     proc = subprocess.Popen(
         [*argv, "--no-report"],
@@ -53,6 +51,9 @@ def test_a_run_whose_viewer_cannot_start_goes_on_and_writes_its_results(tmp_path
     text = said.decode()
     assert proc.returncode == 0, text[-3000:]
     assert "--viewer:" in text and "without a live view" in text, text[-3000:]
+    # said at once, not after rerun's winit error and its waits
+    assert "no display (DISPLAY, WAYLAND_DISPLAY, WAYLAND_SOCKET unset)" in text
+    assert "winit" not in text, text[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["samples"] == 20
     assert (out / "trajectory.npz").is_file() and (out / "run.rrd").is_file()

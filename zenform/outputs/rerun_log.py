@@ -41,7 +41,9 @@ Written against rerun-sdk 0.46 (`set_time(..., duration=)`, `rr.Scalars`,
 from __future__ import annotations
 
 import math
+import os
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -834,6 +836,10 @@ def listening(port: int, host: str = "127.0.0.1") -> bool:
         return s.connect_ex((host, port)) == 0
 
 
+# where a Linux GUI finds its display (X11, Wayland); none set: the viewer cannot open
+DISPLAY_VARIABLES = ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
+
+
 def spawn_viewer(port: int = DEFAULT_PORT, wait: float = 3.0) -> tuple[str | None, str]:
     """Start a rerun viewer (rerun's own detached process) listening on `port`.
 
@@ -845,6 +851,10 @@ def spawn_viewer(port: int = DEFAULT_PORT, wait: float = 3.0) -> tuple[str | Non
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if listening(port):  # one is running already: rerun's spawn would reuse it too
         return url, ""
+    if sys.platform.startswith("linux") and not any(map(os.environ.get, DISPLAY_VARIABLES)):
+        # the viewer would print winit's error and never listen: said at once,
+        # instead of after its own and our waits
+        return None, f"no display ({', '.join(DISPLAY_VARIABLES)} unset)"
     exe = rerun_executable()
     if exe is None:
         return None, "no rerun executable beside Python or on PATH"
