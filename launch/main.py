@@ -412,12 +412,12 @@ def unused_settings(settings: RunSettings) -> list[str]:
     """Warnings for the flags set away from their defaults that this run's mode
     does not use: they are recorded in latency.json, so they must not pass for
     settings that acted. (Lockstep goes as fast as its slowest node and waits
-    for every pose and command; realtime waits for nobody.)"""
+    for every pose; realtime waits for nobody. The watchdog acts in both, in
+    steps of simulation time in lockstep: zenform/nodes/world/watchdog.py.)"""
     d, said = RunSettings(), []
     unused = {
         "lockstep": (("speed", "a lockstep run has no speed: it goes as fast as its nodes"),
-                     ("gather", "lockstep agents wait for every pose of the step"),
-                     ("watchdog", "lockstep waits for each command (--step-timeout)")),
+                     ("gather", "lockstep agents wait for every pose of the step")),
         "realtime": (("step_timeout", "a realtime run waits for no step (--watchdog)"),),
     }  # fmt: skip
     for field, why in unused[settings.mode]:

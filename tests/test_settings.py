@@ -114,8 +114,9 @@ def test_a_setting_the_run_mode_does_not_use_is_warned_of() -> None:
     """`--speed 3` in lockstep was recorded in latency.json and did nothing, unsaid."""
     from launch.main import unused_settings
 
-    said = unused_settings(RunSettings(mode="lockstep", speed=3.0, gather=0.3, step_timeout=5.0))
-    assert [w.split(":")[0] for w in said] == ["--speed 3", "--gather 0.3"]
+    lockstep = RunSettings(mode="lockstep", speed=3.0, gather=0.3, step_timeout=5.0, watchdog=2.0)
+    # the watchdog acts in lockstep too, counting steps of simulation time
+    assert [w.split(":")[0] for w in unused_settings(lockstep)] == ["--speed 3", "--gather 0.3"]
     said = unused_settings(RunSettings(mode="realtime", speed=3.0, step_timeout=5.0))
     assert said == [
         "--step-timeout 5: a realtime run waits for no step (--watchdog); it does nothing here"

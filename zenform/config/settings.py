@@ -29,8 +29,9 @@ class RunSettings:
     speed: simulation seconds per wall second (realtime).
     control_rate: control rate in Hz of simulation time (--control-rate); None:
     the scenario's (see run_control_rate).
-    watchdog: wall seconds after which worldsim stops a robot whose commands
-    stopped (realtime), as a robot base does.
+    watchdog: seconds after which worldsim stops a robot whose commands
+    stopped, as a robot base does: wall seconds in realtime, seconds of
+    simulation time in lockstep (zenform/nodes/world/watchdog.py).
     step_timeout: wall seconds lockstep waits for a live agent before going on
     without it (its robot is stopped for that step).
     start_timeout: wall seconds worldsim waits for all agents to come alive.
