@@ -231,8 +231,8 @@ def test_a_lockstep_run_s_injected_delay_shows_in_its_pose_ages_and_report(tmp_p
     run_inproc(sc, RunSettings(mode="lockstep"), tmp_path)
     lat = json.loads((tmp_path / "latency.json").read_text())
     lower, upper, count = bin_edges(lat["distributions"]["pose_age_sim_ms"])
-    # every pose used is 10 steps old; the first 10 steps had none yet
-    assert count.sum() > 0 and lower[0] <= 200.0 <= upper[-1] and upper[-1] < 200.0 * 1.02
+    # every pose used is 10 steps old; the first 10 steps used none, and say no age
+    assert count.sum() > 0 and 200.0 / 1.02 < lower[0] <= 200.0 <= upper[-1] < 200.0 * 1.02
     assert lat["pose_age_sim_ms_p99_max_over_agents"] == pytest.approx(200.0, rel=0.02)
     fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
     assert fig.axes[13].get_title(loc="left") == LOCKSTEP_AGE_TITLE

@@ -882,7 +882,7 @@ class AgentNode:
         ids = tuple(sorted(heard if law is None else law))
         radii, obstacles = self._pairs(ids)
         bodies: list[Body1] = []
-        oldest = oldest_sim = 0.0
+        oldest = oldest_sim = None  # no neighbour pose used: no age to tell
         for j, (r, R) in zip(ids, radii, strict=True):
             if law is not None:
                 bodies.append((*law[j], r, R))
@@ -892,11 +892,11 @@ class AgentNode:
             if law is None:
                 bodies.append((*self._neighbour_xy(j, p, t_run), r, R))
             self.stats.pose_age_sim.add(t - p.t)
-            oldest_sim = max(oldest_sim, t - p.t)
+            oldest_sim = t - p.t if oldest_sim is None else max(oldest_sim, t - p.t)
             if p.t_wall is not None:
                 age = now + self.offset.offset - p.t_wall  # both on worldsim's clock
                 self.stats.pose_age_wall.add(age)
-                oldest = max(oldest, age)
+                oldest = age if oldest is None else max(oldest, age)
         bodies += obstacles
         own, leader = (o.x, o.y, o.theta), (ld.x, ld.y, ld.theta)
         if self._carries():
@@ -930,20 +930,20 @@ class AgentNode:
         self._send_command(step, t, now)
         # the rest of the picture is a side stream, every telemetry_every-th step
         if self.stats.computes % self.telemetry_every == 1 or self.telemetry_every == 1:
+            values: dict[str, bool | int | float] = {
+                "E_x": out.E_x,
+                "E_y": out.E_y,
+                "e_theta": out.e_theta,
+                "neighbours": len(ids),
+                "poses_sent": self.stats.poses_sent,
+            }
+            # an age only where a pose was used: a 0 would pass for a fresh pose
+            if oldest is not None:
+                values["pose_age_ms"] = 1e3 * oldest
+            if oldest_sim is not None:
+                values["pose_age_sim_ms"] = 1e3 * oldest_sim
             tel = Telemetry(
-                robot=self.i,
-                step=step,
-                t=t,
-                t_wall=now + self.offset.offset,
-                values={
-                    "E_x": out.E_x,
-                    "E_y": out.E_y,
-                    "e_theta": out.e_theta,
-                    "neighbours": len(ids),
-                    "pose_age_ms": 1e3 * oldest,
-                    "pose_age_sim_ms": 1e3 * oldest_sim,
-                    "poses_sent": self.stats.poses_sent,
-                },
+                robot=self.i, step=step, t=t, t_wall=now + self.offset.offset, values=values
             )
             self.bus.publish(self._tel_key, encode(tel))
             if self.viz is not None:
