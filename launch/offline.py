@@ -87,6 +87,7 @@ def simulate(ns: argparse.Namespace) -> int:
             pose_series=series,
             warn=lambda w: warn_all([w]),
             workers=workers,
+            log_every=ns.log_every,
         )
     finally:
         if workers is not None:

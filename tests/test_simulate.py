@@ -32,6 +32,11 @@ def test_duration_is_the_run_s_in_whole_steps_at_any_sample_rate():
     assert compute_metrics(part, sc)["duration_s"] == 1.5
     assert compute_metrics(part, sc)["complete"] is False
     assert compute_metrics(cut, sc)["complete"] is True
+    # one sample, every 10th step of a 5-step run: complete, told the step
+    short = parse_scenario(small_raw(n=2, duration=0.05, dt=0.01))
+    one = simulate(short, log_every=10)
+    assert one.t.size == 1 and compute_metrics(one, short, 10)["duration_s"] == 0.05
+    assert compute_metrics(one, short, 10)["complete"] is True
 
 
 def test_a_run_that_ends_before_it_settles_has_no_settle_time_and_nothing_after():

@@ -60,18 +60,21 @@ def _entries(inside: np.ndarray) -> int:
     return int(np.count_nonzero(inside & ~prev))
 
 
-def _duration(t: FloatArray, dt: float, n_steps: int) -> float:
+def _duration(t: FloatArray, dt: float, n_steps: int, log_every: int | None) -> float:
     """The simulated time a trajectory covers: through the step after its last
     sample, in whole steps (no float residue), one sample step apart when it
-    was recorded every k-th step (`--log-every`), and never past the run's end."""
+    was recorded every k-th step (`log_every`; None: read off its first two
+    samples, 1 for one sample), and never past the run's end."""
     if not t.size:
         return 0.0
     last = round(float(t[-1]) / dt)
-    stride = max(1, round(float(t[1] - t[0]) / dt)) if t.size > 1 else 1
+    stride = log_every
+    if stride is None:
+        stride = max(1, round(float(t[1] - t[0]) / dt)) if t.size > 1 else 1
     return min(last + stride, n_steps) * dt
 
 
-def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
+def compute_metrics(tr: Trajectory, sc: Scenario, log_every: int | None = None) -> dict[str, Any]:
     """Metrics of a run (README, "The paper's Section 5").
 
     Distances in m, times in s, velocities in m/s, rad/s.
@@ -83,7 +86,7 @@ def compute_metrics(tr: Trajectory, sc: Scenario) -> dict[str, Any]:
     """
     n = sc.n_robots
     out: dict[str, Any] = {"samples": int(tr.t.shape[0]), "robots": n, "obstacles": sc.n_obstacles}
-    out["duration_s"] = _duration(tr.t, sc.dt, sc.n_steps)
+    out["duration_s"] = _duration(tr.t, sc.dt, sc.n_steps, log_every)
     # false for a run stopped, killed or cut short (its record rebuilt by `report`)
     out["complete"] = bool(tr.t.size) and out["duration_s"] >= sc.n_steps * sc.dt
     collisions = contacts = 0

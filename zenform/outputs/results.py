@@ -151,6 +151,7 @@ def write_results(
     warn: Callable[[str], None] = print,
     pose_series: PoseSeries | None = None,
     workers: ReportWorkers | None = None,
+    log_every: int | None = None,
 ) -> dict[str, Any]:
     """Write the result folder; returns the metrics written. A latency.json
     already there (a distributed run) adds its panels to report.png.
@@ -182,7 +183,7 @@ def write_results(
     if workers is None:
         save()  # beside the metrics and the report
     try:
-        metrics = compute_metrics(tr, sc)
+        metrics = compute_metrics(tr, sc, log_every)  # the samples' step, where known
         if extra_metrics:
             metrics.update(extra_metrics)
         if pose_series is not None:
