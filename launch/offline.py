@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import zipfile
+import zlib
 from pathlib import Path
 
 from zenform.config.args import add_scenario_args
@@ -125,13 +126,17 @@ def report(ns: argparse.Namespace) -> int:
             f"run_dir {fmt(str(ns.run_dir))}: no scenario.toml; expected a folder written by "
             "zenform simulate or zenform run"
         )
+    from zenform.outputs.recording import NoRecordError
+
     npz = ns.run_dir / "trajectory.npz"
-    if npz.exists():  # read once here, so that a damaged file is named as such
+    if npz.exists():  # read here first, so that a damaged file is named as such
         from zenform.law.simulate import Trajectory
 
+        # what numpy's and zipfile's readers raise for a cut or garbled file
+        damaged = (OSError, ValueError, KeyError, EOFError, NotImplementedError, zlib.error)
         try:
             Trajectory.load(npz)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        except (*damaged, zipfile.BadZipFile) as exc:
             again = (
                 " (delete it to rebuild from record/)" if (ns.run_dir / "record").is_dir() else ""
             )
@@ -140,7 +145,7 @@ def report(ns: argparse.Namespace) -> int:
             ) from None
     try:
         metrics = rebuild(ns.run_dir, report=not ns.no_report, warn=lambda w: warn_all([w]))
-    except FileNotFoundError:  # neither trajectory.npz nor a readable record/ chunk
+    except NoRecordError:  # neither trajectory.npz nor a readable record/ chunk
         raise ScenarioError(
             f"run_dir {fmt(str(ns.run_dir))}: no trajectory.npz and no readable chunk in "
             "record/ (a run stopped before it recorded anything?); expected a folder "

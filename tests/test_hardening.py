@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tomli_w
 
@@ -541,6 +542,38 @@ def test_report_of_a_folder_without_samples_or_with_a_damaged_npz_says_so(tmp_pa
     rc, _, err = zenform(["report", str(out)])
     assert rc == 2
     _one_error_line(err, "no trajectory.npz and no readable chunk in record/")
+
+
+def test_report_of_garbled_files_is_an_error_line_or_a_rebuild_never_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Bytes overwritten at random in trajectory.npz, and in record/'s chunks (a
+    disk's damage, a copy cut short): numpy's and zipfile's readers then raise
+    zlib.error and NotImplementedError as well as the usual few."""
+    from launch.cli import main
+
+    sc, out = _scenario(tmp_path, duration=1.0), tmp_path / "run"
+    argv = ["run", str(sc), "--out", str(out), "--transport", "memory", "--quiet"]
+    assert main([*argv, "--no-rerun", "--no-report"]) == 0
+    npz, chunks = out / "trajectory.npz", sorted((out / "record").glob("chunk-*.npz"))
+    good = {f: f.read_bytes() for f in (npz, *chunks)}
+    rng = np.random.default_rng(2019)
+    for trial in range(40):
+        for f, data in good.items():
+            f.write_bytes(data)
+        target = npz if trial % 2 else chunks[0]
+        data = bytearray(good[target])
+        for at in rng.integers(0, len(data), size=int(rng.integers(1, 8))):
+            data[int(at)] = int(rng.integers(0, 256))
+        target.write_bytes(bytes(data))
+        if target is not npz:
+            npz.unlink()  # a killed run's folder: rebuilt from record/
+        rc = main(["report", str(out), "--no-report"])
+        err = capsys.readouterr().err
+        assert rc in (0, 2), (trial, err)
+        assert "Traceback" not in err, (trial, err)
+        if rc == 2:
+            assert err.count("error:") == 1, (trial, err)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

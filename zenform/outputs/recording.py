@@ -13,6 +13,7 @@ import json
 import os
 import time
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -114,6 +115,10 @@ class RecordGap:
         return f"record: {', '.join(self.chunks)} unreadable: {n} samples missing{span}"
 
 
+class NoRecordError(FileNotFoundError):
+    """A folder with no readable chunk in record/: nothing to rebuild a run from."""
+
+
 def read_record(out: str | Path) -> tuple[Trajectory, list[RecordGap]]:
     """Stitch the chunks of DIR/record into a Trajectory; returns it and the gaps
     the unreadable chunks leave (none for a clean run)."""
@@ -125,11 +130,12 @@ def read_record(out: str | Path) -> tuple[Trajectory, list[RecordGap]]:
             if part["t"].ndim != 1 or part["t"].size == 0:
                 raise ValueError("no samples")
             items.append((f.name, part))
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        except (OSError, ValueError, KeyError, EOFError, NotImplementedError, zlib.error,
+                zipfile.BadZipFile):  # fmt: skip
             items.append((f.name, None))  # e.g. cut short: a truncated zip
     parts = [p for _, p in items if p is not None]
     if not parts:
-        raise FileNotFoundError(f"{out}: no readable recorded chunks in record/")
+        raise NoRecordError(f"{out}: no readable recorded chunks in record/")
     tr = Trajectory(**{k: np.concatenate([p[k] for p in parts]) for k in Trajectory.FIELDS})
     return tr, _gaps(items)
 
