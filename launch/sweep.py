@@ -301,8 +301,8 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
     for o in specs[0].overrides():  # the vary keys must fit the file's tables
         try:
             apply_overrides(raw, [o])
-        except ScenarioError as exc:
-            raise sw.SweepError(str(exc)) from None
+        except ScenarioError as exc:  # said of the flag the key came from
+            raise sw.SweepError(str(exc).replace("--set ", "--vary ", 1)) from None
     # every combination parsed here, once (seeds change only scenario.seed): an
     # unknown key or a bad value is refused before any run starts or sweep.json
     # is written, rather than failing every run of the grid

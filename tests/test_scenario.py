@@ -113,6 +113,11 @@ def test_an_override_reaches_into_arrays_by_index():
         apply_overrides(raw, ["obstacles.2.radius=0.4"])
     with pytest.raises(ScenarioError, match=r"expected an index 0\.\.1, e\.g\. obstacles\.0"):
         apply_overrides(raw, ["obstacles.radius=0.4"])
+    for bad in ("obstacles.-1.radius=0.4", "obstacles.\u00b2.radius=0.4"):  # "²" is a digit
+        with pytest.raises(ScenarioError, match="is not an index of it"):
+            apply_overrides(raw, [bad])
+    with pytest.raises(ScenarioError, match=r"expected none: the array is empty\)"):
+        apply_overrides({**raw, "obstacles": []}, ["obstacles.0.radius=0.4"])
 
 
 @pytest.mark.parametrize(

@@ -369,6 +369,7 @@ def test_ctrl_c_stops_children_and_exits_130(tmp_path):
         (["--vary", "control.cc2=1,2"], "control.cc2: unknown key"),
         (["--vary", "control.c2=1,-2"], "expected a number > 0 (in the runs with control.c2=-2)"),
         (["--set", "control.cc2=1", "--vary", "control.c2=1,2"], "control.cc2: unknown key"),
+        (["--vary", "obstacles.5.radius=0.3,0.4"], '--vary "obstacles.5.radius=0.3": obstacles'),
         # what the reference simulator (the default runner) never reads: rows
         # that differ by their seeds alone would say the rate does not matter
         (

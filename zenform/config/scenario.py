@@ -497,11 +497,11 @@ def _child(node: dict[str, Any] | list[Any], part: str, where: str, item: str, c
     if isinstance(node, dict):
         return node.setdefault(part, {}) if create else node[part]
     n = len(node)
-    if not (part.isdigit() and int(part) < n):
-        expected = f"an index 0..{n - 1}" if n else "nothing: the array is empty"
+    if not (part.isascii() and part.isdigit() and int(part) < n):  # no "²", no "-1"
+        expected = f"an index 0..{n - 1}, e.g. {where}.0" if n else "none: the array is empty"
         raise ScenarioError(
             f"--set {fmt(item)}: {where} is an array of {n}; {fmt(part)} is not an index "
-            f"of it (expected {expected}, e.g. {where}.0)"
+            f"of it (expected {expected})"
         )
     return node[int(part)]
 
