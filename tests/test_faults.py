@@ -185,8 +185,15 @@ def test_a_fault_after_the_run_s_end_is_a_warning() -> None:
     raw["faults"] = [
         {"at": 100.0, "kind": "kill_agent", "robot": 1},
         {"at": 1.0, "kind": "stop_agent", "robot": 0, "duration": 0.5},
+        # after the last step (t = 2.95 s at dt 0.05) but before the end: never begins
+        {"at": 2.97, "kind": "partition", "robots": [0], "duration": 0.5},
+        {"at": 2.95, "kind": "cut_pose_feed", "robot": 1, "duration": 0.5},  # the last step
     ]
-    assert parse_scenario(raw).warnings == (
-        "[[faults]] kill_agent robot 1 at t=100 s: at or after the run's end "
-        "(scenario.duration = 3 s); it will not happen",
-    )
+    raw["scenario"]["dt"] = 0.05
+    said = parse_scenario(raw).warnings
+    assert said == (
+        "[[faults]] partition robots [0] for 0.5 s at t=2.97 s: at or after the run's last "
+        "step (t = 2.95 s); it will not happen",
+        "[[faults]] kill_agent robot 1 at t=100 s: at or after the run's last step "
+        "(t = 2.95 s); it will not happen",
+    ), said

@@ -430,18 +430,22 @@ def parse_scenario(raw: Mapping[str, Any]) -> Scenario:
         runtime=runtime,
         agent=agent,
         sections={k: copy.deepcopy(raw[k]) for k in _EXTRA_SECTIONS if k in raw},
-        warnings=(*start_overlaps(poses, radius, obs, orad), *late_faults(faults, duration)),
+        warnings=(
+            *start_overlaps(poses, radius, obs, orad),
+            *late_faults(faults, dt, round(duration / dt)),
+        ),
     )
 
 
-def late_faults(faults: Sequence[Fault], duration: float) -> list[str]:
-    """Warnings for scripted faults at or after the run's end: they never happen
-    (and no event says so, since events record only what happened)."""
+def late_faults(faults: Sequence[Fault], dt: float, n_steps: int) -> list[str]:
+    """Warnings for scripted faults at or after the run's last step: they never
+    happen (and no event says so, since events record only what happened). A
+    fault begins at the step ceil(at/dt) (zenform/nodes/world/events.py)."""
     return [
-        f"[[faults]] {f.describe()}: at or after the run's end "
-        f"(scenario.duration = {duration:g} s); it will not happen"
+        f"[[faults]] {f.describe()}: at or after the run's last step "
+        f"(t = {(n_steps - 1) * dt:g} s); it will not happen"
         for f in faults
-        if f.at >= duration
+        if max(0, math.ceil(f.at / dt - 1e-9)) >= n_steps
     ]
 
 
