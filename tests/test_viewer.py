@@ -52,7 +52,7 @@ def test_a_run_whose_viewer_cannot_start_goes_on_and_writes_its_results(tmp_path
     assert proc.returncode == 0, text[-3000:]
     assert "--viewer:" in text and "without a live view" in text, text[-3000:]
     # said at once, not after rerun's winit error and its waits
-    assert "no display (DISPLAY, WAYLAND_DISPLAY, WAYLAND_SOCKET unset)" in text
+    assert "no display (DISPLAY, WAYLAND_DISPLAY, WAYLAND_SOCKET unset or empty)" in text
     assert "winit" not in text, text[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["samples"] == 20

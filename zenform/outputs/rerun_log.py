@@ -854,7 +854,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, wait: float = 3.0) -> tuple[str | Non
     if sys.platform.startswith("linux") and not any(map(os.environ.get, DISPLAY_VARIABLES)):
         # the viewer would print winit's error and never listen: said at once,
         # instead of after its own and our waits
-        return None, f"no display ({', '.join(DISPLAY_VARIABLES)} unset)"
+        return None, f"no display ({', '.join(DISPLAY_VARIABLES)} unset or empty)"
     exe = rerun_executable()
     if exe is None:
         return None, "no rerun executable beside Python or on PATH"

@@ -546,22 +546,24 @@ class WorldNode:
         b = self.physics.bounds
         lat["command_bounds"] = {"v_max": b.v_max, "w_max": b.w_max}
         lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
+        # realtime streams carry no guarantee of one message per step to count
+        # gaps against (README, "Latency, loss and faults"): not counted is null, not 0
+        counted = self.settings.mode == "lockstep"
         lat["worldsim_lost"] = {
             "per_kind": self.gaps.per_kind(),
             "per_link": {f"{kind}:{j}->world": n for (kind, j), n in self.gaps.lost.items()},
-        }
+        } if counted else None  # fmt: skip
         lost_total = self.gaps.total()
         for i, a in lat["agents"].items():
             s = self.summaries.get(int(i), {})
-            a["lost"] = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
+            lost = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
+            a["lost"] = lost if counted else None
             a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
             # poses per second of simulation, over the run (docs/reckoning.md)
             sent, span = a.get("poses_sent"), self.step * self.sc.dt
             a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
             lost_total += int(s.get("lost_total", 0))
-        # realtime streams carry no guarantee of one message per step to count
-        # gaps against (README, "Latency, loss and faults"): not counted is null, not 0
-        lat["lost_total"] = lost_total if self.settings.mode == "lockstep" else None
+        lat["lost_total"] = lost_total if counted else None
         return lat
 
     def _finish(self, now: float) -> None:
