@@ -309,7 +309,7 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
     from zenform.config.scenario import load_scenario
 
     if ns.runner == "simulate":
-        from zenform.law.simulate import reference_sensing, unmodelled_key
+        from zenform.law.simulate import unmodelled, unmodelled_key
 
         for key, _ in varies:  # its runs would differ only where the simulator looks
             why = unmodelled_key(key)
@@ -329,7 +329,7 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
             where = ", ".join(f"{k}={sw.value_text(v)}" for k, v in spec.params)
             raise sw.SweepError(f"{exc} (in the runs with {where})") from None
         if ns.runner == "simulate":
-            notes.update(dict.fromkeys(reference_sensing(sc)[1]))
+            notes.update(dict.fromkeys(unmodelled(sc)))
     for note in notes:  # said once here, not only in each run's log
         print(f"zenform sweep: simulate: {note}", file=sys.stderr)
     sw.check_header(ns.out / sw.RESULTS, sw.columns(varies))

@@ -152,6 +152,28 @@ def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]
     options; plus what of [network] it does not model (said, never ignored
     silently). It models one uniform, fixed neighbour-pose delay, rounded up
     to whole steps as lockstep runs do (docs/reckoning.md)."""
+    notes = unmodelled(sc)
+    pose = sc.network.params(LINK_KIND, None, None)
+    delay = max(0, math.ceil(pose.delay / sc.dt - LOCKSTEP_EPS))
+    a = sc.agent
+    if delay == 0 and a.is_paper:
+        return None, notes
+    sensing = ReferenceSensing(
+        sc.n_robots,
+        sc.dt,
+        delay,
+        predict=a.dead_reckoning,
+        publish_delta=a.publish_delta,
+        heartbeat=a.heartbeat,
+        publish_near=a.publish_near,
+        reach=float(np.max(sc.range)),
+        law=law_model(sc) if a.law else None,
+    )
+    return sensing, notes
+
+
+def unmodelled(sc: Scenario) -> list[str]:
+    """What of the scenario the reference simulator does not model, one note each."""
     net, notes = sc.network, []
     pose = net.params(LINK_KIND, None, None)
     if net.robots or net.robot_kinds or net.links:
@@ -172,22 +194,7 @@ def reference_sensing(sc: Scenario) -> tuple[ReferenceSensing | None, list[str]]
             "[runtime] control rates and agents' own clocks are not modelled "
             "(the law runs every step, on the run's clock): zenform run carries them out"
         )
-    delay = max(0, math.ceil(pose.delay / sc.dt - LOCKSTEP_EPS))
-    a = sc.agent
-    if delay == 0 and a.is_paper:
-        return None, notes
-    sensing = ReferenceSensing(
-        sc.n_robots,
-        sc.dt,
-        delay,
-        predict=a.dead_reckoning,
-        publish_delta=a.publish_delta,
-        heartbeat=a.heartbeat,
-        publish_near=a.publish_near,
-        reach=float(np.max(sc.range)),
-        law=law_model(sc) if a.law else None,
-    )
-    return sensing, notes
+    return notes
 
 
 def law_model(sc: Scenario) -> LawModel:
