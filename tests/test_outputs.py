@@ -238,6 +238,8 @@ def test_a_lockstep_run_s_injected_delay_shows_in_its_pose_ages_and_report(tmp_p
     fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
     assert fig.axes[13].get_title(loc="left") == LOCKSTEP_AGE_TITLE
     assert "simulation time" in fig.axes[13].get_xlabel()
+    lo, hi = fig.axes[13].get_xlim()  # one bin: a spike within a decade, not a block
+    assert lo < 200.0 < hi and hi / lo == pytest.approx(10.0) and fig.axes[13].collections
     assert "ms of sim time]: 200" in fig.axes[14].texts[0].get_text()
 
 

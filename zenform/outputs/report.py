@@ -428,6 +428,14 @@ def _panel_distribution(ax: Axes, title: str, bins: Any, xlabel: str) -> None:
     edges = upper[0] / ratio * ratio ** (width * np.arange(dense.size + 1, dtype=np.float64))
     ax.stairs(dense / count.sum(), edges, fill=True, alpha=0.4, color="tab:blue")
     ax.set_xscale("log")
+    lo, hi = float(edges[0]), float(edges[-1])
+    if hi < 10.0 * lo:
+        # a narrow distribution (a lockstep run's fixed delay is one bin) shown
+        # within a decade, as a spike rather than a block filling the panel
+        mid = math.sqrt(lo * hi)
+        ax.set_xlim(mid / math.sqrt(10.0), mid * math.sqrt(10.0))
+        centres = np.sqrt(edges[:-1] * edges[1:])
+        ax.vlines(centres, 0.0, dense / count.sum(), color="tab:blue", lw=4, alpha=0.6)
     # ticks as plain numbers (2, 30, 1e−03): the default's 2×10⁰, 3×10⁰, ...
     # on a span of one or two decades (the usual latencies) overlapped
     ax.xaxis.set_major_formatter(LogFormatter(labelOnlyBase=False))
