@@ -7,13 +7,14 @@ thread (a launcher, a test worker) without a display.
 Layout (4 rows × 3 columns, row-major as in the paper): a b c / d e f /
 g h i / j k and a text cell with the scenario and the run's metrics. A
 distributed run (its latency.json given) adds a fifth row: l) sense→act
-latency, m) pose ages (on worldsim's clock) and their figures.
+latency, m) pose ages (on worldsim's clock; in lockstep, simulation time) and their figures.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Container, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,44 @@ LATENCY_TITLES = (
 # panel m of a lockstep run: its delays are whole steps of simulation time, and
 # its wall clock says only how fast the run went (latency.json's pose_age_sim_ms)
 LOCKSTEP_AGE_TITLE = "m) Pose age of the oldest neighbour (simulation time)"
+
+
+@dataclass(frozen=True)
+class _AgeView:
+    """How panel m and the info box show pose ages: latency.json's keys, and words."""
+
+    title: str
+    bins: str  # the distribution's key
+    xlabel: str
+    p99: str  # the key of the agents' largest p99
+    unit: str
+    about: tuple[str, ...]
+
+
+_WALL_AGES = _AgeView(
+    LATENCY_TITLES[1],
+    "pose_age_ms",
+    "ms (on worldsim's clock)",
+    "pose_age_ms_p99_max_over_agents",
+    "ms",
+    (
+        "Pose ages: an agent's wall clock minus the sender's",
+        "stamp, both corrected to worldsim's clock by offsets",
+        "measured at the start (latency.json agents.<i>.clock).",
+    ),
+)
+_SIM_AGES = _AgeView(
+    LOCKSTEP_AGE_TITLE,
+    "pose_age_sim_ms",
+    "ms of simulation time",
+    "pose_age_sim_ms_p99_max_over_agents",
+    "ms of sim time",
+    (
+        "Pose ages: the agent's step time minus the pose's",
+        "stamp, in simulation time (an injected delay shows",
+        "here; wall-clock ages: latency.json pose_age_ms).",
+    ),
+)
 
 INFO_LABEL = "info"  # the label of the 12th (text) cell; the data axes carry none
 LATENCY_INFO_LABEL = "latency info"
@@ -446,32 +485,19 @@ def _panel_distribution(ax: Axes, title: str, bins: Any, xlabel: str) -> None:
     ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
 
 
-def _lockstep(lat: Mapping[str, Any]) -> bool:
-    """A lockstep run whose latency.json has simulation-time pose ages (those of
-    earlier versions have only wall-clock ones, drawn as before)."""
+def _age_view(lat: Mapping[str, Any]) -> _AgeView:
+    """Simulation-time ages for a lockstep run whose latency.json has them (those
+    of earlier versions have only wall-clock ones, drawn as before)."""
     dist = lat.get("distributions")
-    return lat.get("mode") == "lockstep" and isinstance(dist, Mapping) and "pose_age_sim_ms" in dist
+    sim = lat.get("mode") == "lockstep" and isinstance(dist, Mapping) and _SIM_AGES.bins in dist
+    return _SIM_AGES if sim else _WALL_AGES
 
 
 def _panel_latency_info(ax: Axes, lat: Mapping[str, Any]) -> None:
     ax.set_label(LATENCY_INFO_LABEL)
     ax.axis("off")
-    if _lockstep(lat):
-        age = "pose age p99, max over agents [ms of sim time]: "
-        age += _fmt(lat.get("pose_age_sim_ms_p99_max_over_agents"))
-        about = [
-            "Pose ages: the agent's step time minus the pose's",
-            "stamp, in simulation time (an injected delay shows",
-            "here; wall-clock ages: latency.json pose_age_ms).",
-        ]
-    else:
-        age = "pose age p99, max over agents [ms]: "
-        age += _fmt(lat.get("pose_age_ms_p99_max_over_agents"))
-        about = [
-            "Pose ages: an agent's wall clock minus the sender's",
-            "stamp, both corrected to worldsim's clock by offsets",
-            "measured at the start (latency.json agents.<i>.clock).",
-        ]
+    view = _age_view(lat)
+    age = f"pose age p99, max over agents [{view.unit}]: {_fmt(lat.get(view.p99))}"
     lines = [f"mode: {lat.get('mode')}, speed: {_fmt(lat.get('speed'))}", ""]
     for key, name in (("sense_act_ms", "sense→act [ms]"),):
         q = lat.get(key) or {}
@@ -483,7 +509,7 @@ def _panel_latency_info(ax: Axes, lat: Mapping[str, Any]) -> None:
         f"step timeouts: {_fmt(lat.get('step_timeouts'))}",
         f"in range, unheard: {_fmt(lat.get('in_range_unheard_total'))}",
         "",
-        *about,
+        *view.about,
     ]
     # at the bottom of its cell: a long metrics list above may reach into the row
     ax.text(0.0, 0.0, "\n".join(lines), va="bottom", ha="left", family="monospace", fontsize=9,
@@ -627,19 +653,8 @@ class Report:
             if want(12):
                 _panel_distribution(axes[12], LATENCY_TITLES[0], dist.get("sense_act_ms"), "ms")
             if want(13):
-                if _lockstep(latency):
-                    title, key, xlabel = (
-                        LOCKSTEP_AGE_TITLE,
-                        "pose_age_sim_ms",
-                        "ms of simulation time",
-                    )
-                else:
-                    title, key, xlabel = (
-                        LATENCY_TITLES[1],
-                        "pose_age_ms",
-                        "ms (on worldsim's clock)",
-                    )
-                _panel_distribution(axes[13], title, dist.get(key), xlabel)
+                view = _age_view(latency)
+                _panel_distribution(axes[13], view.title, dist.get(view.bins), view.xlabel)
             if want(14):
                 _panel_latency_info(axes[14], latency)
         return self.fig
