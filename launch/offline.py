@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import zipfile
-import zlib
 from pathlib import Path
 
 from zenform.config.args import add_scenario_args
@@ -126,17 +124,15 @@ def report(ns: argparse.Namespace) -> int:
             f"run_dir {fmt(str(ns.run_dir))}: no scenario.toml; expected a folder written by "
             "zenform simulate or zenform run"
         )
-    from zenform.outputs.recording import NoRecordError
+    from zenform.outputs.recording import UNREADABLE, NoRecordError
 
     npz = ns.run_dir / "trajectory.npz"
     if npz.exists():  # read here first, so that a damaged file is named as such
         from zenform.law.simulate import Trajectory
 
-        # what numpy's and zipfile's readers raise for a cut or garbled file
-        damaged = (OSError, ValueError, KeyError, EOFError, NotImplementedError, zlib.error)
         try:
             Trajectory.load(npz)
-        except (*damaged, zipfile.BadZipFile) as exc:
+        except UNREADABLE as exc:
             again = (
                 " (delete it to rebuild from record/)" if (ns.run_dir / "record").is_dir() else ""
             )

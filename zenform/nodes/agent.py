@@ -891,8 +891,9 @@ class AgentNode:
             p = heard[j]
             if law is None:
                 bodies.append((*self._neighbour_xy(j, p, t_run), r, R))
-            self.stats.pose_age_sim.add(t - p.t)
-            oldest_sim = t - p.t if oldest_sim is None else max(oldest_sim, t - p.t)
+            age_sim = t - p.t
+            self.stats.pose_age_sim.add(age_sim)
+            oldest_sim = age_sim if oldest_sim is None else max(oldest_sim, age_sim)
             if p.t_wall is not None:
                 age = now + self.offset.offset - p.t_wall  # both on worldsim's clock
                 self.stats.pose_age_wall.add(age)

@@ -115,6 +115,18 @@ class RecordGap:
         return f"record: {', '.join(self.chunks)} unreadable: {n} samples missing{span}"
 
 
+# what numpy's and zipfile's readers raise for a cut or garbled .npz
+UNREADABLE = (
+    OSError,
+    ValueError,
+    KeyError,
+    EOFError,
+    NotImplementedError,
+    zlib.error,
+    zipfile.BadZipFile,
+)
+
+
 class NoRecordError(FileNotFoundError):
     """A folder with no readable chunk in record/: nothing to rebuild a run from."""
 
@@ -130,8 +142,7 @@ def read_record(out: str | Path) -> tuple[Trajectory, list[RecordGap]]:
             if part["t"].ndim != 1 or part["t"].size == 0:
                 raise ValueError("no samples")
             items.append((f.name, part))
-        except (OSError, ValueError, KeyError, EOFError, NotImplementedError, zlib.error,
-                zipfile.BadZipFile):  # fmt: skip
+        except UNREADABLE:
             items.append((f.name, None))  # e.g. cut short: a truncated zip
     parts = [p for _, p in items if p is not None]
     if not parts:

@@ -107,12 +107,11 @@ class Latency:
                 },
                 "summary_received": bool(s),
             }
-        age_p99 = [a["pose_age_ms"]["p99"] for a in agents.values() if a["pose_age_ms"]["p99"]]
-        sim_p99 = [
-            a["pose_age_sim_ms"]["p99"]
-            for a in agents.values()
-            if a["pose_age_sim_ms"]["p99"] is not None
-        ]
+
+        def max_p99(key: str) -> float | None:  # over the agents that told one
+            p99 = [a[key]["p99"] for a in agents.values() if a[key]["p99"] is not None]
+            return max(p99) if p99 else None
+
         return {
             "mode": mode,
             "speed": speed,
@@ -134,8 +133,8 @@ class Latency:
                     "sampled": "the oldest neighbour pose of each telemetry message",
                 },
             },
-            "pose_age_ms_p99_max_over_agents": max(age_p99) if age_p99 else None,
-            "pose_age_sim_ms_p99_max_over_agents": max(sim_p99) if sim_p99 else None,
+            "pose_age_ms_p99_max_over_agents": max_p99("pose_age_ms"),
+            "pose_age_sim_ms_p99_max_over_agents": max_p99("pose_age_sim_ms"),
             "missed_deadlines_total": sum(a["missed_deadlines"] or 0 for a in agents.values()),
             # robots within R that an agent had not heard (spatial interest; 0 is exact)
             "in_range_unheard_total": sum(a["in_range_unheard"] or 0 for a in agents.values()),
