@@ -32,13 +32,14 @@ import time
 import tomllib
 import uuid
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from launch.proc import Child
 from zenform.config.args import add_set_arg
+from zenform.config.network import LINK_KIND
 from zenform.console import console, error, progress_bar
 from zenform.experiments import sweep as sw
 from zenform.outputs.results import RUNNER_LOG
@@ -318,6 +319,8 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
                     f"--vary {key}: {why}; expected --runner run, or a key it models"
                 )
     notes: dict[str, None] = {}  # what the reference simulator leaves out, in order
+    # the neighbour-pose delay it models, per grid point (by its params)
+    delays: dict[tuple[tuple[str, Any], ...], float] = {}
     for spec in {spec.params: spec for spec in specs}.values():
         try:
             sc = load_scenario(ns.scenario, [*ns.overrides, *spec.overrides()])
@@ -330,11 +333,31 @@ def _setup(ns: argparse.Namespace) -> tuple[list[sw.Vary], list[sw.RunSpec]]:
             raise sw.SweepError(f"{exc} (in the runs with {where})") from None
         if ns.runner == "simulate":
             notes.update(dict.fromkeys(unmodelled(sc)))
+            delays[spec.params] = sc.network.params(LINK_KIND, None, None).delay
+    for key, values in varies if ns.runner == "simulate" else ():
+        if key.startswith("network.") and len(values) > 1 and not _moves(key, delays):
+            raise sw.SweepError(
+                f"--vary {key}: no run's {LINK_KIND} delay changes with it (a more "
+                f"specific key of the scenario or --set, e.g. network.kinds.{LINK_KIND}.delay, "
+                "overrides it), and that delay is all of [network] the reference "
+                "simulator models; expected --runner run, or the key that sets it"
+            )
     for note in notes:  # said once here, not only in each run's log
         print(f"zenform sweep: simulate: {note}", file=sys.stderr)
     sw.check_header(ns.out / sw.RESULTS, sw.columns(varies))
     _check_config(ns.out, _config(ns))
     return varies, specs
+
+
+def _moves(key: str, delays: Mapping[tuple[tuple[str, Any], ...], float]) -> bool:
+    """Whether two grid points that differ in `key` alone have different
+    modelled delays (`delays`: each grid point's, by its params)."""
+    seen: dict[tuple[tuple[str, Any], ...], float] = {}
+    for params, delay in delays.items():
+        rest = tuple(p for p in params if p[0] != key)
+        if seen.setdefault(rest, delay) != delay:
+            return True
+    return False
 
 
 def main(ns: argparse.Namespace) -> int:

@@ -380,6 +380,13 @@ def test_ctrl_c_stops_children_and_exits_130(tmp_path):
             ["--vary", "network.kinds.neighbour_pose.loss=0.1,0.2"],
             "models only neighbour_pose delay of [network]; expected --runner run",
         ),
+        (  # the more specific key holds the pose delay whatever network.delay is
+            [
+                *("--set", "network.kinds.neighbour_pose.delay=0.1"),
+                *("--vary", "network.delay=0,0.2", "--vary", "control.c2=0.4,0.5"),
+            ],
+            "--vary network.delay: no run's neighbour_pose delay changes with it",
+        ),
     ],
 )
 def test_a_bad_key_or_value_is_refused_before_any_run_starts(tmp_path, capsys, flags, said):
@@ -406,6 +413,17 @@ def test_a_simulate_sweep_says_once_what_its_runs_leave_out(tmp_path, capsys):
     assert unmodelled_key("network.kinds.neighbour_pose.delay") is None
     assert unmodelled_key("network.delay") is None and unmodelled_key("agent.predict") is None
     assert unmodelled_key("faults.0.t") is not None
+
+
+def test_a_simulate_sweep_of_network_delay_runs_where_it_sets_the_pose_delay(tmp_path):
+    """Varied with the kind's own delay, network.delay moves nothing; alone, it does."""
+    f, out = _scenario(tmp_path, duration=0.5), tmp_path / "sweep"
+    assert _sweep(str(f), "--vary", "network.delay=0,0.1", "--out", str(out)) == 0
+    assert sorted(r["network.delay"] for r in sw.read_rows(out / sw.RESULTS)) == [0, 0.1]
+    both = ["--vary", "network.delay=0,0.1", "--vary", "network.kinds.neighbour_pose.delay=0,0.2"]
+    # network.delay is inert beside the kind's own: refused, nothing written
+    assert _sweep(str(f), *both, "--out", str(tmp_path / "both")) == 2
+    assert not (tmp_path / "both").exists()
 
 
 def test_a_smaller_grid_into_a_sweep_folder_says_what_it_leaves_out(tmp_path, capsys):
