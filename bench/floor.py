@@ -91,7 +91,10 @@ AGENT_SPREAD = 0.5  # ...spread over half a period, so they do not all wake at o
 LATENCY_SKIP = 0.5  # s of latencies dropped at the window's start (loops settling)
 TAIL = 0.3  # s every process runs past the window, so the parent samples it alive
 WARMUP = 2.0  # s between "everyone connected" and wall0 (declarations propagate)
-KIND_POSE, KIND_CMD, KIND_ODOM = 1, 2, 8  # the message type field, as in zenform's wire
+# the message type field: pose and command as in zenform's wire; zenform sends
+# odometry as a Pose (kind 1) on its own key, the floor tags it 8 so that the
+# lockstep agent's one subscriber tells it apart (the same size on the wire)
+KIND_POSE, KIND_CMD, KIND_ODOM = 1, 2, 8
 KIND_LEADER, KIND_CLOCK = 3, 4
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 # The Zenoh runtime zenform's node processes run with, copied because the floor
@@ -824,14 +827,18 @@ def print_table(rows: list[tuple[str, dict[str, float]]], rust_backtrace: str) -
         t.add_column(col, justify="right")
     for col in ("RSS MB agent med (max)", "poses/agent/tick", "msgs/s", "steps/s"):
         t.add_column(col, justify="right")
+
+    def ms(v: float) -> str:  # NaN: no latency measured (lockstep)
+        return "—" if math.isnan(v) else f"{v:.2f}"
+
     for case, r in rows:
         t.add_row(
             case,
             f"{r['n']:.0f}",
             f"{r['hz']:g}",
-            f"{r['p50_ms']:.2f}",
-            f"{r['p99_ms']:.2f}",
-            f"{r['max_ms']:.2f}",
+            ms(r["p50_ms"]),
+            ms(r["p99_ms"]),
+            ms(r["max_ms"]),
             f"{r['missed_pct']:.2f}",
             f"{r['cpu_total_pct']:.0f}",
             f"{r['rss_agent_mb_median']:.1f} ({r['rss_agent_mb_max']:.1f})",

@@ -250,7 +250,12 @@ def against_table(other: Path, repeat: int) -> Table:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=2000, help="steps for N = 100 and 1000")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=2000,
+        help="steps for N = 100, and 1000 with Verlet lists (dense N = 1000: 100 steps)",
+    )
     ap.add_argument("--only", choices=["command", "steps"], help="one of the two tables")
     ap.add_argument("--parts-child", nargs=2, metavar=("OUT", "JSON"), help=argparse.SUPPRESS)
     ap.add_argument(

@@ -567,7 +567,8 @@ def judge(row: Row) -> None:
 
 
 def _f(v: float | None, fmt: str = "{:.2f}") -> str:
-    return "—" if v is None else fmt.format(v)
+    # None or NaN: not measured (a floor row's misses, a lockstep floor's latency)
+    return "—" if v is None or v != v else fmt.format(v)
 
 
 def table(rows: list[Row]) -> Table:
@@ -598,7 +599,7 @@ def table(rows: list[Row]) -> Table:
             c.label + mark,
             "—" if memory else _f(r.sense_act_ms.get("p50")),  # memory: a fake clock
             "—" if memory else _f(r.sense_act_ms.get("p99")),
-            "—" if lockstep else str(r.missed),
+            "—" if lockstep else _f(r.missed, "{:d}"),
             "—" if lockstep else _f(r.missed_pct, "{:.3f}"),
             "—" if memory else _f(r.cpu_agent_median, "{:.1f}"),
             _f(r.cpu_total, "{:.0f}"),

@@ -95,7 +95,8 @@ def main() -> int:
     if args.cmd == "run":
         from agent_load import python_us_per_tick
 
-        print(f"{python_us_per_tick(args.sleep, args.neighbours, args.ticks):.0f} µs/tick")
+        us = python_us_per_tick(args.sleep, args.neighbours, [], args.ticks)
+        print(f"{us:.0f} µs/tick")
         return 0
     total, count = parts(args.raw)
     print(f"{total} samples in AgentNode.poll/tick")
