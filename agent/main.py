@@ -34,14 +34,18 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def identity(ns: argparse.Namespace) -> str:
+    """This process's identity in --secure DIR: its robot's (run_main asks
+    before main runs, so a secured agent without a robot is refused here)."""
+    if ns.robot is None and ns.secure is not None and ns.identity is None:
+        raise ValueError(
+            "--secure needs --robot (the certificates are per robot, so a secured "
+            "agent cannot claim a slot); expected --robot I, or --identity NAME"
+        )
     return f"agent-{ns.robot}"
 
 
 def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)
-    if ns.secure is not None and ns.robot is None and ns.identity is None:
-        print("agent: --secure needs --robot (the certificate is per robot)", file=sys.stderr)
-        return 2
     stop = stop_on_signals()
     bus = open_node_bus(ns, conf, ns.ready_timeout)
     robot = ns.robot

@@ -95,7 +95,7 @@ def _add_common(
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
-    _add_common(p)
+    _add_common(p, "default: with --secure, the dir's; else zenform/run-<random>")
     p.add_argument("--out", type=Path, default=Path("runs/run"), help="result folder")
     add_force_arg(p)
     add_run_settings_args(p)
@@ -222,8 +222,20 @@ def check_secure_robots(where: Path, n_secured: int, robots: list[int]) -> None:
         )
 
 
+def secure_namespace(where: Path, secured: str, namespace: str | None) -> str:
+    """The run's namespace under --secure DIR: the dir's, whose ACL is written
+    for that one (a --namespace must be it: the router would deny every other
+    key in silence, and the agents wait out their timeout)."""
+    if namespace and namespace != secured:
+        raise ScenarioError(
+            f"--namespace {fmt(namespace)}: not the namespace of --secure {fmt(str(where))}, "
+            f"{fmt(secured)} (its ACL allows no other); expected --namespace {secured}, or none"
+        )
+    return secured
+
+
 def add_agents_args(p: argparse.ArgumentParser) -> None:
-    _add_common(p, "required: the namespace of the run to join")
+    _add_common(p, "required: the namespace of the run to join; with --secure, the dir's")
     p.add_argument(
         "-e",
         "--connect",
@@ -470,17 +482,10 @@ def run(ns: argparse.Namespace) -> int:
     if ns.secure is not None:
         from zenform.transport.security import SecureLayout, secure_overrides
 
-        secure = SecureLayout.load(ns.secure)  # its ACL is written for one namespace
-        if ns.namespace and ns.namespace != secure.namespace:
-            print(
-                f"zenform run: --namespace {ns.namespace} is not the secure dir's "
-                f"{secure.namespace}",
-                file=sys.stderr,
-            )
-            return 2
+        secure = SecureLayout.load(ns.secure)
+        ns.namespace = secure_namespace(ns.secure, secure.namespace, ns.namespace)
         check_secure_robots(ns.secure, secure.n_robots, robots)
-    namespace = ns.namespace or (secure.namespace if secure else None)
-    namespace = namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
+    namespace = ns.namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
     check_namespace(namespace)
     keys = Keys(namespace)
     proto = "tls" if secure else "tcp"
@@ -901,14 +906,16 @@ def agents(ns: argparse.Namespace) -> int:
     sc = load_scenario(ns.scenario, ns.overrides)
     robots = parse_robots(ns.robots, sc.n_robots)
     check_agent_count(ns.robots, len(robots))
+    if ns.secure is not None:  # the run's namespace is the secure dir's
+        from zenform.transport.security import SecureLayout
+
+        layout = SecureLayout.load(ns.secure)
+        ns.namespace = secure_namespace(ns.secure, layout.namespace, ns.namespace)
+        check_secure_robots(ns.secure, layout.n_robots, robots)
     if not ns.namespace:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2
     check_namespace(ns.namespace)
-    if ns.secure is not None:
-        from zenform.transport.security import SecureLayout
-
-        check_secure_robots(ns.secure, SecureLayout.load(ns.secure).n_robots, robots)
     stop = stop_on_signals()
     realtime = ns.run_mode == "realtime"
     if ns.log_dir:
@@ -930,8 +937,11 @@ def agents(ns: argparse.Namespace) -> int:
             for i in robots
         ]
         warn_priority(children)
+        # the agents' puts are made for this clock: it must be the run's
+        # (docs/multi-host.md), and nothing here can ask the run before it starts
+        mode = ns.run_mode + ("" if realtime else "; --run-mode realtime for a realtime run")
         console.print(
-            f"agents {ns.robots} joining {ns.namespace} at {', '.join(ns.connect)}"
+            f"agents {ns.robots} joining {ns.namespace} at {', '.join(ns.connect)} ({mode})"
             + (f" (logs in {ns.log_dir})" if ns.log_dir else "")
         )
         try:

@@ -330,6 +330,30 @@ def test_cli_init_and_config(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert json.loads(capsys.readouterr().out)["access_control"]["enabled"] is True
 
 
+def test_secured_programs_refuse_what_the_acl_would_deny_in_silence(
+    layout: S.SecureLayout, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An agent without --robot cannot claim a slot under --secure (its
+    certificate is per robot): it said "identity 'agent-None' not known".
+    `zenform agents` with another namespace than the dir's started agents the
+    router would deny, each waiting out its --ready-timeout; `run` refused."""
+    from agent.main import add_args, identity, main
+    from launch.cli import main as cli
+    from zenform.nodes.program import program_main
+
+    scenario = str(Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml")
+    argv = [scenario, "--secure", str(layout.root), "--namespace", NS]
+    assert program_main("agent", add_args, main, identity, argv) == 2
+    said = " ".join(capsys.readouterr().err.split())
+    assert "--secure needs --robot" in said and "agent-None" not in said, said
+    for cmd in (["agents", "--robots", "0", "--connect", "tls/127.0.0.1:1"], ["run"]):
+        other = [*cmd, scenario, "--secure", str(layout.root), "--namespace", "zenform/other"]
+        assert cli(other) == 2
+        said = " ".join(capsys.readouterr().err.split())
+        assert '--namespace "zenform/other": not the namespace of --secure' in said, said
+        assert f'"{NS}" (its ACL allows no other)' in said, said
+
+
 # ----------------------------------------------------------------- zenoh
 
 
