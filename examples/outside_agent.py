@@ -5,7 +5,15 @@ pose on <ns>/robot/<I>/pose, then answers with one command of step k, a
 proportional controller toward the leader's position plus (--dx, --dy).
 
     python examples/outside_agent.py --connect tcp/127.0.0.1:7447 \
-        --namespace zenform/demo --robot 2 --dx -2 --dy -3.5
+        --namespace zenform/demo --robot 2 --dx -2 --dy -3.5 [--realtime]
+
+against a run that listens there, in that namespace, and leaves robot 2 to it:
+
+    zenform run scenarios/paper.toml --listen tcp/127.0.0.1:7447 \
+        --namespace zenform/demo --robots 0-1,3-14 [--run-mode realtime]
+
+--realtime for a realtime run: its puts then drop rather than wait when the
+network is congested, as docs/wire.md says realtime streams do.
 """
 
 import argparse
@@ -26,6 +34,7 @@ p.add_argument("--namespace", required=True, help="the run's namespace, e.g. zen
 p.add_argument("--robot", type=int, required=True)
 p.add_argument("--dx", type=float, default=0.0, help="displacement from the leader (m)")
 p.add_argument("--dy", type=float, default=0.0)
+p.add_argument("--realtime", action="store_true", help="the run is realtime (puts may drop)")
 a = p.parse_args()
 ns, i = a.namespace, a.robot
 
@@ -45,7 +54,9 @@ else:
 leader = [0.0, 0.0, 0.0, 0.0]  # x, y, theta, v: the latest leader state
 done = threading.Event()
 dropped = 0
-opts = {"congestion_control": zenoh.CongestionControl.BLOCK}  # lockstep loses nothing
+# lockstep loses nothing; realtime never waits (the latest pose wins)
+cc = zenoh.CongestionControl.DROP if a.realtime else zenoh.CongestionControl.BLOCK
+opts = {"congestion_control": cc}
 pose_pub = session.declare_publisher(f"{ns}/robot/{i}/pose", **opts)
 cmd_pub = session.declare_publisher(f"{ns}/robot/{i}/cmd", **opts)
 

@@ -46,6 +46,7 @@ def _outside_run(tmp_path: Path, mode: str) -> tuple[Path, str]:
     # robot 2's place in the ring (radius 4, 3 robots, the first at angle 0)
     dx, dy = 4.0 * math.cos(4 * math.pi / 3), 4.0 * math.sin(4 * math.pi / 3)
     where = ["--connect", endpoint, "--namespace", namespace, "--robot", "2"]
+    where += ["--realtime"] if mode == "realtime" else []
     agent = subprocess.Popen(
         [sys.executable, str(AGENT), *where, "--dx", repr(dx), "--dy", repr(dy)],
         stdout=subprocess.PIPE,
