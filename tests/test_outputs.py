@@ -354,3 +354,25 @@ def test_a_live_view_that_falls_behind_drops_frames_and_counts_them(monkeypatch,
     assert [a[0] for a in robots] == pytest.approx([0.0, 0.1, 0.2])
     assert [name for name, _, _ in viz.calls].count("log_event") == 1
     assert "live view: 7 frames dropped (behind)" in capsys.readouterr().err
+
+
+def test_a_report_that_cannot_be_drawn_costs_no_other_file(tmp_path: Path, monkeypatch) -> None:
+    """worldsim died drawing the report of a run a forged leader state had
+    reached (1e308 in `desired`): the figure's failure is said, and the
+    metrics and the trajectory are written all the same."""
+    import zenform.outputs.report as report
+    from zenform.outputs.results import write_results
+
+    def fails(*args: object, **kwargs: object) -> None:
+        raise OverflowError("cannot convert float infinity to integer")
+
+    monkeypatch.setattr(report, "write_report", fails)
+    sc = _scenario(2, 0.5)
+    said: list[str] = []
+    write_results(tmp_path, simulate(sc), sc, warn=said.append)
+    assert {"metrics.json", "trajectory.npz"} <= {p.name for p in tmp_path.iterdir()}
+    assert not (tmp_path / "report.png").exists()
+    assert said == [
+        "report.png not drawn (OverflowError: cannot convert float infinity to integer); "
+        f"zenform report {tmp_path} draws it from the folder"
+    ]

@@ -190,14 +190,24 @@ def write_results(
             rates = pose_rates(pose_series, metrics["settle_time_s"], metrics["duration_s"])
             metrics.update(rates)
         write_json(out / "metrics.json", metrics)
-        if report and workers is not None:
-            workers.finish(metrics, read_latency(out, warn))
-            save()  # while the workers draw: the metrics had the GIL to themselves
-            workers.draw(out / "report.png", warn)
-        elif report:
-            from zenform.outputs.report import write_report  # matplotlib only when drawing
+        try:
+            if report and workers is not None:
+                workers.finish(metrics, read_latency(out, warn))
+                save()  # while the workers draw: the metrics had the GIL to themselves
+                workers.draw(out / "report.png", warn)
+            elif report:
+                from zenform.outputs.report import write_report  # matplotlib only when drawing
 
-            write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
+                write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
+        except Exception as exc:  # a figure is never worth the rest of the folder
+            if workers is not None:
+                workers.close()
+            if saving is None:  # the workers' path saves once the metrics are done
+                save()
+            warn(
+                f"report.png not drawn ({type(exc).__name__}: {exc}); "
+                f"zenform report {out} draws it from the folder"
+            )
     except BaseException:
         if workers is not None:
             workers.close()
