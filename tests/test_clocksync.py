@@ -115,3 +115,27 @@ def test_a_worldsim_declared_after_the_first_try_is_still_measured(tmp_path):
 
     off = measure(bus, keys, lambda: T - SKEW, pause=pause)
     assert off.measured and off.offset == pytest.approx(SKEW) and len(tries) == 2
+
+
+def test_a_time_reply_a_day_off_is_no_worldsims(tmp_path):
+    """A forged world/time queryable answering 1e9 s ahead once shifted every
+    stamp of the agents that heard it first; such a reply is dropped
+    (counted), and worldsim's reply of the same round is taken."""
+    from zenform.nodes.clocksync import MAX_OFFSET
+    from zenform.transport.wire import Clock, DropCounter
+
+    hub = InMemoryBus.create_hub()
+    keys = Keys("zenform/forged")
+    forged = Clock(step=0, t=0.0, running=True, t_wall=T + 1e9)
+    hub.client().queryable(keys.time(), lambda key, req: encode(forged))
+    drops = DropCounter()
+    no_world = measure(hub.client(), keys, lambda: T, timeout=0.01, drops=drops, pause=id)
+    assert not no_world.measured and drops["clock_offset"] == MISSES
+    _world(tmp_path, hub, keys, parse_scenario(small_raw(n=2)))  # worldsim answers too
+    drops = DropCounter()
+    off = measure(hub.client(), keys, lambda: T - SKEW, drops=drops)
+    assert off.offset == pytest.approx(SKEW) and drops["clock_offset"] >= 1
+    near = Clock(step=0, t=0.0, running=True, t_wall=T + 0.9 * MAX_OFFSET)
+    hub2 = InMemoryBus.create_hub()
+    hub2.client().queryable(keys.time(), lambda key, req: encode(near))
+    assert measure(hub2.client(), keys, lambda: T).offset == pytest.approx(0.9 * MAX_OFFSET)

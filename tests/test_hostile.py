@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -30,6 +31,7 @@ from zenform.nodes.world import WorldNode
 from zenform.outputs.recording import load_record
 from zenform.transport.memory import InMemoryBus
 from zenform.transport.wire import (
+    MAX_FLOAT,
     MAX_STEP,
     Clock,
     Command,
@@ -37,6 +39,7 @@ from zenform.transport.wire import (
     Keys,
     LeaderState,
     Pose,
+    Telemetry,
     encode,
 )
 
@@ -146,13 +149,16 @@ def test_a_huge_command_is_clamped_to_v_max_and_touches_no_other_robot(tmp_path)
     assert lat["command_bounds"]["v_max"] == 2.0
 
 
-def test_a_command_of_1e308_without_v_max_stays_within_the_physical_bound(tmp_path):
+def test_a_command_of_the_wires_largest_v_without_v_max_stays_within_the_physical_bound(
+    tmp_path,
+):
+    """v = MAX_FLOAT (1e12, the most the wire carries; 1e308 is refused there)."""
     sc = _scenario()
     k = 40
 
     def forge(world, evil):
         s = world.step + 1  # ahead of robot 2's own (test above)
-        cmd = Command(robot=2, step=s, t=s * sc.dt, v=1e308, w=1e-5, t_sense_wall=0)
+        cmd = Command(robot=2, step=s, t=s * sc.dt, v=MAX_FLOAT, w=1e-5, t_sense_wall=0)
         evil.publish(KEYS.cmd(2), encode(cmd))
 
     world, _, _ = _lockstep(sc, tmp_path, _once(k, forge))
@@ -210,6 +216,107 @@ def test_a_step_within_the_window_is_accepted(tmp_path):
 
     world, agents, _ = _lockstep(sc, tmp_path, _once(30, forge))
     assert world.drops["future"] == 0 and all(a.drops["future"] == 0 for a in agents)
+
+
+# --- finite but huge: what a receiver computes from it must not overflow --------------
+# (a review's attacks on a live run: each killed agents, the leader or worldsim)
+
+BIG = MAX_FLOAT  # the largest float the wire carries
+
+
+def _big(what: str, world: WorldNode, evil: InMemoryBus) -> None:
+    s = world.step + 1
+    at = {"step": s, "t": s * 0.01}
+    if what == "pose":  # its square overflowed in every agent that heard it
+        m: Any = Pose(robot=1, **at, x=BIG, y=BIG, theta=0.0, v=BIG, w=BIG)
+        evil.publish(KEYS.pose(1), encode(m))
+    elif what == "odom":  # the agent's own: its cell-following squared it
+        evil.publish(KEYS.odom(0), encode(Pose(robot=0, **at, x=BIG, y=-BIG, theta=0.0)))
+    elif what == "pose_stamps":  # an infinite age, then its own telemetry refused it
+        m = Pose(robot=1, step=s, t=BIG, t_wall=-BIG, x=0.0, y=0.0, theta=0.0)
+        evil.publish(KEYS.pose(1), encode(m))
+    elif what == "telemetry":  # the age histogram's bin index overflowed at the end
+        m = Telemetry(robot=0, **at, values={"pose_age_ms": BIG, "pose_age_sim_ms": -BIG})
+        evil.publish(KEYS.telemetry(0), encode(m))
+    elif what == "leader":
+        m = LeaderState(**at, x=BIG, y=-BIG, theta=BIG, v=BIG, w=BIG)
+        evil.publish(KEYS.leader(), encode(m))
+
+
+@pytest.mark.parametrize("what", ["pose", "odom", "pose_stamps", "telemetry", "leader"])
+def test_the_largest_values_the_wire_carries_kill_no_node(tmp_path, what):
+    """Each of these killed a process of a live run when its floats were 1e308
+    (now refused by the wire, below); at the wire's bound every node runs to
+    the end, and worldsim writes its results."""
+    sc = _scenario()
+    world, agents, leader = _lockstep(sc, tmp_path, _once(30, lambda w, e: _big(what, w, e)))
+    assert world.recorder.samples == sc.n_steps
+    assert all(a.stopped for a in agents) and leader.stopped
+    for name in ("latency.json", "metrics.json"):
+        assert json.loads((tmp_path / name).read_text())
+    assert np.isfinite(load_record(tmp_path)[0].pose).all()
+
+
+@pytest.mark.parametrize("kind", ["pose", "odom", "leader", "telemetry", "command"])
+def test_a_float_beyond_the_wires_bound_is_dropped_as_range(tmp_path, undisturbed, kind):
+    sc = _scenario()
+    header = [1, None, None, 31, 0.31, time.time()]
+    body = {
+        "pose": (Pose.KIND, 1, [1e308, 0.0, 0.0, 0.0, 0.0], KEYS.pose(1)),
+        "odom": (Pose.KIND, 0, [0.0, 1e13, 0.0, 0.0, 0.0], KEYS.odom(0)),
+        "leader": (LeaderState.KIND, -1, [0.0, 0.0, 0.0, 1e200, 0.0], KEYS.leader()),
+        "telemetry": (Telemetry.KIND, 0, [{"pose_age_ms": 1e308}], KEYS.telemetry(0)),
+        "command": (Command.KIND, 2, [1e308, 0.0, 0.0, 0.0, 0.0, 0.0, False], KEYS.cmd(2)),
+    }[kind]
+    raw = msgpack.packb([*header[:1], body[0], body[1], *header[3:], *body[2]])
+
+    def forge(world, evil):
+        evil.publish(body[3], raw)
+
+    world, agents, leader = _lockstep(sc, tmp_path, _once(30, forge))
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)  # as if never sent
+    nodes = [world, leader, *agents]
+    assert sum(n.drops["range"] for n in nodes) >= 1
+
+
+def test_a_start_that_would_re_time_the_run_is_dropped(tmp_path, undisturbed):
+    """A start carrying the run's token (it travels in clear) with a speed of
+    1e308 killed the leader and every agent; one with other settings re-timed
+    the run. Only worldsim's one start is taken."""
+    sc = _scenario()
+
+    def forge(world, evil):
+        params = dict(world._start_params)
+        # 1e308 is the wire's to refuse now; 1e9 gets through it to the settings' bound
+        for change in ({"speed": 1e9}, {"speed": 2.0}, {"wall0": params["wall0"] + 5.0}):
+            p = {**params, **change, "run_token": TOKEN}
+            evil.publish(KEYS.control(), encode(Control(command="start", params=p)))
+
+    _, agents, leader = _lockstep(sc, tmp_path, _once(20, forge))
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
+    assert leader.drops["bad_start"] == 3 and [a.drops["bad_start"] for a in agents] == [3] * 4
+
+
+def test_a_forged_summary_or_claim_is_dropped_and_counted(tmp_path, undisturbed):
+    """A summary whose counts are negative or beyond 2^53 ended in metrics.json
+    (4.6e19 dropped messages); a claim with no token of its own got a slot
+    that every such claim shares."""
+    sc = _scenario()
+    replies: list[list[bytes]] = []
+
+    def forge(world, evil):
+        values = {"summary": True, "dropped": 2**63 - 1, "computes": -5}
+        m = Telemetry(robot=1, step=world.step, t=world.step * sc.dt, values=values)
+        evil.publish(KEYS.telemetry(1), encode(m))
+        for params in ({"token": 5}, {"token": ""}, {}):
+            claim = encode(Control(command="claim", params=params))
+            replies.append(evil.query(KEYS.slots(), claim))
+
+    world, _, _ = _lockstep(sc, tmp_path, _once(30, forge))
+    assert world.drops["summary"] == 1 and world.drops["claim"] == 3
+    assert replies == [[], [], []]
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    assert lat["agents"]["1"]["computes"] > 0  # robot 1's own summary, at the end
 
 
 # --- item 3: strings where numbers belong, and an open stop ----------------------------
@@ -346,8 +453,9 @@ def _zenoh_scenario(tmp_path: Path) -> Path:
 
 @pytest.mark.zenoh
 def test_hostile_messages_on_a_real_run(tmp_path):
-    """A 1e308 command, a string wall0, a string status t and an open stop, all
-    from a plain Zenoh client on the run's router: the run finishes, counts them."""
+    """A command of the wire's largest v, a string wall0, a string status t and
+    an open stop, all from a plain Zenoh client on the run's router: the run
+    finishes, counts them."""
     from zenform.transport.zenoh_bus import free_tcp_port, make_config, open_bus
 
     sc_path = _zenoh_scenario(tmp_path)
@@ -380,7 +488,7 @@ def test_hostile_messages_on_a_real_run(tmp_path):
         bus.publish(keys.status(), encode(Control(command="status", params={"t": "x"})))
         bus.publish(keys.control(), encode(Control(command="stop")))
         for _ in range(5):  # the latest command of step k wins: keep forging
-            cmd = Command(robot=0, step=len(heard), t=0.0, v=1e308, w=1e-5, t_sense_wall=0)
+            cmd = Command(robot=0, step=len(heard), t=0.0, v=MAX_FLOAT, w=1e-5, t_sense_wall=0)
             bus.publish(keys.cmd(0), encode(cmd))
             time.sleep(0.05)
         sub.close()

@@ -33,15 +33,18 @@ def test_histogram_quantiles_within_one_percent_across_flushes() -> None:
         st.one_of(
             st.floats(min_value=-1.0, max_value=2e3),
             st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 1e-7, 1e-6]),
+            # a forged stamp's age: 1e308 once overflowed the bin index (IndexError)
+            st.sampled_from([1e12, -1e12, 1e305, 1.7e308, -1.7e308]),
         ),
         max_size=50,
     )
 )
 def test_histogram_ignores_non_finite_and_counts_negatives_as_zero(values: list[float]) -> None:
+    """...and values beyond its top (1000 s) as the top, whatever their size."""
     h = Histogram()
     for v in values:
         h.add(v)
-    finite = [max(v, 0.0) for v in values if math.isfinite(v)]
+    finite = [min(max(v, 0.0), Histogram.HI) for v in values if math.isfinite(v)]
     assert h.count == len(finite)
     assert h.max == (max(finite) if finite else 0.0)
     assert int(h.counts.sum()) == len(finite)

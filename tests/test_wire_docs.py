@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import math
 import re
 from dataclasses import fields
 
@@ -90,6 +91,25 @@ def test_the_start_example_has_every_param():
 def test_every_drop_reason_is_in_the_doc():
     for r in REASONS:
         assert f"`{r}`" in DOC, r
+
+
+def test_the_bounds_the_doc_gives_are_the_codes():
+    """The float bound, the start's ranges and the clock-offset bound."""
+    from zenform.config.settings import BOUNDS, MAX_WALL0_SKEW
+    from zenform.nodes.clocksync import MAX_OFFSET
+    from zenform.transport.wire import MAX_FLOAT
+
+    def power(x: float) -> str:  # 1e12 → 10^12, 0.001 → 0.001
+        return f"10^{round(math.log10(x))}" if x >= 1e6 else f"{x:g}"
+
+    assert f"within ±{power(MAX_FLOAT)} (`MAX_FLOAT`)" in DOC
+    text = " ".join(DOC.split())
+    for name, (lo, hi) in BOUNDS.items():
+        assert f"`{name}` {power(lo)}..{power(hi)}" in text or (
+            f"`{name}`, " in text and f" {power(lo)}..{power(hi)} s" in text
+        ), name
+    assert f"`wall0` more than {power(MAX_WALL0_SKEW)} s from" in text
+    assert MAX_OFFSET == 86400.0 and "more than a day from the receiver's own" in text
 
 
 def test_readme_points_to_the_doc_with_the_commands_field_order():

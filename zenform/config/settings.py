@@ -18,6 +18,19 @@ from zenform.config.scenario import Scenario
 
 MODES = ("lockstep", "realtime")
 _log = logging.getLogger("zenform")
+# Each setting's range (the start message carries them to every process, so
+# they bound what a forged one can do: a speed of 1e308 once overflowed every
+# node's first step). Speed: sim s per wall s; control rate: Hz; the rest: s.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "speed": (1e-3, 1e3),
+    "control_rate": (1e-3, 1e5),
+    "watchdog": (1e-3, 1e6),
+    "step_timeout": (1e-3, 1e6),
+    "start_timeout": (1e-3, 1e6),
+}
+# How far a start's wall0 may lie from a receiver's clock (s): a run's start is
+# now, or for a process joining late, this run's start (wire.md, "Clocks")
+MAX_WALL0_SKEW = 1e7
 
 
 @dataclass(frozen=True)
@@ -63,23 +76,17 @@ class RunSettings:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode = {self.mode!r}: expected one of {MODES}")
-        for name in ("speed", "watchdog", "step_timeout", "start_timeout"):
+        for name, (lo, hi) in BOUNDS.items():
             v = getattr(self, name)
-            if isinstance(v, bool) or not (
-                isinstance(v, int | float) and math.isfinite(v) and v > 0
-            ):
-                raise ValueError(f"{name} = {v!r}: expected a finite number > 0")
+            if name == "control_rate" and v is None:
+                continue
+            if isinstance(v, bool) or not (isinstance(v, int | float) and lo <= v <= hi):
+                unit = " (Hz)" if name == "control_rate" else ""
+                raise ValueError(f"{name} = {v!r}: expected a number in {lo:g}..{hi:g}{unit}")
         for name in ("start_delay", "leader_phase", "agent_phase", "agent_spread", "gather"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and 0 <= v < 1e6):
                 raise ValueError(f"{name} = {v!r}: expected a finite number >= 0")
-        rate = self.control_rate
-        if rate is not None and (
-            isinstance(rate, bool)
-            or not isinstance(rate, int | float)
-            or not (math.isfinite(rate) and rate > 0)
-        ):
-            raise ValueError(f"control_rate = {rate!r}: expected a number > 0 (Hz)")
 
     def to_params(self) -> dict[str, Any]:
         """Every field, for the start message (control_rate None → 0.0: "not set")."""
@@ -104,30 +111,46 @@ class RunSettings:
 
 
 def log_settings(who: str, settings: RunSettings) -> None:
-    """One log line of the settings a node runs with (logs/<process>.log)."""
-    _log.info("%s: run settings %s", who, json.dumps(settings.to_params(), sort_keys=True))
+    """One log line of the settings a node runs with (logs/<process>.log);
+    control_rate null: the scenario's (the start message's 0.0)."""
+    shown = {**settings.to_params(), "control_rate": settings.control_rate}
+    _log.info("%s: run settings %s", who, json.dumps(shown, sort_keys=True))
 
 
-def parse_start(params: Mapping[str, Any]) -> tuple[RunSettings, float]:
-    """(settings, wall0) of a start message; ValueError if anything is off."""
+def parse_start(params: Mapping[str, Any], now: float | None = None) -> tuple[RunSettings, float]:
+    """(settings, wall0) of a start message; ValueError if anything is off
+    (given `now`, the receiver's wall clock, also a wall0 MAX_WALL0_SKEW off it)."""
     wall0 = params.get("wall0")
     if isinstance(wall0, bool) or not isinstance(wall0, int | float) or not math.isfinite(wall0):
         raise ValueError(f"start message: wall0 = {wall0!r}: expected a finite wall time")
+    if now is not None and abs(wall0 - now) > MAX_WALL0_SKEW:
+        raise ValueError(f"start message: wall0 = {wall0!r}: expected within {MAX_WALL0_SKEW:g} s")
     return RunSettings.from_params(params), float(wall0)
 
 
 def accept_start(
-    params: Mapping[str, Any], who: str, drops: Any
+    params: Mapping[str, Any],
+    who: str,
+    drops: Any,
+    now: float | None = None,
+    accepted: tuple[RunSettings, float] | None = None,
 ) -> tuple[RunSettings, float] | None:
     """A receiver's view of a start message: (settings, wall0), logged; or None,
-    with the drop counted in `drops` (a DropCounter), for one it cannot read."""
+    with the drop counted in `drops` (a DropCounter), for one it cannot read, and
+    for one that would re-time a run already started on `accepted` (worldsim
+    starts a run once: another start is not its)."""
     try:
-        settings, wall0 = parse_start(params)
+        start = parse_start(params, now)
     except ValueError:
         drops.count("bad_start")  # never start on a start we cannot read
         return None
-    log_settings(who, settings)
-    return settings, wall0
+    if accepted is not None:
+        if start != accepted:
+            drops.count("bad_start")
+            return None
+        return start  # the same start again (a late joiner's query): said once
+    log_settings(who, start[0])
+    return start
 
 
 def run_control_rate(sc: Scenario, settings: RunSettings) -> float:

@@ -14,6 +14,7 @@ noted, never used to forget it).
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,8 +63,10 @@ from zenform.transport.wire import (
     future_window,
     safe_decode,
     token_ok,
+    wire_values,
 )
 
+_log = logging.getLogger(__name__)
 SUMMARY_ITEMS = 64  # wire.MAX_TELEMETRY_ITEMS: the summary's per-link entries fill what is left
 FOLLOW_QUANTUM = 0.05  # m: re-choose the subscribed cells after moving this far
 _Q2 = FOLLOW_QUANTUM**2
@@ -93,6 +96,7 @@ class AgentStats:
     in_range_unheard: int = 0
     redeclares: int = 0  # cell subscriptions changed as the robot moved
     poses_sent: int = 0  # own poses published (send-on-delta sends fewer)
+    values_left_out: int = 0  # telemetry values beyond the wire's bounds (AgentNode._telemetry)
     liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
 
 
@@ -467,7 +471,8 @@ class AgentNode:
         if msg is None or not token_ok(msg.params, self.run_token, self.drops):
             return
         if msg.command == "start":
-            start = accept_start(msg.params, f"agent {self.i}", self.drops)
+            accepted = (self.settings, self.wall0) if self.started else None
+            start = accept_start(msg.params, f"agent {self.i}", self.drops, now, accepted)
             if start is None:
                 return
             (self.settings, self.wall0), self.started = start, True
@@ -514,6 +519,20 @@ class AgentNode:
             return
         self.stopped = True
         self.bus.publish(self.keys.telemetry(self.i), encode(self.summary(now)))
+
+    def _telemetry(
+        self, step: int, t: float, t_wall: float | None, values: dict[str, bool | int | float]
+    ) -> Telemetry:
+        """A telemetry message of what the wire carries of `values` (wire_values):
+        a figure made absurd by what a hostile sender stamped is left out, said
+        in the log, and the rest sent."""
+        kept, left = wire_values(values)
+        if left:
+            self.stats.values_left_out += len(left)
+            if self.stats.values_left_out == len(left):  # said once per run
+                what = ", ".join(left)
+                _log.warning("agent %d: %s beyond the wire's bounds, left out", self.i, what)
+        return Telemetry(robot=self.i, step=step, t=t, t_wall=t_wall, values=kept)
 
     # --- clocks -----------------------------------------------------------------
 
@@ -943,9 +962,7 @@ class AgentNode:
                 values["pose_age_ms"] = 1e3 * oldest
             if oldest_sim is not None:
                 values["pose_age_sim_ms"] = 1e3 * oldest_sim
-            tel = Telemetry(
-                robot=self.i, step=step, t=t, t_wall=now + self.offset.offset, values=values
-            )
+            tel = self._telemetry(step, t, now + self.offset.offset, values)
             self.bus.publish(self._tel_key, encode(tel))
             if self.viz is not None:
                 self.viz.log_scalars(
@@ -991,7 +1008,7 @@ class AgentNode:
         for (kind, j), n in links[: max(0, SUMMARY_ITEMS - len(values))]:
             values[f"lost_{kind}_from_{'leader' if j == NO_ROBOT else j}"] = n
         step = self.odom.msg.step if self.odom else 0
-        return Telemetry(robot=self.i, step=step, t=self._sim_time(now), values=values)
+        return self._telemetry(step, self._sim_time(now), None, values)
 
 
 class SlotsFull(RuntimeError):

@@ -26,6 +26,10 @@ from zenform.transport.wire import Clock, DropCounter, Keys, safe_decode
 ROUNDS = 8
 MISSES = 10  # rounds without an answer before giving up
 RETRY_PAUSE = 0.05  # s between them
+# A reply further than this from our own clock (s) is no worldsim's: hosts of
+# one run keep their clocks within a day of each other (TLS certificates need
+# it too), and a forged reply 1e9 s off once shifted every stamp of an agent.
+MAX_OFFSET = 86400.0
 
 
 @dataclass(frozen=True)
@@ -82,9 +86,14 @@ def measure(
         t1 = clock()
         for data in replies:
             msg = safe_decode(data, Clock, None, drops)
-            if msg is not None and msg.t_wall is not None:
-                samples.append((t0, msg.t_wall, t1))
-                break
+            if msg is None or msg.t_wall is None:
+                continue
+            if abs(msg.t_wall - 0.5 * (t0 + t1)) > MAX_OFFSET:
+                if drops is not None:  # another reply of the round may be worldsim's
+                    drops.count("clock_offset", f"a time reply {msg.t_wall - t0:.3g} s off")
+                continue
+            samples.append((t0, msg.t_wall, t1))
+            break
         else:
             misses += 1
             pause(RETRY_PAUSE)

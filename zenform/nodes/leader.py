@@ -90,7 +90,9 @@ class LeaderNode:
             if msg is None or not token_ok(msg.params, self.run_token, self.drops):
                 return
             if msg.command == "start":
-                start = accept_start(msg.params, "leader", self.drops)
+                accepted = (self.settings, self.wall0) if self.started else None
+                now = self.inbox.clock()
+                start = accept_start(msg.params, "leader", self.drops, now, accepted)
                 if start is None:
                     return
                 (self.settings, self.wall0), self.started = start, True

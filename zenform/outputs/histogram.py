@@ -13,10 +13,11 @@ class Histogram:
     """Log-spaced histogram of durations (s), 1 % resolution, 1 µs–1000 s.
 
     Constant memory whatever the run length; percentiles are read off the
-    bin edges (within 1 %). Negative values count as 0, non-finite ones are
-    ignored. `add` only appends to a buffer (it runs for every neighbour at
-    every control tick); the buffer is binned with numpy every FLUSH values
-    and before any read.
+    bin edges (within 1 %). Negative values count as 0, values beyond HI as
+    HI (the max too: a forged stamp must not pass for a real age, nor
+    overflow the bin arithmetic), non-finite ones are ignored. `add` only
+    appends to a buffer (it runs for every neighbour at every control tick);
+    the buffer is binned with numpy every FLUSH values and before any read.
     """
 
     LO, HI, RATIO = 1e-6, 1e3, 1.01
@@ -39,7 +40,7 @@ class Histogram:
             return
         x = np.asarray(self._buf, dtype=np.float64)
         self._buf = []
-        x = np.maximum(x[np.isfinite(x)], 0.0)
+        x = np.clip(x[np.isfinite(x)], 0.0, self.HI)
         if not x.size:
             return
         self._count += int(x.size)

@@ -31,8 +31,8 @@ on the wire)::
     kind     int    the message kind tag (Pose.KIND, ...)
     robot    int    sender robot id 0..9999, or -1 for a non-robot sender
     step     int    simulation step, >= 0
-    t        float  simulation time (s), finite, >= 0
-    t_wall   float  sender's wall clock at send, time.time() (s), finite
+    t        float  simulation time (s), >= 0
+    t_wall   float  sender's wall clock at send, time.time() (s)
 
     kind  class        body
     1     Pose         x, y, theta[, v, w]         (m, m, rad[, m/s, rad/s])
@@ -45,8 +45,10 @@ on the wire)::
     7     Control      command: str, params: {str: bool|int|float|str}
 
 Pose, Command and Telemetry come from a robot (robot >= 0); the other kinds
-accept robot = -1.  Floats are msgpack float64; an int is accepted where a
-float is expected (some encoders shrink 0.0 to 0), a bool never is.
+accept robot = -1.  Floats are msgpack float64, finite and within
+±MAX_FLOAT (1e12), wherever they are (header, body, telemetry values, params,
+obstacles); an int is accepted where a float is expected (some encoders
+shrink 0.0 to 0), a bool never is.
 
 `decode` validates everything and raises `WireError` naming the field and the
 bad value; `safe_decode` never raises on bad input and counts the drop reason
@@ -95,6 +97,12 @@ MAX_PARAMS = 64
 MAX_OBSTACLES = 1024
 MAX_NAME_LEN = 64  # telemetry / params keys, control command
 MAX_STR_LEN = 256  # string values in Control params
+# Every float on the wire lies within ±MAX_FLOAT. Finite is not enough: a
+# position of 1e308 overflows the first square a receiver takes of it, a time
+# of 1e308 the first step it is turned into. 1e12 holds any position (m),
+# speed, time (s of a run, or of time.time()) and latency (ms) with room to
+# spare, and its square stays far from overflow.
+MAX_FLOAT = 1e12
 
 _INT64 = (-(2**63), 2**63 - 1)
 
@@ -358,7 +366,7 @@ def _is_np_bool(v: Any) -> bool:
 def _float(
     v: Any, where: str, coerce: bool, lo: float | None = None, lo_open: bool = False
 ) -> float:
-    if type(v) is float and math.isfinite(v) and lo is None:
+    if type(v) is float and -MAX_FLOAT <= v <= MAX_FLOAT and lo is None:
         return v  # the common case on every message: decided without the checks below
     if isinstance(v, bool) or _is_np_bool(v):
         raise _fail(where, v, "a number (not a bool)", TYPE)
@@ -373,6 +381,8 @@ def _float(
         raise _fail(where, v, "a number", TYPE)
     if not math.isfinite(f):
         raise _fail(where, v, "a finite number", NONFINITE)
+    if not -MAX_FLOAT <= f <= MAX_FLOAT:
+        raise _fail(where, v, f"a number within ±{MAX_FLOAT:g}", RANGE)
     if lo is not None and (f < lo or (lo_open and f == lo)):
         raise _fail(where, v, f"a number {'>' if lo_open else '>='} {lo}", RANGE)
     return f
@@ -691,16 +701,17 @@ _FAST: dict[type[_Message], _FastLayout] = {
 def _fast_ok(vals: list[Any], lay: _FastLayout) -> bool:
     """True if vals (robot, step, t, t_wall, *body) are valid as they stand.
 
-    The floats are checked through their sum: NaN or ±inf anywhere makes it
-    non-finite; a sum that overflows from finite values only sends the
-    message down the full path, which accepts it.
+    The floats are checked through their Euclidean norm (one C call): NaN or
+    ±inf anywhere makes it fail the bound, and a norm within ±MAX_FLOAT
+    bounds every float; a norm beyond it from floats each within only sends
+    the message down the full path, which accepts it.
     """
     return (
         tuple(map(type, vals)) == lay.types
         and lay.robot_lo <= vals[0] <= MAX_ROBOT_ID
         and 0 <= vals[1] <= MAX_STEP
         and vals[2] >= 0.0
-        and math.isfinite(sum(vals[2 : lay.float_end]))
+        and math.hypot(*vals[2 : lay.float_end]) <= MAX_FLOAT
     )
 
 
@@ -904,6 +915,23 @@ def _decode_checked(arr: Any, cls: type[M], key: str | None) -> M:
     }
     _check_key(cls, robot, key)
     return cls(robot=robot, step=step, t=t, t_wall=t_wall, **body)
+
+
+def wire_values(values: Mapping[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """A sender's telemetry values that the wire carries, and the names of those
+    it would refuse (a float beyond ±MAX_FLOAT or not finite, an int beyond
+    int64): figures computed from what a hostile neighbour sent must cost the
+    telemetry those figures, never the process (encode raises)."""
+    kept: dict[str, Any] = {}
+    left: list[str] = []
+    for k, v in values.items():
+        number = isinstance(v, int | float) and not isinstance(v, bool)
+        bound = (-MAX_FLOAT, MAX_FLOAT) if isinstance(v, float) else _INT64
+        if number and not bound[0] <= v <= bound[1]:
+            left.append(k)
+        else:
+            kept[k] = v
+    return kept, left
 
 
 # ------------------------------------------------------------------------ drops

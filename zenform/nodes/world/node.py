@@ -55,6 +55,7 @@ from zenform.transport.wire import (
 )
 
 WAITING, RUNNING, DRAINING, DONE = "waiting", "running", "draining", "done"
+MAX_COUNT = 2**53  # the largest count an agent's summary may hold (a float's exact ints)
 
 
 @dataclass(frozen=True)
@@ -269,7 +270,11 @@ class WorldNode:
         msg = safe_decode(payload, Control, None, self.drops)
         if msg is None or msg.command != "claim":
             return None
-        token = str(msg.params.get("token", ""))
+        token = msg.params.get("token")
+        if not isinstance(token, str) or not token or msg.robot != NO_ROBOT:
+            # claims with one token share one slot: a claim without its own is refused
+            self.drops.count("claim", f"a claim with token {token!r} from robot {msg.robot}")
+            return None
         robot = self.slots.claim(token, time.time())
         if robot is None:
             return encode(Control(command="full", params={"token": token}))
@@ -339,6 +344,11 @@ class WorldNode:
                 return
             i, vals = msg.robot, msg.values
             if vals.get("summary"):
+                # its ints are counts: a negative or absurd one is no agent's
+                # (a forged one printed 4.6e19 dropped messages in the summary)
+                if any(type(v) is int and not 0 <= v <= MAX_COUNT for v in vals.values()):
+                    self.drops.count("summary", f"robot {i}: a count out of 0..{MAX_COUNT}")
+                    return
                 self.summaries[i] = dict(vals)
                 return
             if msg.step >= self.tel_step[i]:
