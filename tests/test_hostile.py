@@ -225,7 +225,7 @@ BIG = MAX_FLOAT  # the largest float the wire carries
 
 
 def _big(what: str, world: WorldNode, evil: InMemoryBus) -> None:
-    s = world.step + 1
+    s = world.step + 20  # ahead: held (and used) until the real step-s message
     at = {"step": s, "t": s * 0.01}
     if what == "pose":  # its square overflowed in every agent that heard it
         m: Any = Pose(robot=1, **at, x=BIG, y=BIG, theta=0.0, v=BIG, w=BIG)
@@ -238,7 +238,7 @@ def _big(what: str, world: WorldNode, evil: InMemoryBus) -> None:
     elif what == "telemetry":  # the age histogram's bin index overflowed at the end
         m = Telemetry(robot=0, **at, values={"pose_age_ms": BIG, "pose_age_sim_ms": -BIG})
         evil.publish(KEYS.telemetry(0), encode(m))
-    elif what == "leader":
+    elif what == "leader":  # the law's output from it, then its error, passed the bound
         m = LeaderState(**at, x=BIG, y=-BIG, theta=BIG, v=BIG, w=BIG)
         evil.publish(KEYS.leader(), encode(m))
 
@@ -255,6 +255,7 @@ def test_the_largest_values_the_wire_carries_kill_no_node(tmp_path, what):
     for name in ("latency.json", "metrics.json"):
         assert json.loads((tmp_path / name).read_text())
     assert np.isfinite(load_record(tmp_path)[0].pose).all()
+    assert world.bus.callback_errors == 0 and not any(a.bus.callback_errors for a in agents)
 
 
 @pytest.mark.parametrize("kind", ["pose", "odom", "leader", "telemetry", "command"])

@@ -791,16 +791,29 @@ def encode(msg: _Message, *, key: str | None = None) -> bytes:
     return data
 
 
+def fitted(x: Any) -> Any:
+    """x within the wire's ±MAX_FLOAT where it is a float beyond it (anything
+    else as it is: NaN is still refused). A sender's own figure can be driven
+    past the bound by what a hostile sender stamped (a law output from a forged
+    leader state of 1e12); sent at the bound, where any base clamps it anyway,
+    it costs the sender nothing, where encode's refusal cost it its life."""
+    if type(x) is float and not -MAX_FLOAT <= x <= MAX_FLOAT and x == x:
+        return math.copysign(MAX_FLOAT, x)
+    return x
+
+
 def encode_fields(cls: type[_Message], vals: list[Any], *, key: str | None = None) -> bytes:
     """encode(cls(...)) from the field values in wire order (robot, step, t,
     t_wall, *body, every optional field given), without building the message:
-    the hot publishers' path. Values that are not exactly the wire's types
-    and valid as they stand go through the message class and encode(), which
-    names what is wrong."""
+    the hot publishers' path (a node's own messages), whose floats beyond
+    ±MAX_FLOAT are sent at the bound (`fitted`). Values that are not exactly
+    the wire's types and valid as they stand go through the message class
+    and encode(), which names what is wrong."""
     lay = _FAST[cls]
     if len(vals) == len(lay.names) and _fast_ok(vals, lay):
         _check_key(cls, vals[0], key)
         return msgpack.packb([WIRE_VERSION, cls.KIND, *vals], use_bin_type=True)
+    vals = [fitted(v) for v in vals]
     return encode(cls(**dict(zip(lay.names, vals, strict=True))), key=key)
 
 

@@ -48,6 +48,7 @@ from zenform.transport.wire import (
     Telemetry,
     encode,
     encode_fields,
+    fitted,
     from_future,
     future_window,
     safe_decode,
@@ -537,6 +538,7 @@ class WorldNode:
             pose=self.physics.pose,
             alive=len(self.alive),
         )
+        params = {k: fitted(v) for k, v in params.items()}  # a forged leader's 1e12 error
         self.bus.publish(self.keys.status(), self._control("status", params))
 
     # --- results ------------------------------------------------------------------
