@@ -472,7 +472,10 @@ class AgentNode:
             return
         if msg.command == "start":
             accepted = (self.settings, self.wall0) if self.started else None
-            start = accept_start(msg.params, f"agent {self.i}", self.drops, now, accepted)
+            # wall0 is judged by the clock this agent runs on (poll's now), which
+            # a test may hand it apart from the inbox's arrival stamps
+            clock = self._pumped_at
+            start = accept_start(msg.params, f"agent {self.i}", self.drops, clock, accepted)
             if start is None:
                 return
             (self.settings, self.wall0), self.started = start, True
