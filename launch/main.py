@@ -33,7 +33,7 @@ import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from launch.proc import (
     NODE_NICE,
@@ -63,6 +63,9 @@ from zenform.nodes.program import (
 from zenform.outputs.executables import rerun_executable
 from zenform.outputs.provenance import PROVENANCE_WRITTEN_ENV
 from zenform.outputs.results import prepare_out
+
+if TYPE_CHECKING:  # imported where used: cryptography only for --secure
+    from zenform.transport.security import SecureLayout
 
 
 def _add_zenoh_config(p: argparse.ArgumentParser) -> None:
@@ -222,16 +225,23 @@ def check_secure_robots(where: Path, n_secured: int, robots: list[int]) -> None:
         )
 
 
-def secure_namespace(where: Path, secured: str, namespace: str | None) -> str:
-    """The run's namespace under --secure DIR: the dir's, whose ACL is written
-    for that one (a --namespace must be it: the router would deny every other
-    key in silence, and the agents wait out their timeout)."""
-    if namespace and namespace != secured:
+def load_secure(ns: argparse.Namespace, robots: list[int]) -> SecureLayout:
+    """--secure DIR's layout, checked before any process starts: its robots,
+    and the run's namespace, which becomes the dir's (its ACL is written for
+    that one: under another the router would deny every key in silence, and
+    the agents would wait out their timeout)."""
+    from zenform.transport.security import SecureLayout
+
+    layout = SecureLayout.load(ns.secure)
+    if ns.namespace and ns.namespace != layout.namespace:
         raise ScenarioError(
-            f"--namespace {fmt(namespace)}: not the namespace of --secure {fmt(str(where))}, "
-            f"{fmt(secured)} (its ACL allows no other); expected --namespace {secured}, or none"
+            f"--namespace {fmt(ns.namespace)}: not the namespace of --secure "
+            f"{fmt(str(ns.secure))}, {fmt(layout.namespace)} (its ACL allows no other); "
+            f"expected --namespace {layout.namespace}, or none"
         )
-    return secured
+    ns.namespace = layout.namespace
+    check_secure_robots(ns.secure, layout.n_robots, robots)
+    return layout
 
 
 def add_agents_args(p: argparse.ArgumentParser) -> None:
@@ -480,11 +490,9 @@ def run(ns: argparse.Namespace) -> int:
 
     secure = None
     if ns.secure is not None:
-        from zenform.transport.security import SecureLayout, secure_overrides
+        from zenform.transport.security import secure_overrides
 
-        secure = SecureLayout.load(ns.secure)
-        ns.namespace = secure_namespace(ns.secure, secure.namespace, ns.namespace)
-        check_secure_robots(ns.secure, secure.n_robots, robots)
+        secure = load_secure(ns, robots)
     namespace = ns.namespace or f"zenform/run-{uuid.uuid4().hex[:8]}"
     check_namespace(namespace)
     keys = Keys(namespace)
@@ -907,11 +915,7 @@ def agents(ns: argparse.Namespace) -> int:
     robots = parse_robots(ns.robots, sc.n_robots)
     check_agent_count(ns.robots, len(robots))
     if ns.secure is not None:  # the run's namespace is the secure dir's
-        from zenform.transport.security import SecureLayout
-
-        layout = SecureLayout.load(ns.secure)
-        ns.namespace = secure_namespace(ns.secure, layout.namespace, ns.namespace)
-        check_secure_robots(ns.secure, layout.n_robots, robots)
+        load_secure(ns, robots)
     if not ns.namespace:
         print("zenform agents: --namespace is required (the run's namespace)", file=sys.stderr)
         return 2

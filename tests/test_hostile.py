@@ -40,6 +40,7 @@ from zenform.transport.wire import (
     LeaderState,
     Pose,
     Telemetry,
+    decode,
     encode,
 )
 
@@ -258,6 +259,21 @@ def test_the_largest_values_the_wire_carries_kill_no_node(tmp_path, what):
     assert world.bus.callback_errors == 0 and not any(a.bus.callback_errors for a in agents)
 
 
+def test_a_forged_clock_time_does_not_move_the_lockstep_leader(tmp_path):
+    """The leader published the state of a forged clock's t (1e12 put it
+    past the wire's bound, whose refusal killed it): it takes the step's time."""
+    sc = _scenario()
+    heard: list[LeaderState] = []
+
+    def inject(now, world, agents, leader, evil):
+        if world.step == 30 and not heard:
+            evil.subscribe(KEYS.leader(), lambda key, data: heard.append(decode(data, LeaderState)))
+            evil.publish(KEYS.clock(), encode(Clock(step=31, t=BIG, running=True)))
+
+    _lockstep(sc, tmp_path, inject)
+    assert heard and all(m.t == m.step * sc.dt for m in heard)
+
+
 @pytest.mark.parametrize("kind", ["pose", "odom", "leader", "telemetry", "command"])
 def test_a_float_beyond_the_wires_bound_is_dropped_as_range(tmp_path, undisturbed, kind):
     sc = _scenario()
@@ -309,15 +325,27 @@ def test_a_forged_summary_or_claim_is_dropped_and_counted(tmp_path, undisturbed)
         values = {"summary": True, "dropped": 2**63 - 1, "computes": -5}
         m = Telemetry(robot=1, step=world.step, t=world.step * sc.dt, values=values)
         evil.publish(KEYS.telemetry(1), encode(m))
-        for params in ({"token": 5}, {"token": ""}, {}):
-            claim = encode(Control(command="claim", params=params))
+        for robot, params in (
+            (-1, {"token": 5}),
+            (-1, {"token": ""}),
+            (-1, {}),
+            (3, {"token": "t"}),
+        ):
+            claim = encode(Control(robot=robot, command="claim", params=params))
             replies.append(evil.query(KEYS.slots(), claim))
 
-    world, _, _ = _lockstep(sc, tmp_path, _once(30, forge))
-    assert world.drops["summary"] == 1 and world.drops["claim"] == 3
-    assert replies == [[], [], []]
-    lat = json.loads((tmp_path / "latency.json").read_text())
-    assert lat["agents"]["1"]["computes"] > 0  # robot 1's own summary, at the end
+    held: dict[str, Any] = {}
+
+    def inject(now, world, agents, leader, evil):
+        if world.step == 30 and not replies:
+            forge(world, evil)
+        elif world.step == 32 and not held:  # the forged summary, as worldsim kept it
+            held.update(world.summaries.get(1, {"none": True}))
+
+    world, _, _ = _lockstep(sc, tmp_path, inject)
+    assert world.drops["summary"] == 1 and world.drops["claim"] == 4
+    assert replies == [[], [], [], []]
+    assert held == {"summary": True}  # kept without its two counts
 
 
 # --- item 3: strings where numbers belong, and an open stop ----------------------------

@@ -40,11 +40,11 @@ def test_histogram_quantiles_within_one_percent_across_flushes() -> None:
     )
 )
 def test_histogram_ignores_non_finite_and_counts_negatives_as_zero(values: list[float]) -> None:
-    """...and values beyond its top (1000 s) as the top, whatever their size."""
+    """...and values beyond its top (1000 s) in its top bin, whatever their size."""
     h = Histogram()
     for v in values:
         h.add(v)
-    finite = [min(max(v, 0.0), Histogram.HI) for v in values if math.isfinite(v)]
+    finite = [max(v, 0.0) for v in values if math.isfinite(v)]
     assert h.count == len(finite)
     assert h.max == (max(finite) if finite else 0.0)
     assert int(h.counts.sum()) == len(finite)

@@ -20,6 +20,8 @@ import tomli_w
 from tests.conftest import finish_run, launch_run, small_raw
 from zenform.config.scenario import parse_scenario
 from zenform.config.settings import (
+    BOUNDS,
+    MAX_WALL0_SKEW,
     RunSettings,
     agent_control_rate,
     parse_start,
@@ -122,3 +124,23 @@ def test_a_setting_the_run_mode_does_not_use_is_warned_of() -> None:
         "--step-timeout 5: a realtime run waits for no step (--watchdog); it does nothing here"
     ]
     assert unused_settings(RunSettings(mode="realtime")) == unused_settings(RunSettings()) == []
+
+
+@pytest.mark.parametrize("name", sorted(BOUNDS))
+def test_each_setting_is_taken_at_its_bounds_and_refused_beyond(name: str) -> None:
+    """The start message carries them: a forged one's speed of 1e308 (within
+    the wire's bound at 1e9) overflowed every node's first step."""
+    lo, hi = BOUNDS[name]
+    for ok in (lo, hi):
+        assert getattr(RunSettings(**{name: ok}), name) == ok
+    for bad in (lo * 0.999, hi * 1.001):
+        with pytest.raises(ValueError, match=f"{name} = .*: expected a number in"):
+            RunSettings(**{name: bad})
+
+
+def test_a_start_whose_wall0_is_far_from_the_receivers_clock_is_refused() -> None:
+    params = {**RunSettings().to_params(), "wall0": 1e9}
+    assert parse_start(params, now=1e9 + MAX_WALL0_SKEW)[1] == 1e9
+    with pytest.raises(ValueError, match=r"wall0 = 1000000000\.0: expected within"):
+        parse_start(params, now=1e9 + 1.001 * MAX_WALL0_SKEW)
+    assert parse_start(params)[1] == 1e9  # no clock given: any finite wall0

@@ -104,10 +104,14 @@ def test_the_bounds_the_doc_gives_are_the_codes():
 
     assert f"within ±{power(MAX_FLOAT)} (`MAX_FLOAT`)" in DOC
     text = " ".join(DOC.split())
+    timeouts = ("watchdog", "step_timeout", "start_timeout")
     for name, (lo, hi) in BOUNDS.items():
-        assert f"`{name}` {power(lo)}..{power(hi)}" in text or (
-            f"`{name}`, " in text and f" {power(lo)}..{power(hi)} s" in text
-        ), name
+        if name not in timeouts:
+            assert f"`{name}` {power(lo)}..{power(hi)}" in text, name
+    (lo, hi), *others = {BOUNDS[n] for n in timeouts}
+    assert not others, "the doc gives the three timeouts one range"
+    names = ", ".join(f"`{n}`" for n in timeouts)
+    assert f"{names} {power(lo)}..{power(hi)} s" in text
     assert f"`wall0` more than {power(MAX_WALL0_SKEW)} s from" in text
     assert MAX_OFFSET == 86400.0 and "more than a day from the receiver's own" in text
 

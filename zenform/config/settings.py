@@ -111,10 +111,9 @@ class RunSettings:
 
 
 def log_settings(who: str, settings: RunSettings) -> None:
-    """One log line of the settings a node runs with (logs/<process>.log);
-    control_rate null: the scenario's (the start message's 0.0)."""
-    shown = {**settings.to_params(), "control_rate": settings.control_rate}
-    _log.info("%s: run settings %s", who, json.dumps(shown, sort_keys=True))
+    """One log line of the settings a node runs with (logs/<process>.log), as
+    the start message and latency.json have them (control_rate 0.0: not set)."""
+    _log.info("%s: run settings %s", who, json.dumps(settings.to_params(), sort_keys=True))
 
 
 def parse_start(params: Mapping[str, Any], now: float | None = None) -> tuple[RunSettings, float]:

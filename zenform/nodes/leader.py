@@ -59,6 +59,7 @@ class LeaderNode:
         self.viz = viz  # a zenform.outputs.rerun_log.RerunLogger, or None
         self._viz_every = max(1, round(0.1 / sc.dt))
         self._clock_sub: Subscription | None = None  # worldsim's clock, lockstep only
+        self._now = 0.0  # the wall time of the poll running (a start's wall0 is judged by it)
 
     def start(self) -> None:
         cb = self.inbox.callback
@@ -81,6 +82,7 @@ class LeaderNode:
                 _log.warning("leader: live view not closed cleanly (%s)", exc)
 
     def poll(self, now: float) -> None:
+        self._now = now
         for kind, key, payload, _ in self.inbox.drain():
             self._handle(kind, key, payload)
 
@@ -91,8 +93,8 @@ class LeaderNode:
                 return
             if msg.command == "start":
                 accepted = (self.settings, self.wall0) if self.started else None
-                now = self.inbox.clock()
-                start = accept_start(msg.params, "leader", self.drops, now, accepted)
+                # judged by the clock the leader runs on (poll's now), as the agent's
+                start = accept_start(msg.params, "leader", self.drops, self._now, accepted)
                 if start is None:
                     return
                 (self.settings, self.wall0), self.started = start, True
@@ -113,7 +115,10 @@ class LeaderNode:
                 return
             if msg.running:
                 self.step = max(self.step, msg.step)
-                self.publish(msg.step, msg.t)
+                # the step's own time (worldsim's t is step × dt): a forged clock's
+                # t of 1e12 put the leader beyond the wire's bound, and its encode
+                # then killed it
+                self.publish(msg.step, msg.step * self.sc.dt)
 
     def publish(self, step: int, t: float) -> None:
         pose, v, w = self.sc.leader.states(t)

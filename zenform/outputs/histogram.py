@@ -13,9 +13,9 @@ class Histogram:
     """Log-spaced histogram of durations (s), 1 % resolution, 1 µs–1000 s.
 
     Constant memory whatever the run length; percentiles are read off the
-    bin edges (within 1 %). Negative values count as 0, values beyond HI as
-    HI (the max too: a forged stamp must not pass for a real age, nor
-    overflow the bin arithmetic), non-finite ones are ignored. `add` only
+    bin edges (within 1 %). Negative values count as 0, values beyond HI in
+    its top bin (their index is taken of HI: 1e308 overflowed it), and the max
+    is the largest value added; non-finite ones are ignored. `add` only
     appends to a buffer (it runs for every neighbour at every control tick);
     the buffer is binned with numpy every FLUSH values and before any read.
     """
@@ -40,11 +40,12 @@ class Histogram:
             return
         x = np.asarray(self._buf, dtype=np.float64)
         self._buf = []
-        x = np.clip(x[np.isfinite(x)], 0.0, self.HI)
+        x = np.maximum(x[np.isfinite(x)], 0.0)
         if not x.size:
             return
         self._count += int(x.size)
         self._max = max(self._max, float(x.max()))
+        x = np.minimum(x, self.HI)  # beyond: the top bin (an index of 1e308 overflows)
         b = np.zeros(x.size, dtype=np.int64)
         up = x > self.LO
         b[up] = 1 + (np.log(x[up] / self.LO) / math.log(self.RATIO)).astype(np.int64)

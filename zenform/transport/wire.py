@@ -797,8 +797,8 @@ def fitted(x: Any) -> Any:
     past the bound by what a hostile sender stamped (a law output from a forged
     leader state of 1e12); sent at the bound, where any base clamps it anyway,
     it costs the sender nothing, where encode's refusal cost it its life."""
-    if type(x) is float and not -MAX_FLOAT <= x <= MAX_FLOAT and x == x:
-        return math.copysign(MAX_FLOAT, x)
+    if isinstance(x, float) and not -MAX_FLOAT <= x <= MAX_FLOAT and x == x:
+        return math.copysign(MAX_FLOAT, x)  # numpy's float64 is a float too
     return x
 
 
@@ -938,12 +938,10 @@ def wire_values(values: Mapping[str, Any]) -> tuple[dict[str, Any], list[str]]:
     kept: dict[str, Any] = {}
     left: list[str] = []
     for k, v in values.items():
-        number = isinstance(v, int | float) and not isinstance(v, bool)
-        bound = (-MAX_FLOAT, MAX_FLOAT) if isinstance(v, float) else _INT64
-        if number and not bound[0] <= v <= bound[1]:
+        try:
+            kept[k] = _scalar(v, k, True, allow_str=False)  # the receivers' own check
+        except WireError:
             left.append(k)
-        else:
-            kept[k] = v
     return kept, left
 
 

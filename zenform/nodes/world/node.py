@@ -345,12 +345,12 @@ class WorldNode:
                 return
             i, vals = msg.robot, msg.values
             if vals.get("summary"):
-                # its ints are counts: a negative or absurd one is no agent's
-                # (a forged one printed 4.6e19 dropped messages in the summary)
-                if any(type(v) is int and not 0 <= v <= MAX_COUNT for v in vals.values()):
-                    self.drops.count("summary", f"robot {i}: a count out of 0..{MAX_COUNT}")
-                    return
-                self.summaries[i] = dict(vals)
+                # its ints are counts: a negative or absurd one is no agent's (a
+                # forged one printed 4.6e19 dropped messages); the rest is kept
+                bad = [k for k, v in vals.items() if type(v) is int and not 0 <= v <= MAX_COUNT]
+                if bad:
+                    self.drops.count("summary", f"robot {i}: {', '.join(bad)} out of 0..2^53")
+                self.summaries[i] = {k: v for k, v in vals.items() if k not in bad}
                 return
             if msg.step >= self.tel_step[i]:
                 self.tel_step[i] = msg.step
