@@ -337,15 +337,21 @@ def test_secured_programs_refuse_what_the_acl_would_deny_in_silence(
     certificate is per robot): it said "identity 'agent-None' not known".
     `zenform agents` with another namespace than the dir's started agents the
     router would deny, each waiting out its --ready-timeout; `run` refused."""
-    from agent.main import add_args, identity, main
+    import subprocess
+    import sys
+
     from launch.cli import main as cli
-    from zenform.nodes.program import program_main
 
     scenario = str(Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml")
     argv = [scenario, "--secure", str(layout.root), "--namespace", NS]
-    assert program_main("agent", add_args, main, identity, argv) == 2
-    said = " ".join(capsys.readouterr().err.split())
-    assert "--secure needs --robot" in said and "agent-None" not in said, said
+    # a process of its own: a node program sets this process's Zenoh runtime
+    # (ZENOH_RUNTIME, which every run started later here would inherit)
+    agent = subprocess.run(
+        [sys.executable, "-m", "agent", *argv], capture_output=True, text=True, timeout=60
+    )
+    said = " ".join(agent.stderr.split())
+    assert agent.returncode == 2 and "--secure needs --robot" in said, said
+    assert "agent-None" not in said, said
     for cmd in (["agents", "--robots", "0", "--connect", "tls/127.0.0.1:1"], ["run"]):
         other = [*cmd, scenario, "--secure", str(layout.root), "--namespace", "zenform/other"]
         assert cli(other) == 2
