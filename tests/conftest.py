@@ -13,6 +13,7 @@ import pytest
 
 from launch.blas import CHOSEN_VARS
 from zenform.config.scenario import Scenario, parse_scenario
+from zenform.transport.zenoh_bus import ZENOH_RUNTIME_ENV
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -42,9 +43,11 @@ def small_raw(
 
 @pytest.fixture(autouse=True)
 def _blas_env_restored() -> Any:
-    """launch.cli.main sets the BLAS thread counts in os.environ (launch/blas.py):
-    a test that calls it in-process must not hand them to later tests' children."""
-    saved = {var: os.environ.get(var) for var in CHOSEN_VARS}
+    """launch.cli.main sets the BLAS thread counts in os.environ (launch/blas.py),
+    and a node program's run_main sets ZENOH_RUNTIME to one runtime thread: a
+    test that calls them in-process must not hand them to later tests' children
+    (a run's router of one thread stalled two lockstep runs of the suite)."""
+    saved = {var: os.environ.get(var) for var in (*CHOSEN_VARS, ZENOH_RUNTIME_ENV)}
     yield
     for var, value in saved.items():
         if value is None:
