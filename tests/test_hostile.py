@@ -227,7 +227,7 @@ BIG = MAX_FLOAT  # the largest float the wire carries
 
 def _big(what: str, world: WorldNode, evil: InMemoryBus) -> None:
     s = world.step + 20  # ahead: held (and used) until the real step-s message
-    at = {"step": s, "t": s * 0.01}
+    at = {"step": s, "t": s * world.sc.dt}
     if what == "pose":  # its square overflowed in every agent that heard it
         m: Any = Pose(robot=1, **at, x=BIG, y=BIG, theta=0.0, v=BIG, w=BIG)
         evil.publish(KEYS.pose(1), encode(m))
@@ -277,18 +277,18 @@ def test_a_forged_clock_time_does_not_move_the_lockstep_leader(tmp_path):
 @pytest.mark.parametrize("kind", ["pose", "odom", "leader", "telemetry", "command"])
 def test_a_float_beyond_the_wires_bound_is_dropped_as_range(tmp_path, undisturbed, kind):
     sc = _scenario()
-    header = [1, None, None, 31, 0.31, time.time()]
-    body = {
-        "pose": (Pose.KIND, 1, [1e308, 0.0, 0.0, 0.0, 0.0], KEYS.pose(1)),
-        "odom": (Pose.KIND, 0, [0.0, 1e13, 0.0, 0.0, 0.0], KEYS.odom(0)),
-        "leader": (LeaderState.KIND, -1, [0.0, 0.0, 0.0, 1e200, 0.0], KEYS.leader()),
-        "telemetry": (Telemetry.KIND, 0, [{"pose_age_ms": 1e308}], KEYS.telemetry(0)),
-        "command": (Command.KIND, 2, [1e308, 0.0, 0.0, 0.0, 0.0, 0.0, False], KEYS.cmd(2)),
+    # packed by hand: encode refuses them
+    key, tag, robot, fields = {
+        "pose": (KEYS.pose(1), Pose.KIND, 1, [1e308, 0.0, 0.0, 0.0, 0.0]),
+        "odom": (KEYS.odom(0), Pose.KIND, 0, [0.0, 1e13, 0.0, 0.0, 0.0]),
+        "leader": (KEYS.leader(), LeaderState.KIND, -1, [0.0, 0.0, 0.0, 1e200, 0.0]),
+        "telemetry": (KEYS.telemetry(0), Telemetry.KIND, 0, [{"pose_age_ms": 1e308}]),
+        "command": (KEYS.cmd(2), Command.KIND, 2, [1e308, 0.0, 0.0, 0.0, 0.0, 0.0, False]),
     }[kind]
-    raw = msgpack.packb([*header[:1], body[0], body[1], *header[3:], *body[2]])
+    raw = msgpack.packb([1, tag, robot, 31, 0.31, time.time(), *fields])
 
     def forge(world, evil):
-        evil.publish(body[3], raw)
+        evil.publish(key, raw)
 
     world, agents, leader = _lockstep(sc, tmp_path, _once(30, forge))
     assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)  # as if never sent
@@ -314,7 +314,7 @@ def test_a_start_that_would_re_time_the_run_is_dropped(tmp_path, undisturbed):
     assert leader.drops["bad_start"] == 3 and [a.drops["bad_start"] for a in agents] == [3] * 4
 
 
-def test_a_forged_summary_or_claim_is_dropped_and_counted(tmp_path, undisturbed):
+def test_a_forged_summary_or_claim_is_dropped_and_counted(tmp_path):
     """A summary whose counts are negative or beyond 2^53 ended in metrics.json
     (4.6e19 dropped messages); a claim with no token of its own got a slot
     that every such claim shares."""

@@ -96,7 +96,6 @@ class AgentStats:
     in_range_unheard: int = 0
     redeclares: int = 0  # cell subscriptions changed as the robot moved
     poses_sent: int = 0  # own poses published (send-on-delta sends fewer)
-    values_left_out: int = 0  # telemetry values beyond the wire's bounds (AgentNode._telemetry)
     liveliness_lost: dict[int, float] = field(default_factory=dict)  # robot → sim time
 
 
@@ -181,6 +180,7 @@ class AgentNode:
         self._gather: tuple[int, float] | None = None  # (odometry step, wall deadline)
         self._cells: dict[Cell, Any] = {}  # the grid cells subscribed to, by cell
         self._pumped_at = 0.0  # the wall time of the poll whose pump() is running
+        self._left_out_said = False  # telemetry beyond the wire's bounds logged (_telemetry)
         # (arrival, future window, current step) of the inputs being taken in
         self._step_ctx: tuple[float, int, int] | None = None
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
@@ -474,8 +474,9 @@ class AgentNode:
             accepted = (self.settings, self.wall0) if self.started else None
             # wall0 is judged by the clock this agent runs on (poll's now), which
             # a test may hand it apart from the inbox's arrival stamps
-            clock = self._pumped_at
-            start = accept_start(msg.params, f"agent {self.i}", self.drops, clock, accepted)
+            start = accept_start(
+                msg.params, f"agent {self.i}", self.drops, self._pumped_at, accepted
+            )
             if start is None:
                 return
             (self.settings, self.wall0), self.started = start, True
@@ -530,11 +531,10 @@ class AgentNode:
         a figure made absurd by what a hostile sender stamped is left out, said
         in the log, and the rest sent."""
         kept, left = wire_values(values)
-        if left:
-            self.stats.values_left_out += len(left)
-            if self.stats.values_left_out == len(left):  # said once per run
-                what = ", ".join(left)
-                _log.warning("agent %d: %s beyond the wire's bounds, left out", self.i, what)
+        if left and not self._left_out_said:  # said once per run
+            self._left_out_said = True
+            what = ", ".join(left)
+            _log.warning("agent %d: %s beyond the wire's bounds, left out", self.i, what)
         return Telemetry(robot=self.i, step=step, t=t, t_wall=t_wall, values=kept)
 
     # --- clocks -----------------------------------------------------------------
