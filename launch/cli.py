@@ -30,9 +30,11 @@ def _node_program(package: str) -> tuple[AddArgs, Handler]:
 
     def run(ns: argparse.Namespace) -> int:
         from zenform.nodes.program import run_main
+        from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME
 
         mod = importlib.import_module(f"{package}.main")
-        return run_main(mod.main, ns, mod.identity)
+        runtime = getattr(mod, "RUNTIME", ONE_THREAD_RUNTIME)  # worldsim's has two threads
+        return run_main(mod.main, ns, mod.identity, runtime=runtime)
 
     return add, run
 

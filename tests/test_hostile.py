@@ -8,9 +8,14 @@ session on its router.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import re
+import signal
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -535,6 +540,92 @@ def test_hostile_messages_on_a_real_run(tmp_path):
     for a in lat["agents"].values():
         assert a["summary_received"] and a["drops"].get("token") == 2  # the start and the stop
     assert re.search(r"results in", text)
+
+
+# A plain client that floods worldsim's four queryables once the run is on, then
+# claims a slot: it prints the number of gets sent and the claim's answer.
+FLOODER = r"""
+import json, sys, time
+import msgpack, zenoh
+ep, ns, secs = sys.argv[1], sys.argv[2], float(sys.argv[3])
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", json.dumps([ep]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+deadline = time.time() + 60
+while True:  # the launcher's router listens once it has started
+    try:
+        s = zenoh.open(conf)
+        break
+    except zenoh.ZError:
+        if time.time() > deadline:
+            raise
+        time.sleep(0.2)
+claim = lambda token: msgpack.packb([1, 7, -1, 0, 0.0, time.time(), "claim", {"token": token}])
+deadline = time.time() + 60
+while time.time() < deadline and not any(r.ok for r in s.get(ns + "/world/run", timeout=1)):
+    time.sleep(0.1)  # world/run answers once the run is on
+t0, n, kept = time.time(), 0, []
+while time.time() - t0 < secs:
+    for name in ("time", "run", "obstacles", "slots"):
+        payload = claim(f"f{n}") if name == "slots" else None
+        kept.append(s.get(ns + "/world/" + name, payload=payload, timeout=1.0))
+        n += 1
+    del kept[:-2000]
+    time.sleep(0.0005)
+answers = [msgpack.unpackb(r.ok.payload.to_bytes())[6] for r in
+           s.get(ns + "/world/slots", payload=claim("after"), timeout=5) if r.ok]
+print(json.dumps({"gets": n, "claim": answers}), flush=True)
+s.close()
+"""
+
+
+@pytest.mark.zenoh
+def test_a_query_flood_on_worldsim_costs_the_run_nothing(tmp_path):
+    """~3,000+ gets a second on world/time, run, obstacles and slots for 3 s
+    from a plain client, mid-run in lockstep. With one Zenoh runtime thread
+    worldsim's session was closed ("Unable to push non droppable network
+    message"), every agent and the leader were recorded lost, and steps timed
+    out; now the run is the ordinary one and worldsim still answers a claim."""
+    import tomli_w
+
+    from zenform.transport.zenoh_bus import free_tcp_port
+
+    raw = small_raw(n=5, duration=20.0, dt=0.01, v_max=2.0)
+    sc_path = tmp_path / "sc.toml"
+    sc_path.write_bytes(tomli_w.dumps(raw).encode())
+    port = free_tcp_port()
+    ns = "zenform/query-flood"
+    out = tmp_path / "out"
+    args = [str(sc_path), "--out", str(out), "--namespace", ns, "--run-mode", "lockstep"]
+    args += ["--listen", f"tcp/127.0.0.1:{port}", "--no-rerun", "--no-report", "--quiet"]
+    proc = launch_run(args)
+    flooder = subprocess.Popen(
+        [sys.executable, "-c", FLOODER, f"tcp/127.0.0.1:{port}", ns, "3"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        try:
+            said, _ = flooder.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            os.killpg(flooder.pid, signal.SIGKILL)
+            said, _ = flooder.communicate(timeout=10)
+            pytest.fail(f"the flooder did not finish: {said.decode()[-2000:]}")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(flooder.pid, signal.SIGKILL)
+        rc, text = finish_run(proc, timeout=240)
+    assert rc == 0, text[-3000:]
+    flood = json.loads(said.decode().strip().splitlines()[-1])
+    assert flood["gets"] > 3000, flood  # a flood: the old code's session closed at ~11,000
+    assert flood["claim"] == ["full"], flood  # worldsim answers still, and every slot is taken
+    kinds = [json.loads(line)["kind"] for line in (out / "events.jsonl").read_text().splitlines()]
+    assert "agent_lost" not in kinds and "leader_lost" not in kinds, kinds
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] and metrics["step_timeouts"] == 0, metrics
+    assert "Unable to push" not in (out / "logs" / "worldsim.log").read_text()
 
 
 # --- two agents for one robot --------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
 import signal
@@ -12,10 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from launch.cli import build_parser
+import worldsim.main as worldsim_main
+from launch.cli import COMMANDS, build_parser
 from launch.proc import NODE_NICE, Child, autogroup_nice, may_take_nice
 from tests.conftest import ROOT, pid_running
-from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV
+from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME, QUERYABLE_RUNTIME, ZENOH_RUNTIME_ENV
 
 _REPORT = (
     "import os, pathlib; p = pathlib.Path('/proc/self/autogroup');"
@@ -59,13 +61,17 @@ parser = argparse.ArgumentParser()
 zb.add_zenoh_args(parser)
 ns = parser.parse_args([])
 ns.secure = None
-sys.exit(run_main(main, ns, lambda ns: "probe"))
+sys.exit(run_main(main, ns, lambda ns: "probe", runtime=sys.argv[1]))
 """
 
 
-def _node_threads(env: dict[str, str]) -> str:
+def _node_threads(env: dict[str, str], runtime: str = ONE_THREAD_RUNTIME) -> str:
     out = subprocess.run(
-        [sys.executable, "-c", _THREADS], env=env, capture_output=True, text=True, timeout=60
+        [sys.executable, "-c", _THREADS, runtime],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert out.returncode == 0, out.stderr
     return out.stdout
@@ -79,6 +85,25 @@ def test_a_node_program_runs_zenoh_on_one_thread_unless_the_user_chose():
     chosen = "(app: (worker_threads: 2))"
     got = _node_threads({**env, ZENOH_RUNTIME_ENV: chosen})
     assert got.startswith(chosen) and "'rx'" in got, got  # the user's choice: zenoh's own rx
+
+
+def test_worldsim_sends_on_a_thread_of_its_own(monkeypatch):
+    """worldsim answers queries: its link's sending (tx) keeps a runtime thread of
+    its own (zenoh_bus.QUERYABLE_RUNTIME; tests/test_hostile.py's query flood),
+    by `python -m worldsim` and by `zenform worldsim` alike."""
+    env = {k: v for k, v in os.environ.items() if k != ZENOH_RUNTIME_ENV}
+    got = _node_threads(env, QUERYABLE_RUNTIME)
+    assert got.startswith(QUERYABLE_RUNTIME) and "[b'1']" in got, got
+    assert "'tx'" in got and "'rx'" not in got, got
+    main_py = (ROOT / "worldsim" / "__main__.py").read_text()
+    assert "runtime=RUNTIME" in main_py and worldsim_main.RUNTIME == QUERYABLE_RUNTIME
+    import zenform.nodes.program as program
+
+    seen: list[str] = []
+    monkeypatch.setattr(program, "run_main", lambda *a, runtime, **k: seen.append(runtime) or 0)
+    for name in ("worldsim", "agent"):
+        COMMANDS[name][1][1](argparse.Namespace())  # `zenform NAME`'s handler
+    assert seen == [QUERYABLE_RUNTIME, ONE_THREAD_RUNTIME]
 
 
 def test_a_child_runs_at_the_nice_it_asks_for(tmp_path):

@@ -23,7 +23,10 @@ from zenform.nodes.world import WorldNode
 from zenform.outputs.provenance import PROVENANCE, PROVENANCE_WRITTEN_ENV, write_provenance
 from zenform.outputs.results import prepare_out
 from zenform.transport.wire import Keys
-from zenform.transport.zenoh_bus import ZenohConfig
+from zenform.transport.zenoh_bus import QUERYABLE_RUNTIME, ZenohConfig
+
+# worldsim answers the run's queries: two runtime threads (zenoh_bus.QUERYABLE_RUNTIME)
+RUNTIME = QUERYABLE_RUNTIME
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

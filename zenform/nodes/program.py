@@ -27,11 +27,12 @@ from zenform.config.errors import ScenarioError
 from zenform.config.settings import MODES, RunSettings
 from zenform.nodes.runloop import LoopStats, Served, serve
 from zenform.transport.zenoh_bus import (
+    ONE_THREAD_RUNTIME,
     ZenohBus,
     ZenohConfig,
     add_zenoh_args,
     config_from_args,
-    use_one_runtime_thread,
+    use_runtime,
 )
 
 Main = Callable[[ZenohConfig, argparse.Namespace], int]
@@ -320,12 +321,13 @@ def program_main(
     main: Main,
     identity: Callable[[argparse.Namespace], str],
     argv: Sequence[str] | None = None,
+    runtime: str = ONE_THREAD_RUNTIME,
 ) -> int:
     """`python -m <prog>`: parse the flags, build the Zenoh config, run main(conf, ns)."""
     parser = argparse.ArgumentParser(prog=prog)
     add_args(parser)
     ns = parser.parse_args(argv)
-    return run_main(main, ns, identity, prog)
+    return run_main(main, ns, identity, prog, runtime)
 
 
 def _log_to_stderr() -> None:
@@ -343,10 +345,12 @@ def run_main(
     ns: argparse.Namespace,
     identity: Callable[[argparse.Namespace], str],
     prog: str = "zenform",
+    runtime: str = ONE_THREAD_RUNTIME,
 ) -> int:
-    """main(conf, ns) with ordinary mistakes printed as one line, not a traceback."""
+    """main(conf, ns) with ordinary mistakes printed as one line, not a traceback;
+    the process's Zenoh runtime is `runtime` (zenoh_bus.use_runtime)."""
     _log_to_stderr()
-    use_one_runtime_thread()  # a node process holds one session (zenoh_bus.ONE_THREAD_RUNTIME)
+    use_runtime(runtime)  # one session per node process: zenoh_bus.ONE_THREAD_RUNTIME
     try:
         return main(node_config(ns, identity(ns)), ns)
     except (ScenarioError, OSError, ValueError) as exc:

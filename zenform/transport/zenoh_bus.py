@@ -75,11 +75,24 @@ ONE_THREAD_RUNTIME = (
 )
 
 
-def use_one_runtime_thread() -> None:
-    """A node process: one Zenoh runtime thread, unless ZENOH_RUNTIME is set already.
-    Effective only before the process's first session; the processes it starts
-    inherit it."""
-    os.environ.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
+# worldsim answers queries (world/time, world/slots, world/run, world/obstacles).
+# With one runtime thread, the thread that hands a query over and sends its
+# answer and final message is also the only one that empties the send queue and
+# reads the socket. A flood of ~3,700 queries a second filled the queue: that
+# thread then waited on it and nothing else ran (worldsim's socket held 335 kB
+# unread, its send queue was empty), and after zenoh's 5 s block timeout zenoh
+# closed the session ("Unable to push non droppable network message"). Here
+# sending (tx) keeps zenoh's own runtime, so the queue it waits on always drains.
+# Two app threads sharing everything were not enough with a core busy
+# (README, "Hostile input"; tests/test_hostile.py's query flood).
+QUERYABLE_RUNTIME = "(rx: (handover: app), net: (handover: app), acc: (handover: app))"
+
+
+def use_runtime(runtime: str = ONE_THREAD_RUNTIME) -> None:
+    """A node process's Zenoh runtime (one thread by default), unless
+    ZENOH_RUNTIME is set already. Effective only before the process's first
+    session; the processes it starts inherit it."""
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, runtime)
 
 
 class _Declared:
