@@ -30,6 +30,7 @@ from zenform.config.scenario import Scenario, parse_scenario
 from zenform.config.settings import RunSettings
 from zenform.law.kinematics import V_BOUND
 from zenform.nodes.agent import AgentNode
+from zenform.nodes.inbox import LIMIT
 from zenform.nodes.inproc import run_inproc
 from zenform.nodes.leader import LeaderNode
 from zenform.nodes.world import WorldNode
@@ -403,7 +404,27 @@ def test_a_flood_of_clock_garbage_is_counted_by_the_leader(tmp_path, undisturbed
             evil.publish(KEYS.clock(), b"\xc1" + n.to_bytes(4, "little"))
 
     _, _, leader = _lockstep(sc, tmp_path, _once(25, forge))
-    assert leader.drops["malformed"] == flood
+    # the in-memory bus hands all 10,000 over at once: past the inbox's limit the
+    # oldest waiting are pushed out unread, and counted so
+    assert leader.drops["inbox_full"] >= flood - LIMIT
+    assert leader.drops["inbox_full"] + leader.drops["malformed"] == flood
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
+
+
+def test_a_flood_of_clocks_of_a_past_step_is_not_answered_again(tmp_path, undisturbed):
+    """The lockstep leader publishes each step's state once: 1,000 forged clocks
+    of step 20 (well-formed, not from the future) made it publish 1,000 states,
+    and over Zenoh ~9,000 a second slowed the run to a step a second."""
+    sc = _scenario()
+    heard: list[int] = []
+
+    def forge(world, evil):
+        evil.subscribe(KEYS.leader(), lambda k, p: heard.append(decode(p, LeaderState).step))
+        for _ in range(1000):
+            evil.publish(KEYS.clock(), encode(Clock(step=20, t=0.2, running=True)))
+
+    _lockstep(sc, tmp_path, _once(25, forge))
+    assert heard and 20 not in heard and len(heard) == len(set(heard)), heard[:20]
     assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
 
 

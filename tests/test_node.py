@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 from hypothesis import given, settings
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from zenform.nodes.inbox import Inbox
 from zenform.outputs.histogram import Histogram
+from zenform.transport.wire import DropCounter
 
 
 def test_histogram_quantiles_within_one_percent_across_flushes() -> None:
@@ -80,3 +82,17 @@ def test_inbox_wakes_a_waiter_after_every_drain() -> None:
     assert woke.wait(5.0)
     t.join(5.0)
     assert [(k, p, at) for k, _, p, at in inbox.drain()] == [("a", 3, 1.0)]
+
+
+def test_a_flooded_inbox_keeps_the_newest_counts_the_rest_and_drains_by_the_budget() -> None:
+    drops = DropCounter()
+    inbox = Inbox(clock=lambda: 1.0, limit=5, drops=drops)
+    for n in range(8):
+        inbox.put("a", "k", n)
+    assert drops["inbox_full"] == 3 and len(inbox) == 5  # 0, 1, 2 pushed out unread
+    assert [p for _, _, p, _ in inbox.drain(budget=2)] == [3, 4]
+    t0 = time.monotonic()
+    inbox.wait(5.0)  # what is left wakes the next wait at once
+    assert time.monotonic() - t0 < 2.5
+    assert [p for _, _, p, _ in inbox.drain()] == [5, 6, 7]
+    assert drops.total == 3

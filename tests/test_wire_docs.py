@@ -114,6 +114,11 @@ def test_the_bounds_the_doc_gives_are_the_codes():
     assert f"{names} {power(lo)}..{power(hi)} s" in text
     assert f"`wall0` more than {power(MAX_WALL0_SKEW)} s from" in text
     assert MAX_OFFSET == 86400.0 and "more than a day from the receiver's own" in text
+    from zenform.nodes.inbox import DRAIN_BUDGET, LIMIT
+
+    assert (
+        f"oldest of {LIMIT} waiting" in text and f"at most {DRAIN_BUDGET} of them per poll" in text
+    )
 
 
 def test_readme_points_to_the_doc_with_the_commands_field_order():

@@ -409,3 +409,19 @@ def test_open_bus_fails_fast_without_router_then_retries() -> None:
 def test_start_router_needs_an_endpoint() -> None:
     with pytest.raises(ValueError, match="listen"):
         start_router([])
+
+
+def test_a_session_close_that_times_out_is_a_warning_not_a_traceback(caplog):
+    """50 clients of the launcher's router that never read made its session's
+    close raise "close operation timed out", after a complete run: the
+    launcher then exited 1 with a traceback instead of its summary."""
+    import zenoh
+
+    class Stuck:
+        def close(self) -> None:
+            raise zenoh.ZError("close operation timed out")
+
+    bus = ZenohBus(Stuck())  # type: ignore[arg-type]
+    with caplog.at_level("WARNING"):
+        bus.close()
+    assert bus.closed and "close operation timed out" in caplog.text

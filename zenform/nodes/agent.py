@@ -116,9 +116,9 @@ class AgentNode:
         if not 0 <= robot < sc.n_robots:
             raise ValueError(f"robot {robot}: expected an id in 0..{sc.n_robots - 1}")
         self.bus, self.keys, self.sc, self.i, self.settings = bus, keys, sc, robot, settings
-        self.inbox = Inbox()
-        self.subs = Subscriptions(bus)
         self.drops = DropCounter()
+        self.inbox = Inbox(drops=self.drops)  # a flood overflows it: counted
+        self.subs = Subscriptions(bus)
         self.run_token = run_token  # control messages without it are dropped (wire.py)
         self.start_step = 0  # worldsim's step when the start was sent (a late joiner's clock)
         self.gaps = GapCounter()  # lockstep: odometry, poses, leader states lost

@@ -17,6 +17,16 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from zenform.transport.base import Bus, Subscription
+from zenform.transport.wire import DropCounter
+
+# A flood of ~14,000 puts a second from one client once kept worldsim's drain
+# going for good: messages came faster than it decoded them, so its poll never
+# returned, no step was taken, SIGTERM went unseen and no result was written,
+# while the queue grew by 200 MB. Both are bounded now. LIMIT holds 16 s of a
+# 15-robot lockstep run's inputs (~16 a step) and DRAIN_BUDGET is far above what
+# a step brings: an ordinary run never meets either.
+LIMIT = 4096
+DRAIN_BUDGET = 1024
 
 
 class Inbox:
@@ -24,14 +34,26 @@ class Inbox:
 
     The arrival wall time is stamped in the callback, so a node that handles
     its inbox only at its next tick still measures latencies to the receipt.
+    At most `limit` wait: a message beyond them pushes out the oldest, counted
+    in `drops` as `inbox_full`.
     """
 
-    def __init__(self, clock: Callable[[], float] = time.time) -> None:
-        self._q: deque[tuple[str, str, Any, float]] = deque()
+    def __init__(
+        self,
+        clock: Callable[[], float] = time.time,
+        *,
+        limit: int = LIMIT,
+        drops: DropCounter | None = None,
+    ) -> None:
+        self._q: deque[tuple[str, str, Any, float]] = deque(maxlen=limit)
         self._event = threading.Event()
         self.clock = clock
+        self.limit = limit
+        self.drops = drops
 
     def put(self, kind: str, key: str, payload: Any) -> None:
+        if len(self._q) >= self.limit and self.drops is not None:
+            self.drops.count("inbox_full")  # deque(maxlen) lets the oldest go
         self._q.append((kind, key, payload, self.clock()))  # deque.append is atomic
         # set() takes a lock and notifies; once set it stays so until drain()
         # clears it BEFORE popping, so an append after the clear sets it again
@@ -41,10 +63,15 @@ class Inbox:
     def callback(self, kind: str) -> Any:
         return lambda key, payload: self.put(kind, key, payload)
 
-    def drain(self) -> Iterator[tuple[str, str, Any, float]]:
+    def drain(self, budget: int = DRAIN_BUDGET) -> Iterator[tuple[str, str, Any, float]]:
+        """At most `budget` messages, oldest first: a poll ends even when they come
+        faster than the node takes them, and what is left wakes the next wait."""
         self._event.clear()
-        while self._q:
+        while self._q and budget > 0:
+            budget -= 1
             yield self._q.popleft()
+        if self._q:
+            self._event.set()
 
     def wait(self, timeout: float) -> None:
         """Block until something arrives or `timeout` (s) passes."""

@@ -43,13 +43,14 @@ class LeaderNode:
         run_token: str | None = None,
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
-        self.inbox = Inbox()
-        self.subs = Subscriptions(bus)
         # every drop by reason, clock garbage included; logged at close (the
         # leader has no telemetry stream of its own)
         self.drops = DropCounter()
+        self.inbox = Inbox(drops=self.drops)  # a flood overflows it: counted
+        self.subs = Subscriptions(bus)
         self.run_token = run_token  # control messages without it are dropped (wire.py)
         self.step = 0  # the newest clock step answered, or the start's (a late joiner)
+        self._answered = -1  # lockstep: the newest clock step whose state was published
         self.started = False
         self.stopped = False
         self.wall0 = 0.0
@@ -113,8 +114,10 @@ class LeaderNode:
             window = future_window(self.sc.dt, self.settings.speed)
             if from_future(msg.step, self.step, window, self.drops):
                 return
-            if msg.running:
-                self.step = max(self.step, msg.step)
+            if msg.running and msg.step > self._answered:
+                # each step once: a flood of forged clocks of past steps made it
+                # publish ~9,000 states a second, and the run crawled at a step a second
+                self._answered, self.step = msg.step, max(self.step, msg.step)
                 # the step's own time (worldsim's t is step × dt): a forged clock's
                 # t of 1e12 put the leader beyond the wire's bound, and its encode
                 # then killed it

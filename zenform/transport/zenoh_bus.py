@@ -366,7 +366,13 @@ class ZenohBus:
             except Exception:
                 log.debug("publisher undeclare failed", exc_info=True)
         if self.owns_session:
-            self.session.close()
+            try:
+                self.session.close()
+            except zenoh.ZError as e:
+                # "close operation timed out": 50 clients of the launcher's router
+                # that never read made its close give up, and the traceback then
+                # cost a complete run its exit status, metrics table and run.rrd
+                log.warning("zenoh session close: %s", e)
 
     def __enter__(self) -> ZenohBus:
         return self

@@ -100,9 +100,9 @@ class WorldNode:
         self.out = Path(out)
         self.n = sc.n_robots
         self.expected = set(range(self.n)) if expected is None else set(expected)
-        self.inbox = Inbox()
-        self.subs = Subscriptions(bus)
         self.drops = DropCounter()
+        self.inbox = Inbox(drops=self.drops)  # a flood overflows it: counted
+        self.subs = Subscriptions(bus)
         self.recorder = Recorder(self.out, self.n)
         self.net = NetFilter(sc, "world", settings.mode)
         self.faults = sc.faults
