@@ -428,6 +428,23 @@ def test_a_flood_of_clocks_of_a_past_step_is_not_answered_again(tmp_path, undist
     assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
 
 
+def test_forged_clocks_ahead_do_not_silence_the_leader(tmp_path):
+    """Two forged clocks a few steps ahead (within the window): the leader answers
+    them, and still every real step between (a leader that answered only steps
+    above the newest answered fell silent until the real clock passed them)."""
+    sc = _scenario()
+    heard: set[int] = set()
+
+    def forge(world, evil):
+        evil.subscribe(KEYS.leader(), lambda k, p: heard.add(decode(p, LeaderState).step))
+        for step in (30, 35):
+            evil.publish(KEYS.clock(), encode(Clock(step=step, t=step * 0.01, running=True)))
+
+    world, _, _ = _lockstep(sc, tmp_path, _once(25, forge))
+    assert set(range(26, sc.n_steps)) <= heard, sorted(set(range(26, sc.n_steps)) - heard)
+    assert world.step_timeouts == 0
+
+
 def test_a_flood_overflowing_the_realtime_rings_is_counted(tmp_path):
     # agents on their own timer read their poses from rings (odometry-triggered
     # ones take them by callback, each decoded and counted as it comes)

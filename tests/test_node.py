@@ -92,7 +92,7 @@ def test_a_flooded_inbox_keeps_the_newest_counts_the_rest_and_drains_by_the_budg
     assert drops["inbox_full"] == 3 and len(inbox) == 5  # 0, 1, 2 pushed out unread
     assert [p for _, _, p, _ in inbox.drain(budget=2)] == [3, 4]
     t0 = time.monotonic()
-    inbox.wait(5.0)  # what is left wakes the next wait at once
+    inbox.wait(5.0)  # what is left: the node's loop polls again at once
     assert time.monotonic() - t0 < 2.5
     assert [p for _, _, p, _ in inbox.drain()] == [5, 6, 7]
     assert drops.total == 3

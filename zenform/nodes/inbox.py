@@ -22,9 +22,11 @@ from zenform.transport.wire import DropCounter
 # A flood of ~14,000 puts a second from one client once kept worldsim's drain
 # going for good: messages came faster than it decoded them, so its poll never
 # returned, no step was taken, SIGTERM went unseen and no result was written,
-# while the queue grew by 200 MB. Both are bounded now. LIMIT holds 16 s of a
-# 15-robot lockstep run's inputs (~16 a step) and DRAIN_BUDGET is far above what
-# a step brings: an ordinary run never meets either.
+# while the queue grew by 200 MB. Both are bounded now. A poll of a lockstep
+# run brings about 2N + 3 messages for N robots (each pose, each command, the
+# leader, the clock): LIMIT is twice that at the scenario's largest N (1000
+# robots), and DRAIN_BUDGET is met from about 500 robots on, where a step then
+# takes more than one poll (the trajectory is the same).
 LIMIT = 4096
 DRAIN_BUDGET = 1024
 
@@ -53,7 +55,9 @@ class Inbox:
 
     def put(self, kind: str, key: str, payload: Any) -> None:
         if len(self._q) >= self.limit and self.drops is not None:
-            self.drops.count("inbox_full")  # deque(maxlen) lets the oldest go
+            # deque(maxlen) lets the oldest go; unlocked against the node's
+            # popleft, so under a flood the count may be off by one
+            self.drops.count("inbox_full")
         self._q.append((kind, key, payload, self.clock()))  # deque.append is atomic
         # set() takes a lock and notifies; once set it stays so until drain()
         # clears it BEFORE popping, so an append after the clear sets it again
@@ -65,13 +69,12 @@ class Inbox:
 
     def drain(self, budget: int = DRAIN_BUDGET) -> Iterator[tuple[str, str, Any, float]]:
         """At most `budget` messages, oldest first: a poll ends even when they come
-        faster than the node takes them, and what is left wakes the next wait."""
+        faster than the node takes them (what is left waits for the next poll,
+        and `wait` returns at once while anything waits)."""
         self._event.clear()
         while self._q and budget > 0:
             budget -= 1
             yield self._q.popleft()
-        if self._q:
-            self._event.set()
 
     def wait(self, timeout: float) -> None:
         """Block until something arrives or `timeout` (s) passes."""

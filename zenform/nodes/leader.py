@@ -32,6 +32,11 @@ from zenform.transport.wire import (
 _log = logging.getLogger(__name__)
 
 
+# the clock steps a lockstep leader remembers having answered (a flood of one
+# past step's clock is answered once; of many, once per step per ANSWERED others)
+ANSWERED = 256
+
+
 class LeaderNode:
     def __init__(
         self,
@@ -50,7 +55,7 @@ class LeaderNode:
         self.subs = Subscriptions(bus)
         self.run_token = run_token  # control messages without it are dropped (wire.py)
         self.step = 0  # the newest clock step answered, or the start's (a late joiner)
-        self._answered = -1  # lockstep: the newest clock step whose state was published
+        self._answered: dict[int, None] = {}  # lockstep: the latest steps answered, in order
         self.started = False
         self.stopped = False
         self.wall0 = 0.0
@@ -114,10 +119,15 @@ class LeaderNode:
             window = future_window(self.sc.dt, self.settings.speed)
             if from_future(msg.step, self.step, window, self.drops):
                 return
-            if msg.running and msg.step > self._answered:
-                # each step once: a flood of forged clocks of past steps made it
-                # publish ~9,000 states a second, and the run crawled at a step a second
-                self._answered, self.step = msg.step, max(self.step, msg.step)
+            if msg.running and msg.step not in self._answered:
+                # each step once: a flood of forged clocks of a past step made it
+                # publish ~9,000 states a second, and the run crawled at a step a
+                # second. Not "each step above the newest answered": two forged
+                # clocks ahead then silenced it for every real step between.
+                if len(self._answered) == ANSWERED:
+                    self._answered.pop(next(iter(self._answered)))  # the oldest
+                self._answered[msg.step] = None
+                self.step = max(self.step, msg.step)
                 # the step's own time (worldsim's t is step × dt): a forged clock's
                 # t of 1e12 put the leader beyond the wire's bound, and its encode
                 # then killed it
