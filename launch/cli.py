@@ -33,7 +33,7 @@ def _node_program(package: str) -> tuple[AddArgs, Handler]:
         from zenform.transport.zenoh_bus import ONE_THREAD_RUNTIME
 
         mod = importlib.import_module(f"{package}.main")
-        runtime = getattr(mod, "RUNTIME", ONE_THREAD_RUNTIME)  # worldsim's has two threads
+        runtime = getattr(mod, "RUNTIME", ONE_THREAD_RUNTIME)  # worldsim's: tx on its own thread
         return run_main(mod.main, ns, mod.identity, runtime=runtime)
 
     return add, run

@@ -25,7 +25,8 @@ from zenform.outputs.results import prepare_out
 from zenform.transport.wire import Keys
 from zenform.transport.zenoh_bus import QUERYABLE_RUNTIME, ZenohConfig
 
-# worldsim answers the run's queries: two runtime threads (zenoh_bus.QUERYABLE_RUNTIME)
+# worldsim answers the run's queries: its sending keeps a Zenoh runtime thread of
+# its own (zenoh_bus.QUERYABLE_RUNTIME)
 RUNTIME = QUERYABLE_RUNTIME
 
 

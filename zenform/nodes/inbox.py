@@ -50,11 +50,10 @@ class Inbox:
         self._q: deque[tuple[str, str, Any, float]] = deque(maxlen=limit)
         self._event = threading.Event()
         self.clock = clock
-        self.limit = limit
         self.drops = drops
 
     def put(self, kind: str, key: str, payload: Any) -> None:
-        if len(self._q) >= self.limit and self.drops is not None:
+        if self.drops is not None and len(self._q) == self._q.maxlen:
             # deque(maxlen) lets the oldest go; unlocked against the node's
             # popleft, so under a flood the count may be off by one
             self.drops.count("inbox_full")
