@@ -347,3 +347,19 @@ def test_in_range_unheard_leaves_out_the_first_poses_of_the_run():
     assert first_heard(1.0, 1.1) == 1  # later: in range, and not heard before
     assert first_heard(1.0, 1.5) == 1  # older than any hold: where it was, not is
     a.close()
+
+
+def test_an_agent_worldsim_skipped_waits_next_step_only_for_robots_in_range(tmp_path):
+    """worldsim times out on a paused agent and skips its steps; when it goes on,
+    its step k − 1 position is its odometry of k − 1, so it waits for the robots
+    near it, not for all (out of reach they never come: a second step timeout)."""
+    raw = small_raw(n=6, duration=3.0, dt=0.02)
+    raw["faults"] = [{"at": 1.0, "kind": "stop_agent", "robot": 2, "duration": 0.5}]
+    sc = parse_scenario(raw)
+    settings = RunSettings(mode="lockstep", step_timeout=0.05, watchdog=0.1)
+    world = run_inproc(sc, settings, tmp_path)
+    assert world.step_timeouts > 0  # worldsim did skip the paused agent's steps
+    waited_out = {i: s["waits_timed_out"] for i, s in world.summaries.items()}
+    assert len(waited_out) == 6 and not any(waited_out.values()), waited_out
+    tr, _ = load_record(tmp_path)
+    assert np.any(tr.v[tr.t > 1.6, 2] != 0.0)  # and it drives again

@@ -185,7 +185,7 @@ class AgentNode:
         self._step_ctx: tuple[float, int, int] | None = None
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
-        self._own_prev: tuple[int, tuple[float, float]] | None = None  # lockstep: step, x, y
+        self._own: dict[int, tuple[float, float]] = {}  # lockstep: step → our x, y (odometry)
         # lockstep: the robots alive as worldsim's start said (None: it did not say)
         self._present: frozenset[int] | None = None
         # what follows from the settings alone, taken once per settings (start
@@ -425,6 +425,11 @@ class AgentNode:
             if msg.step > self.arrived_odom:
                 self.arrived_odom = msg.step
                 self._step_ctx = None  # lockstep and before the start, the step follows it
+            if self.grid is not None and self.settings.mode == "lockstep":
+                # where worldsim put us, on arrival: also the steps it skipped us on
+                self._own[msg.step] = (msg.x, msg.y)
+                for s in [s for s in self._own if s < msg.step - 2]:
+                    del self._own[s]
             self._deliver(self.net.admit("own_pose", None, ("odom", msg), msg.step, now), now)
         elif kind == "pose":
             j = self.keys.robot_of(key)
@@ -642,10 +647,12 @@ class AgentNode:
             pts = {j: (float(self.sc.poses[j, 0]), float(self.sc.poses[j, 1])) for j in others}
             me = float(self.sc.poses[self.i, 0]), float(self.sc.poses[self.i, 1])
         else:
-            mine = self._own_prev
-            if mine is None or mine[0] != k - 1:
-                return others  # we did not compute step k − 1 (joined late): wait for all
-            me = mine[1]
+            # our step k − 1 odometry, whether we computed that step or worldsim
+            # skipped it (timed out on us): then only a robot that joined late
+            # knows nothing of step k − 1 and waits for all
+            if k - 1 not in self._own:
+                return others
+            me = self._own[k - 1]
             pts = {j: self._hist[j][k - 1] for j in others if k - 1 in self._hist.get(j, {})}
         w2 = self.grid.wait**2
         return [j for j, (x, y) in pts.items() if (x - me[0]) ** 2 + (y - me[1]) ** 2 < w2]
@@ -690,7 +697,6 @@ class AgentNode:
         if self.grid is None or self.odom is None:
             return
         o = self.odom.msg
-        self._own_prev = (step, (o.x, o.y))
         self._follow(o.x, o.y)
 
     def _hold(self, step: int, now: float) -> None:
