@@ -131,6 +131,48 @@ def test_lockstep_runs_with_process_faults_are_deterministic(tmp_path):
     assert worlds[0].metrics["deterministic"] is False and worlds[0].step_timeouts > 0
 
 
+@pytest.mark.parametrize("interest", [True, False])
+def test_a_stopped_agent_costs_lockstep_a_step_timeout_or_two_not_one_a_step(tmp_path, interest):
+    """What a step timed out on is not waited for again until it is heard: worldsim
+    waits once for the stopped agent's command, its neighbours once for its pose
+    (all-to-all they then hold worldsim up once more), not at each of its 50
+    paused steps; its robot is watchdog-stopped meanwhile and drives again after."""
+    raw = small_raw(n=6, duration=4.0, dt=0.02)
+    raw["runtime"] = {"interest": interest}
+    raw["faults"] = [{"at": 1.0, "kind": "stop_agent", "robot": 2, "duration": 1.0}]
+    sc = parse_scenario(raw)
+    world = run_inproc(sc, RunSettings(mode="lockstep", **FAST), tmp_path)
+    events = read_events(tmp_path)
+    timeouts = [e for e in events if e["kind"] == "step_timeout"]
+    assert 1 <= world.step_timeouts == len(timeouts) <= 2, timeouts
+    assert any(2 in e["robots"] for e in timeouts)
+    waits = [s["waits_timed_out"] for s in world.summaries.values()]
+    assert len(waits) == 6 and max(waits) <= 1, waits
+    tr, _ = load_record(tmp_path)
+    stop = [e["t"] for e in events if e["kind"] == "watchdog_stop" and e["robot"] == 2]
+    assert stop and 1.0 <= stop[0] < 2.0, stop
+    assert np.all(tr.v[(tr.t > stop[0]) & (tr.t < 2.0), 2] == 0.0)
+    assert np.any(tr.v[tr.t > 2.1, 2] != 0.0)  # commanded again
+    assert np.any(tr.v[(tr.t > 1.1) & (tr.t < 2.0), 0] != 0.0)  # the others drove on
+
+
+def test_a_step_timeout_in_memory_takes_few_rounds(tmp_path):
+    """The in-memory runner skips ahead while nobody speaks: the default step
+    timeout of 2 s (fake) took 20,000 rounds of polling every node, now fewer
+    than 400 (counted, not timed)."""
+    raw = small_raw(n=3, duration=1.0, dt=0.02)
+    raw["faults"] = [{"at": 0.5, "kind": "stop_agent", "robot": 1, "duration": 0.1}]
+    rounds = [0]
+
+    def count(now, world, agents, leader):
+        rounds[0] += 1
+
+    world = run_inproc(parse_scenario(raw), RunSettings(mode="lockstep"), tmp_path, hook=count)
+    assert world.step_timeouts >= 1  # it did wait the 2 s out
+    quiet = 50 * 40  # a generous number of rounds for the 50 steps that moved
+    assert rounds[0] < quiet + 400 * world.step_timeouts, (rounds, world.step_timeouts)
+
+
 def test_a_reported_fault_must_name_a_process_fault():
     raw = small_raw(n=3)
     raw["faults"] = [

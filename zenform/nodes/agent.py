@@ -186,6 +186,10 @@ class AgentNode:
         self._followed: tuple[float, float] | None = None  # where the cells were chosen
         self._hist: dict[int, dict[int, tuple[float, float]]] = {}  # lockstep: j → step → x, y
         self._own: dict[int, tuple[float, float]] = {}  # lockstep: step → our x, y (odometry)
+        # lockstep: the robots (and leader) a wait timed out on, not waited for
+        # again until heard: a stopped neighbour costs one step timeout, not one a step
+        self._late: set[int] = set()
+        self._leader_late = False
         # lockstep: the robots alive as worldsim's start said (None: it did not say)
         self._present: frozenset[int] | None = None
         # what follows from the settings alone, taken once per settings (start
@@ -443,6 +447,7 @@ class AgentNode:
                 return
             before = self.arrived.get(msg.robot, -1)
             self.arrived[msg.robot] = max(before, msg.step)
+            self._late.discard(msg.robot)
             if self.faults:
                 lockstep = self.settings.mode == "lockstep"
                 t = msg.step * self.sc.dt if lockstep else self._run_time(now)
@@ -467,6 +472,7 @@ class AgentNode:
             if msg is None or from_future(msg.step, current, window, self.drops):
                 return
             self.arrived_leader = max(self.arrived_leader, msg.step)
+            self._leader_late = False
             self._deliver(self.net.admit("leader", None, ("leader", msg), msg.step, now), now)
 
     def _control(self, key: str, payload: Any, now: float) -> None:
@@ -604,18 +610,21 @@ class AgentNode:
         k = self.arrived_odom  # a step worldsim skipped (timed out on us) is not replayed
         if self.wait_since is None:
             self.wait_since = now
-        have_leader = not self.leader_alive or self.arrived_leader >= k
+        have_leader = not self.leader_alive or self._leader_late or self.arrived_leader >= k
         waited = self._wait_set(k)
-        missing = [j for j in waited if self.arrived.get(j, -1) < k]
+        late = self._late
+        missing = [j for j in waited if self.arrived.get(j, -1) < k and j not in late]
         if not have_leader or missing:
             if now - self.wait_since < self.settings.step_timeout:
                 return
             self.stats.waits_timed_out += 1
+            late.update(missing)
+            self._leader_late = self._leader_late or not have_leader
         self._deliver(self.net.due(now, k), now)
         if self.grid is not None:
             # the bodies of step k are exactly the robots waited for (and the dead,
             # kept where they stopped): the same in every run of a seed
-            keep = set(waited) | self.dead
+            keep = set(waited) | self.dead | late  # a silent one stays where it was heard
             for j in [j for j in self.neighbours if j not in keep]:
                 del self.neighbours[j]
         every = max(1, round(1.0 / (self.rate() * self.sc.dt)))

@@ -235,10 +235,18 @@ def _run_all(
 ) -> None:
     """run_inproc's rounds until worldsim is done (or max_wall fake seconds)."""
     if settings.mode == "lockstep":
+        hub, idle = cast.hub, 0
         while not world.done and clock[0] - start < max_wall:
+            sent = hub.published
             poll_all()
-            # nothing moves while worldsim waits for the missing: skip ahead
-            clock[0] += 1e-2 if world.phase == "waiting" else 1e-4
+            # a round in which nobody said anything waits for a timeout: skip
+            # ahead, faster the longer it lasts (a step timeout of 2 s was 20,000
+            # rounds); a round that moved keeps the small step
+            idle = idle + 1 if hub.published == sent else 0
+            if world.phase == "waiting":
+                clock[0] += 1e-2  # nothing moves while worldsim waits for the missing
+            else:
+                clock[0] += min(1e-4 * 2**idle, 1e-2)
     else:
         while world.phase == "waiting" and clock[0] - start < max_wall:
             poll_all()

@@ -77,6 +77,7 @@ class InMemoryHub:
         # a subscription comes or goes.
         self._routes: dict[str, list[_Entry]] = {}
         self.ring_overflow = 0  # samples a full deferred ring dropped (its oldest), all handles
+        self.published = 0  # messages published through any handle: a run's progress
 
     def client(self) -> InMemoryBus:
         """A new bus handle on this hub (like a new Zenoh session)."""
@@ -166,6 +167,7 @@ class InMemoryBus:
         self._check_open()
         data = bytes(payload)
         hub = self.hub
+        hub.published += 1
         with hub._lock:
             targets = hub._routes.get(key)
             if targets is None:  # a key routed before was checked then

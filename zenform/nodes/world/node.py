@@ -123,6 +123,10 @@ class WorldNode:
         self.leader = np.full(3, np.nan)
         self.leader_step = -1
         self.leader_alive = False
+        # lockstep: what a step timed out on is not waited for again until it is
+        # heard, so a stopped agent or leader costs one step timeout, not one a step
+        self.late: set[int] = set()
+        self.leader_late = False
         self.summaries: dict[int, dict[str, Any]] = {}
         self.step = 0
         self.n_steps = sc.n_steps
@@ -335,6 +339,7 @@ class WorldNode:
             if from_future(msg.step, self.step, self._window(), self.drops):
                 return
             self.arrived_cmd[msg.robot] = max(self.arrived_cmd[msg.robot], msg.step)
+            self.late.discard(msg.robot)
             for m in self.net.admit("command", msg.robot, msg, msg.step, now):
                 self._latch(m, now)
         elif kind == "telemetry":
@@ -362,6 +367,7 @@ class WorldNode:
                 return
             if self.settings.mode == "lockstep":
                 self.gaps.see("leader", NO_ROBOT, msg.step)
+            self.leader_late = False
             if msg.step >= self.leader_step:
                 self.leader_step = msg.step
                 self.leader[:] = (msg.x, msg.y, msg.theta)
@@ -415,13 +421,15 @@ class WorldNode:
     def _lockstep_advance(self, now: float) -> None:
         k = self.step
         live = self.expected & self.alive
-        pending = [i for i in live if self.arrived_cmd[i] < k]
-        leader_pending = self.leader_alive and self.leader_step < k
+        pending = [i for i in live if self.arrived_cmd[i] < k and i not in self.late]
+        leader_pending = self.leader_alive and self.leader_step < k and not self.leader_late
         if pending or leader_pending:
             if now - self.step_since < self.settings.step_timeout:
                 return
             self.step_timeouts += 1
             self._event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
+            self.late.update(pending)
+            self.leader_late = self.leader_late or leader_pending
         for m in self.net.due(now, k):
             self._latch(m, now)
         self._watchdog(now)
