@@ -655,10 +655,7 @@ def run(ns: argparse.Namespace) -> int:
     agents = f"{len(robots)} agent{'s' if len(robots) != 1 else ''}"
     title = f"{sc.name}: {agents}, {ns.run_mode}" + (" (interrupted)" if interrupted else "")
     console.print(metrics_table(metrics, title))
-    console.print(results_line(out))
-    line = dropped_line(out / "latency.json")
-    if line:
-        error(line, label="warning")
+    say_results(out)
     twice = metrics.get("duplicated_robots") or []
     if twice:  # the run's robots fought over by two agents each: say which
         error(
@@ -670,6 +667,14 @@ def run(ns: argparse.Namespace) -> int:
     if deaths.died:
         error(f"{', '.join(deaths.died)} died during the run: its results may be incomplete")
     return 130 if interrupted else (1 if deaths.died else 0)
+
+
+def say_results(out: Path) -> None:
+    """After a run's table: where its results are, then what was dropped (a warning)."""
+    console.print(results_line(out))
+    line = dropped_line(out / "latency.json")
+    if line:
+        error(line, label="warning")
 
 
 def results_line(out: Path) -> str:
@@ -687,22 +692,27 @@ def results_line(out: Path) -> str:
 def dropped_line(latency_path: Path) -> str | None:
     """'dropped messages: N (reason: count, ...)' from a run's latency.json, None if N = 0.
 
-    worldsim counts its drops by reason; an agent's summary carries its total
-    only, shown as 'agent i: count'.
+    worldsim's drops by reason, then each agent's as 'agent i: count (reason
+    count, ...)' (its summary's drop_<reason> counts; its total alone where the
+    summary had none, as an outside agent's may).
     """
     try:
         lat = json.loads(latency_path.read_text())
     except (OSError, ValueError):
         return None
-    parts = [(str(r), int(c)) for r, c in sorted((lat.get("worldsim_dropped") or {}).items())]
+    parts = [f"{r}: {int(c)}" for r, c in sorted((lat.get("worldsim_dropped") or {}).items()) if c]
+    total = sum(int(c) for c in (lat.get("worldsim_dropped") or {}).values())
     for i, a in sorted((lat.get("agents") or {}).items(), key=lambda kv: int(kv[0])):
-        n = (a or {}).get("dropped_messages") or 0
-        parts.append((f"agent {i}", int(n)))
-    parts = [(what, n) for what, n in parts if n > 0]
-    total = sum(n for _, n in parts)
-    if total == 0:
+        n = int((a or {}).get("dropped_messages") or 0)
+        if n <= 0:
+            continue
+        why = sorted((r, int(c)) for r, c in ((a or {}).get("drops") or {}).items() if c)
+        named = f" ({', '.join(f'{r} {c}' for r, c in why)})" if why else ""
+        parts.append(f"agent {i}: {n}{named}")
+        total += n
+    if total <= 0:
         return None
-    return f"dropped messages: {total} ({', '.join(f'{w}: {n}' for w, n in parts)})"
+    return f"dropped messages: {total} ({', '.join(parts)})"
 
 
 def log_tail(path: Path | None, n: int = 10) -> list[str]:
@@ -776,6 +786,7 @@ def _run_in_memory(ns: argparse.Namespace, sc: Any) -> int:
     if world.stop_reason is not None:
         title += f" ({world.stop_reason} at t = {world.step * sc.dt:g} s)"
     console.print(metrics_table(world.metrics, title))
+    say_results(ns.out)
     if world.stop_reason is not None:
         console.print("[yellow]interrupted[/yellow]: the results are those of the run so far")
         return 130

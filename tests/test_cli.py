@@ -160,3 +160,16 @@ def test_an_in_memory_run_refuses_what_only_processes_over_zenoh_do(
     err = " ".join(capsys.readouterr().err.split())
     assert f"{flags[0]}: only a run of processes over Zenoh has it" in err, err
     assert not out.exists()
+
+
+def test_an_in_memory_run_says_where_its_results_are(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """As a run of processes does: it said nothing of them (nor of drops)."""
+    f = _write(tmp_path, small_raw(n=3, duration=1.0, dt=0.05))
+    out = tmp_path / "out"
+    args = ["run", str(f), "--transport", "memory", "--no-report", "--out", str(out)]
+    assert main(args) == 0
+    text = " ".join(capsys.readouterr().err.split())
+    assert f"results in {out} (latency.json)" in text, text
+    assert "dropped messages" not in text  # a clean run dropped nothing

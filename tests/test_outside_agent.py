@@ -97,6 +97,11 @@ def test_dropped_line_names_reasons_and_agents(tmp_path):
     }
     f.write_text(json.dumps(lat))
     assert dropped_line(f) == "dropped messages: 7 (kind: 1, stale: 2, agent 10: 4)"
+    lat["agents"]["2"] = {"dropped_messages": 16, "drops": {"kind": 8, "id_mismatch": 8}}
+    f.write_text(json.dumps(lat))
+    assert dropped_line(f) == (
+        "dropped messages: 23 (kind: 1, stale: 2, agent 2: 16 (id_mismatch 8, kind 8), agent 10: 4)"
+    )
     assert dropped_line(tmp_path / "missing.json") is None
 
 
