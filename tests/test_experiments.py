@@ -129,6 +129,9 @@ def test_lockstep_runs_with_process_faults_are_deterministic(tmp_path):
     assert len(_fault_events(tmp_path / "a")) == 6  # five faults and the stop's end
     # the stopped agent cost step timeouts: the metrics say so
     assert worlds[0].metrics["deterministic"] is False and worlds[0].step_timeouts > 0
+    # and a perfect network lost nothing: what the stopped, killed and restarted
+    # processes did not send is no loss (it was counted: 126 messages)
+    assert worlds[0].metrics["lost_messages"] == 0
 
 
 @pytest.mark.parametrize("interest", [True, False])

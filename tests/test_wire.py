@@ -595,3 +595,19 @@ def test_encode_fields_packs_what_encode_packs_and_names_a_bad_field() -> None:
         wire.encode_fields(wire.Pose, [*vals[:5], math.nan, *vals[6:]])
     with pytest.raises(wire.WireError, match="does not match key"):
         wire.encode_fields(wire.Pose, vals, key="zenform/run/robot/4/odom")
+
+
+def test_a_gap_after_a_sender_fell_silent_is_no_loss_before_it_still_is():
+    g = wire.GapCounter()
+    for k in range(5):
+        g.see("command", 2, k)
+    g.silent("command", 2, 8)  # a wait timed out on it at step 8
+    g.see("command", 2, 3)  # an older one, still in the network's hold: counts nothing
+    g.see("command", 2, 20)  # back at 20: 5-7 were expected and lost, 8-19 never sent
+    assert g.lost == {("command", 2): 3}
+    g.see("command", 2, 23)  # its silence is over: a gap is a loss again
+    assert g.total() == 5
+    g.silent("leader", -1, 0)
+    g.see("leader", -1, 4)  # the first message of a link counts nothing either way
+    g.see("leader", -1, 5)
+    assert g.per_kind() == {"command": 5, "leader": 0}

@@ -395,8 +395,12 @@ class AgentNode:
             else:
                 self.dead.add(j)
                 self.stats.liveliness_lost[j] = self._sim_time(now)
+                # it sent nothing after its last pose: no loss, whoever comes back
+                self.gaps.silent("pose", j, self.arrived.get(j, -1) + 1)
             return
         if kind == "leader_alive":
+            if self.leader_alive and not payload:
+                self.gaps.silent("leader", NO_ROBOT, self.arrived_leader + 1)
             self.leader_alive = bool(payload)
             return
         if kind in ("odom", "pose", "leader"):
@@ -620,6 +624,10 @@ class AgentNode:
             self.stats.waits_timed_out += 1
             late.update(missing)
             self._leader_late = self._leader_late or not have_leader
+            for j in missing:  # what they did not send from here is no loss
+                self.gaps.silent("pose", j, k)
+            if not have_leader:
+                self.gaps.silent("leader", NO_ROBOT, k)
         self._deliver(self.net.due(now, k), now)
         if self.grid is not None:
             # the bodies of step k are exactly the robots waited for (and the dead,

@@ -1017,13 +1017,15 @@ class GapCounter:
     lost, an older or repeated one counts nothing (the gap it fills was
     counted: reordering shows as loss). The first message of a link sets its
     start, so a receiver that joined late counts nothing it never expected.
-    `resumes` marks a step where the link starts afresh (see there).
+    `resumes` marks a step where the link starts afresh (see there); `silent` a
+    step from which its sender may have sent nothing (see there).
     """
 
     def __init__(self) -> None:
         self._last: dict[tuple[str, int], int] = {}
         self.lost: dict[tuple[str, int], int] = {}
         self._resumes: dict[tuple[str, int], list[int]] = {}
+        self._silent: dict[tuple[str, int], int] = {}
 
     def resumes(self, kind: str, sender: int, step: int) -> None:
         """The link starts afresh at `step`, whenever a message at or past it is
@@ -1031,6 +1033,14 @@ class GapCounter:
         pose only while it is near), those from it on still count. Marked on
         arrival, seen after the impairment's hold, so several may be pending."""
         self._resumes.setdefault((kind, sender), []).append(step)
+
+    def silent(self, kind: str, sender: int, step: int) -> None:
+        """Its sender may have sent nothing from `step` until its next message: a
+        lockstep wait timed out on it there (stopped, killed, or a step worldsim
+        skipped it on). The gap its next message leaves from `step` on is not
+        counted; the steps before `step` still are."""
+        k = (kind, sender)
+        self._silent[k] = min(step, self._silent.get(k, step))
 
     def see(self, kind: str, sender: int, step: int) -> None:
         k = (kind, sender)
@@ -1044,8 +1054,13 @@ class GapCounter:
                     last = start - 1
         if last is None or step > last:
             self._last[k] = step
-            if last is not None and step > last + 1:
-                self.lost[k] = self.lost.get(k, 0) + step - last - 1
+            gap = 0 if last is None else step - last - 1
+            hush = self._silent.get(k) if self._silent else None
+            if hush is not None and step >= hush:  # sent after its silence
+                del self._silent[k]
+                gap = min(gap, max(0, hush - last - 1)) if last is not None else 0
+            if gap > 0:
+                self.lost[k] = self.lost.get(k, 0) + gap
 
     def per_kind(self) -> dict[str, int]:
         """Lost messages per kind, 0 for a kind heard without loss."""

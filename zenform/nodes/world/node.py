@@ -323,13 +323,18 @@ class WorldNode:
             if j is None or not 0 <= j < self.n:
                 return
             was_alive = self.slots.set_alive(j, bool(payload))
-            if not payload and was_alive and self._during_run():
-                self._event(self.step * self.sc.dt, "agent_lost", robot=j)
+            if not payload and was_alive:
+                # it sent nothing after its last command: no loss, whoever comes back
+                self.gaps.silent("command", j, int(self.arrived_cmd[j]) + 1)
+                if self._during_run():
+                    self._event(self.step * self.sc.dt, "agent_lost", robot=j)
 
         elif kind == "leader_alive":
             was_alive, self.leader_alive = self.leader_alive, bool(payload)
-            if was_alive and not payload and self._during_run():
-                self._event(self.step * self.sc.dt, "leader_lost")
+            if was_alive and not payload:
+                self.gaps.silent("leader", NO_ROBOT, self.leader_step + 1)
+                if self._during_run():
+                    self._event(self.step * self.sc.dt, "leader_lost")
         elif kind == "control":
             self._fault_reported(key, payload)
         elif kind == "cmd":
@@ -430,6 +435,10 @@ class WorldNode:
             self._event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
             self.late.update(pending)
             self.leader_late = self.leader_late or leader_pending
+            for i in pending:  # what they did not send from here is no loss
+                self.gaps.silent("command", i, k)
+            if leader_pending:
+                self.gaps.silent("leader", NO_ROBOT, k)
         for m in self.net.due(now, k):
             self._latch(m, now)
         self._watchdog(now)
