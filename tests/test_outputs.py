@@ -185,7 +185,7 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     from zenform.config.settings import RunSettings
     from zenform.nodes.inproc import run_inproc
     from zenform.outputs.histogram import bin_edges
-    from zenform.outputs.report import LATENCY_TITLES, build_figure
+    from zenform.outputs.report import LATENCY_TITLES, OVER_TIME_TITLES, build_figure
     from zenform.outputs.results import read_latency
 
     raw = small_raw(n=3, duration=3.0, dt=0.02)
@@ -213,6 +213,18 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert "worldsim's clock" in fig.axes[13].get_xlabel()
     assert "agents.<i>.clock" in fig.axes[14].texts[0].get_text()
     assert len(build_figure(simulate(sc), sc).axes) == 12  # no latency.json: the paper's grid
+    # and both over the run: the same samples per bin of the run's time
+    over = lat["over_time"]
+    assert over["bin_s"] == 1.0
+    for key, hist in (("sense_act_ms", dist["sense_act_ms"]), ("pose_age_ms", dist["pose_age_ms"])):
+        s = over[key]
+        assert sum(s["count"]) == sum(hist["count"]) > 0, key
+        assert s["t_s"] == sorted(set(s["t_s"])) and s["t_s"][0] >= 0.0 and s["t_s"][-1] < 3.0
+        assert all(a <= b <= c for a, b, c in zip(s["p50"], s["p99"], s["max"], strict=True))
+    assert max(over["sense_act_ms"]["max"]) == pytest.approx(lat["sense_act_ms"]["max"])
+    assert [fig.axes[i].get_title(loc="left") for i in (15, 16)] == list(OVER_TIME_TITLES)
+    stairs = [a for a in fig.axes[15].patches if a.get_label() in ("p50", "p99", "max")]
+    assert len(stairs) == 3 and not fig.axes[17].axison
 
 
 def test_a_lockstep_run_s_injected_delay_shows_in_its_pose_ages_and_report(tmp_path: Path) -> None:
@@ -376,3 +388,23 @@ def test_a_report_that_cannot_be_drawn_costs_no_other_file(tmp_path: Path, monke
         "report.png not drawn (OverflowError: cannot convert float infinity to integer); "
         f"zenform report {tmp_path} draws it from the folder"
     ]
+
+
+def test_over_time_keeps_each_bin_s_percentiles_of_its_samples() -> None:
+    from zenform.nodes.world.latency import OverTime, over_time_bin
+
+    assert over_time_bin(60.0) == 1.0 and over_time_bin(1000.0) == 4.0
+    over = OverTime(1.0)
+    for k in range(100):  # bin 0: 1..100 ms
+        over.add(0.5, (k + 1) * 1e-3)
+    over.add(2.2, 0.5)  # bin 2: one sample; bin 1 had none
+    over.add(1.9, 0.25)  # of an earlier time than the open bin's: joins it
+    over.add(2.5, float("nan"))  # ignored, as the histograms ignore it
+    assert over.series() == {
+        "t_s": [0.0, 2.0],
+        "p50": [50.0, 250.0],
+        "p99": [99.0, 500.0],
+        "max": [100.0, 500.0],
+        "count": [100, 2],
+    }
+    assert OverTime(1.0).series() == {"t_s": [], "p50": [], "p99": [], "max": [], "count": []}

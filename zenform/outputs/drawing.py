@@ -63,11 +63,11 @@ from zenform.outputs.png import (
     write_atomic,
 )
 
-# The panel rows each worker draws (of the report's 4, or 5 with latency), top
+# The panel rows each worker draws (of the report's 4, or 6 with latency), top
 # to bottom; each row is three axes. Row 0 carries the suptitle. Measured on
 # the paper's report: rows 0-1 draw in about the time of rows 2-3 (their text
 # cell and 105 distance lines).
-BANDS = {4: ((0, 1), (2, 3)), 5: ((0, 1), (2, 3, 4))}
+BANDS = {4: ((0, 1), (2, 3)), 6: ((0, 1), (2, 3, 4, 5))}
 
 _LEN = struct.Struct("<Q")
 # How long the parent waits on a worker's pipe before drawing the report itself
@@ -440,7 +440,12 @@ class ReportWorkers:
             raise ValueError("take(tr) first")
         self._finished = (metrics, latency)
         try:
-            rows = 5 if latency else 4
+            if latency:  # a distributed run's report (not simulate's: matplotlib is no cost then)
+                from zenform.outputs.report import LATENCY_ROWS
+
+                rows = LATENCY_ROWS
+            else:
+                rows = 4
             if rows != self.rows or tr.pose.shape[0] == 0 or tr.pose.shape[1] != self.sc.n_robots:
                 raise WorkerError(f"started for {self.rows} rows of {self.sc.n_robots} robots")
             deadline = time.monotonic() + self.patience

@@ -7,7 +7,8 @@ thread (a launcher, a test worker) without a display.
 Layout (4 rows × 3 columns, row-major as in the paper): a b c / d e f /
 g h i / j k and a text cell with the scenario and the run's metrics. A
 distributed run (its latency.json given) adds a fifth row: l) sense→act
-latency, m) pose ages (on worldsim's clock; in lockstep, simulation time) and their figures.
+latency, m) pose ages (on worldsim's clock; in lockstep, simulation time) and their figures,
+and a sixth: n), o) both over the run's time.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
-from matplotlib.ticker import LogFormatter
+from matplotlib.ticker import FuncFormatter, LogFormatter
 
 from zenform.config.scenario import Scenario
 from zenform.law.kinematics import FloatArray, wrap_angle
@@ -62,6 +63,12 @@ LATENCY_TITLES = (
     "l) Sense→act latency (worldsim's clock)",
     "m) Pose age of the oldest neighbour (on worldsim's clock)",
 )
+# the sixth row: both over the run (latency.json's over_time)
+OVER_TIME_TITLES = (
+    "n) Sense→act latency over time",
+    "o) Pose age of the oldest neighbour over time",
+)
+LATENCY_ROWS = 6  # a distributed run's report: the paper's 4, distributions, over time
 # panel m of a lockstep run: its delays are whole steps of simulation time, and
 # its wall clock says only how fast the run went (latency.json's pose_age_sim_ms)
 LOCKSTEP_AGE_TITLE = "m) Pose age of the oldest neighbour (simulation time)"
@@ -485,6 +492,36 @@ def _panel_distribution(ax: Axes, title: str, bins: Any, xlabel: str) -> None:
     ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
 
 
+def _panel_over_time(ax: Axes, title: str, lat: Mapping[str, Any], key: str, unit: str) -> None:
+    """p50, p99 and max per bin of the run's time (latency.json over_time[key])."""
+    over = lat.get("over_time") or {}
+    series = over.get(key) or {}
+    ax.set_title(title, loc="left", fontsize=11)
+    ax.set_xlabel("t [s] (the run's time when worldsim received them)")
+    ax.set_ylabel(unit)
+    ax.grid(True, lw=0.4, alpha=0.5)
+    try:
+        t = np.asarray(series.get("t_s") or [], dtype=np.float64)
+        ys = {q: np.asarray(series.get(q) or [], dtype=np.float64) for q in ("p50", "p99", "max")}
+    except (TypeError, ValueError):
+        t, ys = np.zeros(0), {}
+    if not t.size or any(y.shape != t.shape for y in ys.values()):
+        ax.text(0.5, 0.5, "no samples", ha="center", va="center", transform=ax.transAxes,
+                fontsize=12, color="0.4")  # fmt: skip
+        return
+    width = float(over.get("bin_s") or 1.0)
+    edges = np.append(t, t[-1] + width)  # each bin drawn over its width
+    for q, color, lw in (("max", "0.6", 0.6), ("p99", "crimson", 1.0), ("p50", "tab:blue", 1.0)):
+        y = ys[q]
+        ax.stairs(y, edges, color=color, lw=lw, label=q, baseline=None)
+    if np.all(ys["p50"] > 0.0):
+        ax.set_yscale("log")  # spikes of hundreds of ms over a floor of a few
+        plain = FuncFormatter(lambda v, _: f"{v:g}")  # 20, not 2×10¹
+        ax.yaxis.set_major_formatter(plain)
+        ax.yaxis.set_minor_formatter(plain)
+    ax.legend(loc="best", fontsize=8, framealpha=0.8, title=f"per {width:g} s")
+
+
 def _age_view(lat: Mapping[str, Any]) -> _AgeView:
     """Simulation-time ages for a lockstep run whose latency.json has them (those
     of earlier versions have only wall-clock ones, drawn as before)."""
@@ -536,7 +573,7 @@ class Report:
     `add_metrics(metrics, latency)` the suptitle, the text cell and the
     latency row. The artists are those of one pass in the same drawing order
     (the frame's lines come before the data only where they did so anyway).
-    n: robots (the scenario's by default); rows: 5 for a latency row.
+    n: robots (the scenario's by default); rows: LATENCY_ROWS for the latency rows.
     """
 
     def __init__(self, sc: Scenario, *, n: int | None = None, rows: int = 4) -> None:
@@ -633,11 +670,12 @@ class Report:
         latency: Mapping[str, Any] | None = None,
         only: Container[int] | None = None,
     ) -> Figure:
-        """The suptitle (with panel 0), the text cell (11) and (rows = 5) the
-        latency row (12–14); returns the figure. only: as in add_trajectory."""
+        """The suptitle (with panel 0), the text cell (11) and (rows =
+        LATENCY_ROWS) the latency rows (12–14, 15–16); returns the figure.
+        only: as in add_trajectory."""
         if self.k is None:
             raise ValueError("add_trajectory first")
-        if bool(latency) != (self.rows == 5):
+        if bool(latency) != (self.rows == LATENCY_ROWS):
             raise ValueError(f"a report of {self.rows} rows, latency given: {bool(latency)}")
 
         def want(i: int) -> bool:
@@ -657,6 +695,13 @@ class Report:
                 _panel_distribution(axes[13], view.title, dist.get(view.bins), view.xlabel)
             if want(14):
                 _panel_latency_info(axes[14], latency)
+            if want(15):
+                _panel_over_time(axes[15], OVER_TIME_TITLES[0], latency, "sense_act_ms", "ms")
+            if want(16):
+                view = _age_view(latency)
+                _panel_over_time(axes[16], OVER_TIME_TITLES[1], latency, view.bins, view.xlabel)
+            if want(17):
+                axes[17].axis("off")  # the last cell of the grid: nothing more to show
         return self.fig
 
     def show_only(self, only: Container[int] | None) -> None:
@@ -690,9 +735,10 @@ def build_figure(
     reference actually tracked (held while frozen); (g) is wrapped to (−π, π].
     Time series are min–max decimated to ≤ MAX_POINTS points per line. With
     K = 0 the figure only says "no samples". latency: a run's latency.json,
-    drawn as a fifth row of distributions (the figure grows by a quarter).
+    drawn as a fifth row of distributions and a sixth of both over time (the
+    figure grows by half).
     """
-    rows = 5 if latency else 4
+    rows = LATENCY_ROWS if latency else 4
     k, n = tr.pose.shape[0], tr.pose.shape[1]
     if k == 0:
         fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 4), dpi=DPI)
@@ -727,7 +773,7 @@ def write_report(
     """Render `build_figure(tr, sc, metrics, latency)` to a PNG at `path` (parents
     created); returns it.
 
-    The image is FIGSIZE × DPI = 1620 × 1800 pixels (× 2250 with latency).
+    The image is FIGSIZE × DPI = 1620 × 1800 pixels (× 2700 with latency).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -11,22 +11,79 @@ worldsim's clock by each node's measured offset (zenform.nodes.clocksync;
 per agent in agents.<i>.clock), so across hosts they are off by at most the
 two offsets' error bounds. A sender that does not correct its stamps (an
 outside program) is compared on its own clock.
+
+Both are also kept over the run (`OverTime`): p50, p99 and max per bin of the
+run's time, the time worldsim had reached when each sample arrived.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
 from zenform.outputs.histogram import Histogram
 
+# bins of the over-time series: at least 1 s of the run's time, and at most
+# OVER_TIME_BINS of them (a panel is ~470 pixels wide)
+OVER_TIME_BINS = 250
+
+
+def over_time_bin(duration: float) -> float:
+    """The over-time series' bin width (s of simulation time) for a run of `duration` s."""
+    return max(1.0, duration / OVER_TIME_BINS)
+
+
+class OverTime:
+    """Percentiles of samples (s) per bin of the run's time, streamed.
+
+    Samples come in time order (worldsim's step on arrival only grows), so only
+    the open bin's are kept: a run's worth of bins costs a few numbers each.
+    A sample of an earlier time than the open bin's (none in a run) joins it.
+    """
+
+    def __init__(self, bin_s: float) -> None:
+        self.bin_s = bin_s
+        self._open = -1
+        self._buf: list[float] = []
+        self._rows: list[tuple[float, float, float, float, int]] = []
+
+    def add(self, t: float, x: float) -> None:
+        if not (math.isfinite(t) and math.isfinite(x)):
+            return
+        b = max(0, int(t // self.bin_s))
+        if b > self._open:
+            self._close()
+            self._open = b
+        self._buf.append(max(0.0, x))
+
+    def _close(self) -> None:
+        if not self._buf:
+            return
+        x = np.sort(np.asarray(self._buf, dtype=np.float64)) * 1e3
+        self._buf = []
+        # nearest-rank percentiles: a value some sample of the bin had
+        p50, p99 = (float(x[max(0, math.ceil(q * x.size) - 1)]) for q in (0.5, 0.99))
+        self._rows.append((self._open * self.bin_s, p50, p99, float(x[-1]), int(x.size)))
+
+    def series(self) -> dict[str, list[float] | list[int]]:
+        """{"t_s": bin starts, "p50", "p99", "max" (ms), "count"}: the bins with samples."""
+        self._close()
+        cols = list(zip(*self._rows, strict=True)) if self._rows else [[]] * 5
+        names = ("t_s", "p50", "p99", "max", "count")
+        return {name: list(col) for name, col in zip(names, cols, strict=True)}
+
 
 class Latency:
-    """Sense→act histograms, over all robots and per robot."""
+    """Sense→act histograms, over all robots and per robot, and over time."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, duration: float = 0.0) -> None:
         self.n = n
+        self.bin_s = over_time_bin(duration)
+        self.sense_act_over = OverTime(self.bin_s)
+        self.pose_age_over = OverTime(self.bin_s)
+        self.pose_age_sim_over = OverTime(self.bin_s)
         self.sense_act = Histogram()
         self.sense_act_robot = [Histogram() for _ in range(n)]
         # the oldest neighbour pose of each telemetry sample (20 Hz of sim time)
@@ -37,17 +94,27 @@ class Latency:
         # each robot's poses sent so far, as its telemetry said: (sim time s, count)
         self.poses_sent: list[list[tuple[float, int]]] = [[] for _ in range(n)]
 
-    def add(self, robot: int, seconds: float) -> None:
+    def add(self, robot: int, seconds: float, now_t: float = 0.0) -> None:
+        """A command's sense→act latency (s); now_t: the run's time worldsim is at."""
         self.sense_act.add(seconds)
         self.sense_act_robot[robot].add(seconds)
+        self.sense_act_over.add(now_t, seconds)
 
-    def telemetry(self, values: dict[str, Any], robot: int, t: float) -> None:
+    def telemetry(
+        self, values: dict[str, Any], robot: int, t: float, now_t: float | None = None
+    ) -> None:
         """An agent's telemetry values: its oldest neighbour's pose age (ms, raw)
-        and how many poses it has sent."""
-        for key, hist in (("pose_age_ms", self.pose_age), ("pose_age_sim_ms", self.pose_age_sim)):
+        and how many poses it has sent; now_t: the run's time worldsim is at (t,
+        the telemetry's own, where not given)."""
+        at = t if now_t is None else now_t
+        for key, hist, over in (
+            ("pose_age_ms", self.pose_age, self.pose_age_over),
+            ("pose_age_sim_ms", self.pose_age_sim, self.pose_age_sim_over),
+        ):
             age = values.get(key)
             if isinstance(age, int | float) and not isinstance(age, bool):
                 hist.add(1e-3 * float(age))
+                over.add(at, 1e-3 * float(age))
         sent = values.get("poses_sent")
         if isinstance(sent, int) and not isinstance(sent, bool) and 0 <= robot < self.n:
             self.poses_sent[robot].append((t, sent))
@@ -132,6 +199,13 @@ class Latency:
                     "pose's stamp (in lockstep an injected delay shows here)",
                     "sampled": "the oldest neighbour pose of each telemetry message",
                 },
+            },
+            # the same samples per bin of the run's time (worldsim's on arrival)
+            "over_time": {
+                "bin_s": self.bin_s,
+                "sense_act_ms": self.sense_act_over.series(),
+                "pose_age_ms": self.pose_age_over.series(),
+                "pose_age_sim_ms": self.pose_age_sim_over.series(),
             },
             "pose_age_ms_p99_max_over_agents": max_p99("pose_age_ms"),
             "pose_age_sim_ms_p99_max_over_agents": max_p99("pose_age_sim_ms"),

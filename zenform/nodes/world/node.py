@@ -113,7 +113,7 @@ class WorldNode:
         self.watchdog = Watchdog(self.n, settings.watchdog, sc.dt, settings.mode == "lockstep")
         self.slots = Slots(self.expected)
         self.contacts = Collisions(sc.radius, sc.obstacles, sc.obstacle_radius)
-        self.latencies = Latency(self.n)
+        self.latencies = Latency(self.n, sc.duration)
         self.status = Status()
         self.view = LiveView(viz, sc, viz_period)
         self.arrived_cmd = np.full(self.n, -1, dtype=np.int64)  # before impairment
@@ -315,7 +315,7 @@ class WorldNode:
         elif not self.physics.last_clamped:
             self._clamping.discard(msg.robot)
         if msg.t_sense_wall > 0.0:  # 0: the agent had no odometry to sense from
-            self.latencies.add(msg.robot, now - msg.t_sense_wall)
+            self.latencies.add(msg.robot, now - msg.t_sense_wall, self.step * self.sc.dt)
 
     def _handle(self, kind: str, key: str, payload: Any, now: float) -> None:
         if kind == "alive":
@@ -365,7 +365,7 @@ class WorldNode:
             if msg.step >= self.tel_step[i]:
                 self.tel_step[i] = msg.step
                 self.tel_values[i] = vals
-                self.latencies.telemetry(vals, i, msg.t)
+                self.latencies.telemetry(vals, i, msg.t, self.step * self.sc.dt)
         elif kind == "leader":
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is None or from_future(msg.step, self.step, self._window(), self.drops):
