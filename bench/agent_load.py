@@ -95,9 +95,10 @@ def feed(
     now = time.time()
     x, y = (float(c) for c in sc.poses[ROBOT][:2])
     bus.publish(
-        keys.odom(ROBOT), encode(Pose(robot=ROBOT, step=k, t=t, x=x, y=y, theta=0.0, t_wall=now))
+        keys.odom(ROBOT),
+        encode(Pose(robot=ROBOT, step=k, t=t, x=x, y=y, theta=0.0, t_wall=now, seq=k)),
     )
-    leader = LeaderState(step=k, t=t, x=0.2 * t, y=0.0, theta=0.0, v=0.2, w=0.0, t_wall=now)
+    leader = LeaderState(step=k, t=t, x=0.2 * t, y=0.0, theta=0.0, v=0.2, w=0.0, t_wall=now, seq=k)
     bus.publish(keys.leader(), encode(leader))
     for n, j in enumerate(others):
         if spread:  # as separate processes do: each at its own moment
@@ -105,7 +106,8 @@ def feed(
             if wait > 0:
                 time.sleep(wait)
         xj, yj = (float(c) for c in sc.poses[j][:2])
-        p = Pose(robot=j, step=k, t=t, x=xj, y=yj, theta=0.0, t_wall=time.time())
+        # one pose per period on each key, numbered as zenform's senders number them
+        p = Pose(robot=j, step=k, t=t, x=xj, y=yj, theta=0.0, t_wall=time.time(), seq=k)
         bus.publish(keys.pose(j), encode(p))
 
 

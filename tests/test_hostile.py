@@ -505,6 +505,35 @@ def test_counted_pose_loss_matches_the_injected_loss(tmp_path):
     assert world.metrics["lost_messages"] == lat["lost_total"]
 
 
+def test_realtime_counts_the_injected_loss_from_the_senders_seq(tmp_path):
+    """Realtime has no message per step to count gaps against: each message
+    carries its sender's count on its key (seq), and the gaps in it are the loss."""
+    raw = small_raw(n=4, duration=3.0)
+    raw["network"] = {"kinds": {"neighbour_pose": {"loss": 0.2}}}
+    raw["runtime"] = {"interest": False}
+    sc = parse_scenario(raw)
+    seen: dict[int, AgentNode] = {}
+
+    def grab(now, world, agents, leader):
+        seen.update({a.i: a for a in agents})
+
+    world = run_inproc(sc, RunSettings(mode="realtime"), tmp_path, hook=grab)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    agents = [seen[i] for i in range(4)]
+    for a in agents:
+        sent = sum(b.stats.poses_sent for b in agents if b is not a)  # all routed to a
+        counted = a.seqs.per_kind()["pose"]
+        # the gaps miss only the losses after a link's last delivered pose
+        assert a.net.lost - 3 * 10 <= counted <= a.net.lost
+        p, sd = 0.2, math.sqrt(0.2 * 0.8 / sent)
+        assert abs(counted / sent - p) < 5 * sd
+        assert lat["agents"][str(a.i)]["lost"]["pose"] == counted
+        assert a.seqs.per_kind()["odom"] == 0 and a.seqs.per_kind()["leader"] == 0
+    assert world.gaps.per_kind() == {"command": 0, "leader": 0}  # heard, none lost
+    assert lat["lost_total"] == sum(a.seqs.total() for a in agents) > 0
+    assert world.metrics["lost_messages"] == lat["lost_total"]
+
+
 def test_a_perfect_network_counts_no_loss(tmp_path):
     world, agents, _ = _lockstep(_scenario(), tmp_path)
     assert world.gaps.total() == 0 and all(a.gaps.total() == 0 for a in agents)

@@ -61,6 +61,7 @@ def test_recorder_writes_valid_messages_and_counts_bad_ones(tmp_path):
         "ref_y": 0.0,
         "ref_theta": 0.0,
         "frozen": True,
+        "seq": -1,
     }
     for sid, schema in summary.schemas.items():
         assert schema.encoding == "jsonschema", sid

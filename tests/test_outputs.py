@@ -200,10 +200,11 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert sum(per_robot) == count.sum()
     ages = bin_edges(dist["pose_age_ms"])[2]
     assert ages.sum() > 0 and "worldsim's" in dist["pose_age_ms"]["clock"]
-    # realtime streams are not counted for losses: null, where 0 said "none lost"
-    assert lat["lost_total"] is None and lat["worldsim_lost"] is None
-    assert all(a["lost"] is None for a in lat["agents"].values())
-    assert json.loads((tmp_path / "metrics.json").read_text())["lost_messages"] is None
+    # realtime counts its losses from the senders' seq: on a perfect network none
+    assert lat["lost_total"] == 0
+    assert lat["worldsim_lost"]["per_kind"] == {"command": 0, "leader": 0}
+    assert all(a["lost"]["total"] == 0 and "pose" in a["lost"] for a in lat["agents"].values())
+    assert json.loads((tmp_path / "metrics.json").read_text())["lost_messages"] == 0
 
     fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
     titles = [ax.get_title(loc="left") for ax in fig.axes]

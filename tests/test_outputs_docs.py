@@ -99,7 +99,7 @@ def test_every_metrics_key_is_in_the_table_and_every_row_is_written(
     # the keys the distributed runtime adds are not in a simulate run's
     sim = set(_json(runs["simulate"] / "metrics.json"))
     assert {"mode", "deterministic", "lost_messages"}.isdisjoint(sim)
-    assert _json(runs["realtime"] / "metrics.json")["lost_messages"] is None  # as the row says
+    assert _json(runs["realtime"] / "metrics.json")["lost_messages"] == 0  # counted from seq
     assert _json(runs["simulate"] / "metrics.json")["pose_rate_hz"] is not None
 
 

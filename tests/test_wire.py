@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -176,7 +177,7 @@ def test_round_trip(msg: wire._Message) -> None:
 
 def test_pose_layout_is_a_compact_array() -> None:
     p = SAMPLES[0]
-    assert msgpack.unpackb(encode(p)) == [1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5, 0.0, 0.0]
+    assert msgpack.unpackb(encode(p)) == [1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5, 0.0, 0.0, -1]
 
 
 def test_a_pose_without_velocities_still_decodes_and_one_short_of_them_does_not() -> None:
@@ -185,8 +186,10 @@ def test_a_pose_without_velocities_still_decodes_and_one_short_of_them_does_not(
     p = decode(old, Pose)
     assert (p.x, p.y, p.theta, p.v, p.w) == (1.0, -2.0, 0.5, 0.0, 0.0)
     full = decode(msgpack.packb([1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5, 0.8, -0.1]), Pose)
-    assert (full.v, full.w) == (0.8, -0.1)
-    for body in ([1.0, -2.0], [1.0, -2.0, 0.5, 0.8], [1.0, -2.0, 0.5, 0.8, 0.1, 0.2]):
+    assert (full.v, full.w, full.seq) == (0.8, -0.1, wire.NO_SEQ)  # and those before seq did
+    seq = decode(msgpack.packb([1, 1, 3, 7, 0.07, 1.7e9, 1.0, -2.0, 0.5, 0.8, -0.1, 41]), Pose)
+    assert seq == dataclasses.replace(full, seq=41)
+    for body in ([1.0, -2.0], [1.0, -2.0, 0.5, 0.8], [1.0, -2.0, 0.5, 0.8, 0.1, 2, 3]):
         with pytest.raises(WireError) as e:
             decode(msgpack.packb([1, 1, 3, 7, 0.07, 1.7e9, *body]), Pose)
         assert e.value.reason == "shape"
@@ -584,12 +587,12 @@ def test_fast_encode_equals_the_coercing_path(
 def test_encode_fields_packs_what_encode_packs_and_names_a_bad_field() -> None:
     """worldsim's odometry path: the field values in wire order give encode's bytes;
     numpy scalars take the checked path (same bytes), a NaN is named."""
-    vals = [3, 12, 0.12, 1765800000.5, 1.0, -2.5, 0.3, 0.0, 0.0]
+    vals = [3, 12, 0.12, 1765800000.5, 1.0, -2.5, 0.3, 0.0, 0.0, 5]
     want = wire.encode(
-        wire.Pose(robot=3, step=12, t=0.12, t_wall=1765800000.5, x=1.0, y=-2.5, theta=0.3)
+        wire.Pose(robot=3, step=12, t=0.12, t_wall=1765800000.5, x=1.0, y=-2.5, theta=0.3, seq=5)
     )
     assert wire.encode_fields(wire.Pose, vals) == want
-    as_numpy = [*vals[:4], *np.array(vals[4:7]), 0.0, 0.0]
+    as_numpy = [*vals[:4], *np.array(vals[4:7]), 0.0, 0.0, np.int64(5)]
     assert wire.encode_fields(wire.Pose, as_numpy) == want
     with pytest.raises(wire.WireError, match=r"Pose\.y = nan"):
         wire.encode_fields(wire.Pose, [*vals[:5], math.nan, *vals[6:]])
@@ -611,3 +614,27 @@ def test_a_gap_after_a_sender_fell_silent_is_no_loss_before_it_still_is():
     g.see("leader", -1, 4)  # the first message of a link counts nothing either way
     g.see("leader", -1, 5)
     assert g.per_kind() == {"command": 5, "leader": 0}
+
+
+def test_realtime_loss_is_counted_from_each_links_seq():
+    g = wire.SeqGaps()
+    for seq in (0, 1, 2, 5, 4, 5, 6):  # 3 and 4 missing when 5 came; 4 late, 5 again
+        g.see("pose", 1, seq, (0, 0))
+    g.see("pose", 1, 0, (0, 1))  # the same sender's count on another cell's key
+    g.see("pose", 1, 3, (0, 1))
+    assert g.lost == {("pose", 1): 4}
+    g.forget_link((0, 1))  # that cell left: what it missed meanwhile is no loss
+    g.see("pose", 1, 40, (0, 1))
+    g.see("pose", 1, 10, (0, 0))  # 7-9 lost
+    g.see("pose", 1, wire.NO_SEQ, (0, 0))  # a sender that counts none: nothing
+    assert g.per_kind() == {"pose": 7} and g.total() == 7
+    g.see("leader", -1, 5000)
+    g.see("leader", -1, 3)  # far below: the leader started again, nothing counted
+    g.see("leader", -1, 4)
+    g.see("leader", -1, 4 + 2 * g.MAX_GAP)  # a count no sender reached: not counted
+    g.see("leader", -1, 6 + 2 * g.MAX_GAP)
+    assert g.lost[("leader", -1)] == 1
+    g.silent("leader", -1, 0)  # it left: its next message starts afresh
+    g.see("leader", -1, 0)
+    g.see("leader", -1, 1)
+    assert g.per_kind() == {"pose": 7, "leader": 1}

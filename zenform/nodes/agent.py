@@ -54,6 +54,7 @@ from zenform.transport.wire import (
     LeaderState,
     Obstacles,
     Pose,
+    SeqGaps,
     Telemetry,
     WireError,
     decode,
@@ -122,6 +123,7 @@ class AgentNode:
         self.run_token = run_token  # control messages without it are dropped (wire.py)
         self.start_step = 0  # worldsim's step when the start was sent (a late joiner's clock)
         self.gaps = GapCounter()  # lockstep: odometry, poses, leader states lost
+        self.seqs = SeqGaps()  # realtime's, from the senders' seq
         self.stats = AgentStats()
         self.odom: _Heard | None = None
         self.leader: _Heard | None = None
@@ -198,6 +200,9 @@ class AgentNode:
         self._per_settings: tuple[RunSettings, float, int] | None = None
         # this agent's own keys, and its pose key per grid cell
         self._cmd_key = keys.cmd(robot)
+        # what this agent published on each key so far: each message's wire seq
+        self._cmd_seq = 0
+        self._pose_seq: dict[str, int] = {}
         self._tel_key = keys.telemetry(robot)
         self._cell_keys: dict[Cell, str] = {}
         self._n_robots = sc.n_robots  # asked on every pose (a property of an array's shape)
@@ -311,6 +316,7 @@ class AgentNode:
             self._cells[c] = self.bus.subscribe(self.keys.cell_poses(c), cb, deferred=deferred)
         for c in self._cells.keys() - want:
             self._cells.pop(c).close()
+            self.seqs.forget_link(c)  # what it sends there unheard from now is no loss
         self.stats.redeclares += 1
 
     def _cell_key(self, x: float, y: float) -> str:
@@ -378,8 +384,10 @@ class AgentNode:
                 self.stats.poses_sent += 1
                 key = self.keys.pose(self.i) if self.grid is None else self._cell_key(x, y)
                 # packed from the field values (wire order): no message object per tick
-                out = [self.i, step, t, now + off, x, y, th, v, w]
+                seq = self._pose_seq.get(key, 0)
+                out = [self.i, step, t, now + off, x, y, th, v, w, seq]
                 self.bus.publish(key, encode_fields(Pose, out))
+                self._pose_seq[key] = seq + 1
         if self.settings.mode == "lockstep" and self.started and not self.stopped:
             self._lockstep_ready(now)
         elif self.on_odom and self.started and not self.stopped:
@@ -397,10 +405,12 @@ class AgentNode:
                 self.stats.liveliness_lost[j] = self._sim_time(now)
                 # it sent nothing after its last pose: no loss, whoever comes back
                 self.gaps.silent("pose", j, self.arrived.get(j, -1) + 1)
+                self.seqs.silent("pose", j, 0)
             return
         if kind == "leader_alive":
             if self.leader_alive and not payload:
                 self.gaps.silent("leader", NO_ROBOT, self.arrived_leader + 1)
+                self.seqs.silent("leader", NO_ROBOT, 0)
             self.leader_alive = bool(payload)
             return
         if kind in ("odom", "pose", "leader"):
@@ -517,8 +527,12 @@ class AgentNode:
         for kind, msg in items:
             # one message per step and sender: a gap is a loss (send-on-delta
             # poses skip steps by design)
-            if lockstep and not (kind == "pose" and self.sense.on_delta):
-                self.gaps.see(kind, NO_ROBOT if kind != "pose" else msg.robot, msg.step)
+            sender = NO_ROBOT if kind != "pose" else msg.robot
+            if not lockstep:  # numbered by its sender per key: a pose's is its cell's
+                cell = self.grid.cell_of(msg.x, msg.y) if kind == "pose" and self.grid else None
+                self.seqs.see(kind, sender, msg.seq, cell)
+            elif not (kind == "pose" and self.sense.on_delta):
+                self.gaps.see(kind, sender, msg.step)
             if kind == "odom":
                 if self.odom is None or msg.step >= self.odom.msg.step:
                     self.odom = _Heard(msg, now)
@@ -728,9 +742,10 @@ class AgentNode:
         sensed = o.t_wall if o is not None and o.t_wall is not None else 0.0
         v, w = self.last_cmd
         cmd = [self.i, step, t, now + self.offset.offset, v, w, sensed, *self.last_ref]
-        cmd.append(self.freeze.frozen)
+        cmd += (self.freeze.frozen, self._cmd_seq)
         self._before_command(step)
         self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
+        self._cmd_seq += 1
         if self._carries():
             # from when it reaches the base, as the base clamps it
             self._held.append((self._acts_at(now), *self._bounds.clamp(v, w)))
@@ -1026,11 +1041,12 @@ class AgentNode:
         values.update(self.offset.summary())
         for reason, n in sorted(self.drops.snapshot().items()):
             values[f"drop_{reason}"] = n
-        values["lost_total"] = self.gaps.total()
-        for kind, n in sorted(self.gaps.per_kind().items()):
+        gaps = self.gaps if self.settings.mode == "lockstep" else self.seqs
+        values["lost_total"] = gaps.total()
+        for kind, n in sorted(gaps.per_kind().items()):
             values[f"lost_{kind}"] = n
         # per link (sender → this robot), the worst first, as many as the summary holds
-        links = sorted(self.gaps.lost.items(), key=lambda kv: (-kv[1], kv[0]))
+        links = sorted(gaps.lost.items(), key=lambda kv: (-kv[1], kv[0]))
         for (kind, j), n in links[: max(0, SUMMARY_ITEMS - len(values))]:
             values[f"lost_{kind}_from_{'leader' if j == NO_ROBOT else j}"] = n
         step = self.odom.msg.step if self.odom else 0

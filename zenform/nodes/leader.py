@@ -144,6 +144,7 @@ class LeaderNode:
             v=float(v),
             w=float(w),
             t_wall=time.time() + self.offset.offset,
+            seq=self.published,  # states published before this one
         )
         self.bus.publish(self.keys.leader(), encode(msg))
         self.published += 1

@@ -103,6 +103,11 @@ MAX_STR_LEN = 256  # string values in Control params
 # speed, time (s of a run, or of time.time()) and latency (ms) with room to
 # spare, and its square stays far from overflow.
 MAX_FLOAT = 1e12
+# A message's seq: its sender's count of the messages it published on that
+# key before it (0, 1, 2, ...), so a receiver counts what it never heard;
+# NO_SEQ where a sender counts none (its link's losses are then not counted).
+MAX_SEQ = 2**53  # exact as a JSON number
+NO_SEQ = -1
 
 _INT64 = (-(2**63), 2**63 - 1)
 
@@ -491,6 +496,10 @@ def _b(v: Any, where: str, coerce: bool) -> bool:
     return _bool(v, where, coerce)
 
 
+def _seq(v: Any, where: str, coerce: bool) -> int:
+    return _int(v, where, coerce, NO_SEQ, MAX_SEQ)
+
+
 def _telemetry_values(v: Any, where: str, coerce: bool) -> dict[str, Any]:
     return _mapping(v, where, coerce, MAX_TELEMETRY_ITEMS, allow_str=False)
 
@@ -515,9 +524,10 @@ class _Message:
     KIND: ClassVar[int] = 0
     ROBOT_ONLY: ClassVar[bool] = False  # robot must be >= 0
     BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = ()
-    # how many trailing BODY fields a sender may leave out (they take their
-    # defaults): fields added to a kind later, so older senders still speak it
-    OPTIONAL: ClassVar[int] = 0
+    # how many trailing BODY fields a sender may leave out, each choice (they
+    # take their defaults): fields added to a kind later, so older senders
+    # still speak it
+    LEAVE_OUT: ClassVar[tuple[int, ...]] = (0,)
 
     robot: int
     step: int
@@ -531,7 +541,8 @@ class Pose(_Message):
 
     v, w: the velocities the robot was driving at t (the agent's last command),
     so receivers can dead-reckon it (docs/reckoning.md); worldsim's odometry
-    leaves them 0. Optional on the wire: a 3-field body means 0, 0.
+    leaves them 0. seq: see MAX_SEQ. Optional on the wire: seq, or v, w and
+    seq (a 3-field body means 0, 0, NO_SEQ).
     """
 
     KIND: ClassVar[int] = 1
@@ -542,14 +553,16 @@ class Pose(_Message):
         ("theta", _f),
         ("v", _f),
         ("w", _f),
+        ("seq", _seq),
     )
-    OPTIONAL: ClassVar[int] = 2
+    LEAVE_OUT: ClassVar[tuple[int, ...]] = (0, 1, 3)
 
     x: float
     y: float
     theta: float
     v: float = 0.0
     w: float = 0.0
+    seq: int = NO_SEQ
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -560,7 +573,7 @@ class Command(_Message):
 
     It also carries the reference pose the command tracks and whether it was
     frozen (Assumption 2), so worldsim records exactly what each command meant
-    without waiting for telemetry.
+    without waiting for telemetry. seq: see MAX_SEQ (optional on the wire).
     """
 
     KIND: ClassVar[int] = 2
@@ -573,7 +586,9 @@ class Command(_Message):
         ("ref_y", _f),
         ("ref_theta", _f),
         ("frozen", _b),
+        ("seq", _seq),
     )
+    LEAVE_OUT: ClassVar[tuple[int, ...]] = (0, 1)
 
     v: float
     w: float
@@ -582,11 +597,12 @@ class Command(_Message):
     ref_y: float = 0.0
     ref_theta: float = 0.0
     frozen: bool = False
+    seq: int = NO_SEQ
 
 
 @dataclass(frozen=True, kw_only=True)
 class LeaderState(_Message):
-    """The virtual leader's pose and velocities."""
+    """The virtual leader's pose and velocities; seq: see MAX_SEQ (optional on the wire)."""
 
     KIND: ClassVar[int] = 3
     BODY: ClassVar[tuple[tuple[str, _Checker], ...]] = (
@@ -595,7 +611,9 @@ class LeaderState(_Message):
         ("theta", _f),
         ("v", _f),
         ("w", _f),
+        ("seq", _seq),
     )
+    LEAVE_OUT: ClassVar[tuple[int, ...]] = (0, 1)
 
     robot: int = NO_ROBOT
     x: float
@@ -603,6 +621,7 @@ class LeaderState(_Message):
     theta: float
     v: float
     w: float
+    seq: int = NO_SEQ
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -666,10 +685,11 @@ M = TypeVar("M", bound=_Message)
 
 @dataclass(frozen=True)
 class _FastLayout:
-    """A kind whose body is floats then bools (Pose, Command, LeaderState,
-    Clock): a message of exactly the expected Python types, in range and
-    finite, is valid as it stands, which one pass of type checks decides.
-    Anything else takes the full field-by-field path (which names the culprit).
+    """A kind whose body is floats, then bools, then at most a seq (Pose,
+    Command, LeaderState, Clock): a message of exactly the expected Python
+    types, in range and finite, every field given, is valid as it stands,
+    which one pass of type checks decides. Anything else takes the full
+    field-by-field path (which names the culprit).
     """
 
     names: tuple[str, ...]  # robot, step, t, t_wall, *body
@@ -677,19 +697,27 @@ class _FastLayout:
     float_end: int  # fields [2:float_end] are the floats
     robot_lo: int
     kind: int  # the class's KIND
+    seq: bool  # the last field is a seq
+
+
+_RANK = {_f: (0, float), _b: (1, bool), _seq: (2, int)}
 
 
 def _fast_layout(cls: type[_Message]) -> _FastLayout | None:
-    kinds = [{_f: float, _b: bool}.get(check) for _, check in cls.BODY]
-    if None in kinds or kinds != sorted(kinds, key=lambda k: k is bool):
+    ranked = [_RANK.get(check) for _, check in cls.BODY]
+    if None in ranked or ranked != sorted(ranked, key=lambda r: r[0]):  # type: ignore[arg-type, return-value]
         return None
+    kinds = [r[1] for r in ranked]  # type: ignore[index]
     n_float = sum(k is float for k in kinds)
+    if kinds.count(int) > 1:
+        return None
     return _FastLayout(
         names=("robot", "step", "t", "t_wall", *(name for name, _ in cls.BODY)),
-        types=(int, int, float, float, *kinds),  # type: ignore[arg-type]
+        types=(int, int, float, float, *kinds),
         float_end=4 + n_float,
         robot_lo=0 if cls.ROBOT_ONLY else NO_ROBOT,
         kind=cls.KIND,
+        seq=bool(kinds) and kinds[-1] is int,
     )
 
 
@@ -712,6 +740,7 @@ def _fast_ok(vals: list[Any], lay: _FastLayout) -> bool:
         and 0 <= vals[1] <= MAX_STEP
         and vals[2] >= 0.0
         and math.hypot(*vals[2 : lay.float_end]) <= MAX_FLOAT
+        and (not lay.seq or NO_SEQ <= vals[-1] <= MAX_SEQ)
     )
 
 
@@ -916,9 +945,9 @@ def _decode_checked(arr: Any, cls: type[M], key: str | None) -> M:
             f"kind = {_kind_name(kind)}: expected {cls.KIND} ({cls.__name__})", KIND, "kind"
         )
     want = _HEADER_LEN + len(cls.BODY)
-    least = want - cls.OPTIONAL
-    if len(arr) not in (least, want):  # the optional fields come all or none
-        expected = f"{want} fields" if least == want else f"{least} or {want} fields"
+    allowed = sorted(want - n for n in cls.LEAVE_OUT)
+    if len(arr) not in allowed:  # only the choices LEAVE_OUT names
+        expected = " or ".join(map(str, allowed)) + " fields"
         raise _fail(f"{cls.__name__} fields", f"<{len(arr)} fields>", expected, SHAPE)
     robot, step, t, t_wall = _header(cls, *arr[2:_HEADER_LEN], False)
     body = {
@@ -1062,12 +1091,64 @@ class GapCounter:
             if gap > 0:
                 self.lost[k] = self.lost.get(k, 0) + gap
 
+    def forget_link(self, link: Any) -> None:
+        """Nothing to do: in lockstep `resumes` starts a routed-again link afresh."""
+
     def per_kind(self) -> dict[str, int]:
         """Lost messages per kind, 0 for a kind heard without loss."""
-        out: dict[str, int] = {kind: 0 for kind, _ in self._last}
+        out: dict[str, int] = {k[0]: 0 for k in self._last}
         for (kind, _), n in self.lost.items():
             out[kind] += n
         return out
 
     def total(self) -> int:
         return sum(self.lost.values())
+
+
+class SeqGaps(GapCounter):
+    """Realtime's losses: messages its senders numbered (seq, MAX_SEQ) and this
+    receiver never used, counted per (kind, sender) as GapCounter counts them.
+
+    A sender numbers what it publishes on each key, so a link is (kind, sender,
+    link): the link is the key where one sender publishes on several (its
+    pose's grid cell under spatial interest), None otherwise. `see` a message
+    when it is used, after the impairment: a seq more than one past the newest
+    of its link counts those between as lost (in transport, by the impairment,
+    or pushed out of a full receive ring before it was read); an older or
+    repeated one counts nothing, and one far below it (RESTART) is a sender
+    started again; one far above it (MAX_GAP, hours of a 100 Hz stream) is no
+    sender's count (a forged one) and starts the link afresh too, uncounted.
+    `forget_link` when the receiver stops hearing a key (a cell left), `silent`
+    when its sender left: their next messages start afresh. A message without
+    a seq (NO_SEQ, an outside sender's) counts nothing.
+    """
+
+    RESTART = 1000  # messages: more than any reordering holds back
+    MAX_GAP = 10**6
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._seq: dict[tuple[str, int, Any], int] = {}
+
+    def see(self, kind: str, sender: int, step: int, link: Any = None) -> None:
+        """`step` is the message's seq here."""
+        if step < 0:
+            return
+        k = (kind, sender, link)
+        last = self._seq.get(k)
+        self._last[(kind, sender)] = 0  # heard: per_kind lists it
+        if last is None or step > last:
+            self._seq[k] = step
+            if last is not None and last + 1 < step <= last + 1 + self.MAX_GAP:
+                self.lost[(kind, sender)] = self.lost.get((kind, sender), 0) + step - last - 1
+        elif step < last - self.RESTART:
+            self._seq[k] = step
+
+    def silent(self, kind: str, sender: int, step: int) -> None:
+        """Its sender left (or a lockstep wait timed out on it): start afresh."""
+        for k in [k for k in self._seq if k[0] == kind and k[1] == sender]:
+            del self._seq[k]
+
+    def forget_link(self, link: Any) -> None:
+        for k in [k for k in self._seq if k[2] == link]:
+            del self._seq[k]

@@ -45,6 +45,7 @@ from zenform.transport.wire import (
     LeaderState,
     Obstacles,
     Pose,
+    SeqGaps,
     Telemetry,
     encode,
     encode_fields,
@@ -93,6 +94,7 @@ class WorldNode:
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
         self._odom_keys = [keys.odom(i) for i in range(sc.n_robots)]
+        self._odom_seq = [0] * sc.n_robots  # odometries published to each robot (wire seq)
         self.run_token = run_token  # put in every control / status message (wire.py)
         self.duplicated: set[int] = set()  # robots commanded twice for one step (lockstep)
         self.stop_reason: str | None = None  # why the run ended early (stop), if it did
@@ -108,7 +110,8 @@ class WorldNode:
         self.faults = sc.faults
         self.physics = Physics(sc.poses, sc.dt, sc.control.v_max, sc.control.w_max)
         self._clamping: set[int] = set()  # robots whose last command was clamped
-        self.gaps = GapCounter()  # lockstep commands and leader states lost
+        # commands and leader states lost: from step gaps in lockstep, seq gaps in realtime
+        self.gaps = GapCounter() if settings.mode == "lockstep" else SeqGaps()
         # lockstep's watchdog counts steps of simulation time, realtime's wall seconds
         self.watchdog = Watchdog(self.n, settings.watchdog, sc.dt, settings.mode == "lockstep")
         self.slots = Slots(self.expected)
@@ -286,7 +289,9 @@ class WorldNode:
         return encode(Control(command="slot", params={"robot": robot, "token": token}))
 
     def _latch(self, msg: Command, now: float) -> None:
-        if self.settings.mode == "lockstep":
+        if self.settings.mode != "lockstep":
+            self.gaps.see("command", msg.robot, msg.seq)
+        else:
             self.gaps.see("command", msg.robot, msg.step)
             held = self._held.get(msg.robot)
             if held is not None and msg.step == held.step:
@@ -370,8 +375,8 @@ class WorldNode:
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is None or from_future(msg.step, self.step, self._window(), self.drops):
                 return
-            if self.settings.mode == "lockstep":
-                self.gaps.see("leader", NO_ROBOT, msg.step)
+            lockstep = self.settings.mode == "lockstep"
+            self.gaps.see("leader", NO_ROBOT, msg.step if lockstep else msg.seq)
             self.leader_late = False
             if msg.step >= self.leader_step:
                 self.leader_step = msg.step
@@ -417,9 +422,9 @@ class WorldNode:
         k, t = self.step, self.step * self.sc.dt
         for i in range(self.n):
             x, y, th = self.physics.odometry(i, frozen_feed=pose_feed_cut(self.faults, t, i))
-            self.bus.publish(
-                self._odom_keys[i], encode_fields(Pose, [i, k, t, now, x, y, th, 0.0, 0.0])
-            )
+            pose = [i, k, t, now, x, y, th, 0.0, 0.0, self._odom_seq[i]]
+            self.bus.publish(self._odom_keys[i], encode_fields(Pose, pose))
+            self._odom_seq[i] += 1
         self.bus.publish(self.keys.clock(), encode(Clock(step=k, t=t, running=True)))
         self.step_since = now
 
@@ -488,7 +493,9 @@ class WorldNode:
         for i, (x, y, th) in enumerate(self.physics.pose.tolist()):
             if self.faults and pose_feed_cut(self.faults, t, i):
                 continue  # the feed to this robot is cut: it hears nothing
-            publish(keys[i], encode_fields(Pose, [i, k, t, now, x, y, th, 0.0, 0.0]))
+            seq = self._odom_seq
+            publish(keys[i], encode_fields(Pose, [i, k, t, now, x, y, th, 0.0, 0.0, seq[i]]))
+            seq[i] += 1
         publish(self.keys.clock(), encode(Clock(step=k, t=t, running=True)))
 
     def _watchdog(self, now: float) -> None:
@@ -575,24 +582,22 @@ class WorldNode:
         b = self.physics.bounds
         lat["command_bounds"] = {"v_max": b.v_max, "w_max": b.w_max}
         lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
-        # realtime streams carry no guarantee of one message per step to count
-        # gaps against (README, "Latency, loss and faults"): not counted is null, not 0
-        counted = self.settings.mode == "lockstep"
+        # lockstep counts step gaps, realtime the senders' seq gaps (SeqGaps)
         lat["worldsim_lost"] = {
             "per_kind": self.gaps.per_kind(),
             "per_link": {f"{kind}:{j}->world": n for (kind, j), n in self.gaps.lost.items()},
-        } if counted else None  # fmt: skip
+        }
         lost_total = self.gaps.total()
         for i, a in lat["agents"].items():
             s = self.summaries.get(int(i), {})
             lost = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
-            a["lost"] = lost if counted else None
+            a["lost"] = lost if s else None  # no summary: not counted
             a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
             # poses per second of simulation, over the run (docs/reckoning.md)
             sent, span = a.get("poses_sent"), self.step * self.sc.dt
             a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
             lost_total += int(s.get("lost_total", 0))
-        lat["lost_total"] = lost_total if counted else None
+        lat["lost_total"] = lost_total
         return lat
 
     def _finish(self, now: float) -> None:
