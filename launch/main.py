@@ -62,7 +62,7 @@ from zenform.nodes.program import (
 )
 from zenform.outputs.executables import rerun_executable
 from zenform.outputs.provenance import PROVENANCE_WRITTEN_ENV
-from zenform.outputs.results import prepare_out
+from zenform.outputs.results import dropped_summary, prepare_out
 
 if TYPE_CHECKING:  # imported where used: cryptography only for --secure
     from zenform.transport.security import SecureLayout
@@ -690,29 +690,13 @@ def results_line(out: Path) -> str:
 
 
 def dropped_line(latency_path: Path) -> str | None:
-    """'dropped messages: N (reason: count, ...)' from a run's latency.json, None if N = 0.
-
-    worldsim's drops by reason, then each agent's as 'agent i: count (reason
-    count, ...)' (its summary's drop_<reason> counts; its total alone where the
-    summary had none, as an outside agent's may).
-    """
+    """dropped_summary (zenform/outputs/results.py) of a run's latency.json, None
+    if it has none or dropped nothing."""
     try:
         lat = json.loads(latency_path.read_text())
     except (OSError, ValueError):
         return None
-    parts = [f"{r}: {int(c)}" for r, c in sorted((lat.get("worldsim_dropped") or {}).items()) if c]
-    total = sum(int(c) for c in (lat.get("worldsim_dropped") or {}).values())
-    for i, a in sorted((lat.get("agents") or {}).items(), key=lambda kv: int(kv[0])):
-        n = int((a or {}).get("dropped_messages") or 0)
-        if n <= 0:
-            continue
-        why = sorted((r, int(c)) for r, c in ((a or {}).get("drops") or {}).items() if c)
-        named = f" ({', '.join(f'{r} {c}' for r, c in why)})" if why else ""
-        parts.append(f"agent {i}: {n}{named}")
-        total += n
-    if total <= 0:
-        return None
-    return f"dropped messages: {total} ({', '.join(parts)})"
+    return dropped_summary(lat) if isinstance(lat, dict) else None
 
 
 def log_tail(path: Path | None, n: int = 10) -> list[str]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
 import re
@@ -735,3 +736,21 @@ def test_the_networks_own_duplicates_are_no_second_agent(tmp_path):
     world = run_inproc(parse_scenario(raw), RunSettings(mode="lockstep"), tmp_path)
     assert world.duplicated == set() and "duplicate" not in world.drops.snapshot()
     assert world.metrics["deterministic"] is True
+
+
+def test_drops_are_named_in_the_nodes_logs(tmp_path, caplog):
+    """Where a user reads a run of processes (logs/): worldsim's end-of-run line
+    and each agent's own, reasons named (issue 11 item 10)."""
+
+    def junk(now, world, agents, leader, evil):
+        if world.phase == "running" and world.step % 10 == 0:
+            evil.publish(KEYS.pose(0), b"\xc1 not msgpack")
+            evil.publish(KEYS.cmd(1), encode(Pose(robot=1, step=0, t=0.0, x=0.0, y=0.0, theta=0.0)))
+
+    with caplog.at_level(logging.INFO, logger="zenform"):
+        _lockstep(_scenario(), tmp_path, junk)
+    lines = [r.getMessage() for r in caplog.records]
+    ws = [m for m in lines if m.startswith("dropped messages: ")]
+    assert len(ws) == 1 and "kind: " in ws[0] and "malformed 1" in ws[0], ws
+    own = [m for m in lines if m.startswith("robot 2 dropped")]
+    assert len(own) == 1 and "malformed" in own[0], lines

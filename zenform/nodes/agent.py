@@ -551,6 +551,10 @@ class AgentNode:
         if self.stopped:
             return
         self.stopped = True
+        drops = self.drops.snapshot()
+        if drops:  # in its own log, where a user looks first
+            why = ", ".join(f"{r} {n}" for r, n in sorted(drops.items()))
+            _log.info("robot %d dropped %d messages (%s)", self.i, sum(drops.values()), why)
         self.bus.publish(self.keys.telemetry(self.i), encode(self.summary(now)))
 
     def _telemetry(

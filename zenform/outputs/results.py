@@ -304,3 +304,25 @@ def rebuild(
 
         write_report(tr, sc, out / "report.png", metrics, read_latency(out, warn))
     return metrics
+
+
+def dropped_summary(lat: Mapping[str, Any]) -> str | None:
+    """'dropped messages: N (reason: count, ...)' from a run's latency.json
+    figures, None if N = 0: worldsim's drops by reason, then each agent's as
+    'agent i: count (reason count, ...)' (its summary's drop_<reason> counts;
+    its total alone where the summary had none, as an outside agent's may)."""
+    ws = lat.get("worldsim_dropped") or {}
+    parts = [f"{r}: {int(c)}" for r, c in sorted(ws.items()) if c]
+    total = sum(int(c) for c in ws.values())
+    agents = lat.get("agents") or {}
+    for i, a in sorted(agents.items(), key=lambda kv: int(kv[0])):
+        n = int((a or {}).get("dropped_messages") or 0)
+        if n <= 0:
+            continue
+        why = sorted((r, int(c)) for r, c in ((a or {}).get("drops") or {}).items() if c)
+        named = f" ({', '.join(f'{r} {c}' for r, c in why)})" if why else ""
+        parts.append(f"agent {i}: {n}{named}")
+        total += n
+    if total <= 0:
+        return None
+    return f"dropped messages: {total} ({', '.join(parts)})"

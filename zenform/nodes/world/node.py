@@ -9,6 +9,7 @@ parts to the bus and runs the phases: waiting → running → draining → done.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ from zenform.nodes.world.view import LiveView
 from zenform.nodes.world.watchdog import Watchdog
 from zenform.outputs.histogram import Histogram
 from zenform.outputs.recording import Recorder, load_record
-from zenform.outputs.results import write_json, write_results
+from zenform.outputs.results import dropped_summary, write_json, write_results
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
     NO_ROBOT,
@@ -57,6 +58,7 @@ from zenform.transport.wire import (
 )
 
 WAITING, RUNNING, DRAINING, DONE = "waiting", "running", "draining", "done"
+_log = logging.getLogger(__name__)
 MAX_COUNT = 2**53  # the largest count an agent's summary may hold (a float's exact ints)
 
 
@@ -606,6 +608,9 @@ class WorldNode:
         self.view.close()
         lat = self.latency()
         write_json(self.out / "latency.json", lat)
+        dropped = dropped_summary(lat)
+        if dropped:  # where a user reads the run: its log too, not only latency.json
+            _log.info("%s", dropped)
         if self.recorder.samples == 0:
             self.metrics = {"samples": 0, "error": "the run ended before its first step"}
             write_json(self.out / "metrics.json", self.metrics)
