@@ -74,13 +74,13 @@ def unpack(sample, kind):
 
 
 def on_leader(sample):
-    m = unpack(sample, LEADER)  # [1, 3, -1, step, t, t_wall, x, y, theta, v, w]
+    m = unpack(sample, LEADER)  # [1, 3, -1, step, t, t_wall, x, y, theta, v, w, seq]
     if m is not None:
         leader[:] = m[6:10]
 
 
 def on_odom(sample):
-    m = unpack(sample, POSE)  # [1, 1, i, step, t, t_wall, x, y, theta]
+    m = unpack(sample, POSE)  # [1, 1, i, step, t, t_wall, x, y, theta, v, w, seq]
     if m is None:
         return
     step, t, t_sense, (x, y, th) = m[3], m[4], m[5], m[6:9]

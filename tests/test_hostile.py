@@ -26,8 +26,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from tests.conftest import finish_run, launch_run, small_raw
-from zenform.config.scenario import Scenario, parse_scenario
+from tests.conftest import SCENARIOS, finish_run, launch_run, small_raw
+from zenform.config.scenario import Scenario, load_scenario, parse_scenario
 from zenform.config.settings import RunSettings
 from zenform.law.kinematics import V_BOUND
 from zenform.nodes.agent import AgentNode
@@ -533,6 +533,36 @@ def test_realtime_counts_the_injected_loss_from_the_senders_seq(tmp_path):
     assert world.gaps.per_kind() == {"command": 0, "leader": 0}  # heard, none lost
     assert lat["lost_total"] == sum(a.seqs.total() for a in agents) > 0
     assert world.metrics["lost_messages"] == lat["lost_total"]
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.2])
+def test_realtime_loss_under_interest_and_jitter_is_the_injected_loss(tmp_path, loss):
+    """Under spatial interest a pose's seq is its cell's; with delay and jitter
+    poses come late and out of order, and cells are left and heard again: only
+    what the impairment dropped is counted (a cell heard again counted what it
+    missed meanwhile, and reordering counted as loss, before)."""
+    net = ["delay=0.1", "jitter=0.05", 'jitter_dist="uniform"', f"loss={loss}"]
+    sets = ["scenario.duration=6", "control.v_max=2.0"]
+    sc = load_scenario(
+        SCENARIOS / "paper.toml", sets + [f"network.kinds.neighbour_pose.{n}" for n in net]
+    )
+    seen: dict[int, AgentNode] = {}
+
+    def grab(now, world, agents, leader):
+        seen.update({a.i: a for a in agents})
+
+    run_inproc(sc, RunSettings(mode="realtime"), tmp_path, hook=grab)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    assert all(a.grid is not None and a.stats.redeclares > 5 for a in seen.values())
+    for i, a in seen.items():
+        counted = lat["agents"][str(i)]["lost"]["pose"]
+        if not loss:
+            assert counted == 0, (i, counted)
+        else:
+            # never more than was dropped; less by the drops after a sender's last
+            # pose under a cell's key before it moved on (no later one there says
+            # they were sent): 70-86 % of them counted here
+            assert 0.6 * a.net.lost <= counted <= a.net.lost, (i, counted, a.net.lost)
 
 
 def test_a_perfect_network_counts_no_loss(tmp_path):

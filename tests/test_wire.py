@@ -617,24 +617,37 @@ def test_a_gap_after_a_sender_fell_silent_is_no_loss_before_it_still_is():
 
 
 def test_realtime_loss_is_counted_from_each_links_seq():
-    g = wire.SeqGaps()
-    for seq in (0, 1, 2, 5, 4, 5, 6):  # 3 and 4 missing when 5 came; 4 late, 5 again
-        g.see("pose", 1, seq, (0, 0))
+    g = wire.SeqGaps(max_rate=200.0)
+    for seq in (0, 1, 2, 5, 4, 5, 6):  # 3 and 4 missing when 5 came; then 4, late, and 5 again
+        g.see("pose", 1, seq, (0, 0), now=0.01 * seq)
+    assert g.lost == {("pose", 1): 1}  # 3 is lost; 4 was only late
     g.see("pose", 1, 0, (0, 1))  # the same sender's count on another cell's key
     g.see("pose", 1, 3, (0, 1))
-    assert g.lost == {("pose", 1): 4}
+    assert g.total() == 3
     g.forget_link((0, 1))  # that cell left: what it missed meanwhile is no loss
     g.see("pose", 1, 40, (0, 1))
-    g.see("pose", 1, 10, (0, 0))  # 7-9 lost
+    g.see("pose", 1, 10, (0, 0), now=0.1)  # 7-9 lost
     g.see("pose", 1, wire.NO_SEQ, (0, 0))  # a sender that counts none: nothing
-    assert g.per_kind() == {"pose": 7} and g.total() == 7
-    g.see("leader", -1, 5000)
-    g.see("leader", -1, 3)  # far below: the leader started again, nothing counted
-    g.see("leader", -1, 4)
-    g.see("leader", -1, 4 + 2 * g.MAX_GAP)  # a count no sender reached: not counted
-    g.see("leader", -1, 6 + 2 * g.MAX_GAP)
-    assert g.lost[("leader", -1)] == 1
+    assert g.per_kind() == {"pose": 6}
+
+
+def test_one_forged_seq_moves_no_count():
+    """A forged seq far ahead (more than its sender could have sent since) or
+    one far behind (a restart only when the next one confirms it) changes nothing."""
+    g = wire.SeqGaps(max_rate=200.0)
+    for seq in range(6000):
+        g.see("leader", -1, seq, now=0.01 * seq)
+    g.see("leader", -1, 500_000, now=60.0)  # 200/s · (0.01 s + 1 s) at most: not its count
+    g.see("leader", -1, 0, now=60.0)  # far below, once: not a restart
+    g.see("leader", -1, 6000, now=60.01)
+    assert g.total() == 0
+    g.see("leader", -1, 6100, now=61.0)  # a real outage of a second: counted
+    assert g.total() == 99
+    g.see("leader", -1, 3, now=70.0)  # the leader started again: two in a row
+    g.see("leader", -1, 4, now=70.01)
+    g.see("leader", -1, 5, now=70.02)
+    assert g.total() == 99
     g.silent("leader", -1, 0)  # it left: its next message starts afresh
-    g.see("leader", -1, 0)
-    g.see("leader", -1, 1)
-    assert g.per_kind() == {"pose": 7, "leader": 1}
+    g.see("leader", -1, 0, now=80.0)
+    g.see("leader", -1, 2, now=80.02)
+    assert g.per_kind() == {"leader": 100}

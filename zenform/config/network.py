@@ -173,6 +173,16 @@ class NetworkConfig:
         """The longest any message of `kind` can be held (LinkParams.max_hold), s."""
         return max(p.max_hold for p in self.streams(kind))
 
+    def likely_hold(self, kinds: tuple[str, ...]) -> float:
+        """A hold that messages of these kinds practically never exceed, s:
+        max_hold, with an unbounded jitter taken at 6 times its scale."""
+        out = 0.0
+        for kind in kinds:
+            for p in self.streams(kind):
+                jitter = p.jitter * (1.0 if p.jitter_dist == "uniform" else 6.0)
+                out = max(out, p.delay + jitter + (p.reorder_gap if p.reorder > 0.0 else 0.0))
+        return out
+
 
 # --- parsing ------------------------------------------------------------------------
 

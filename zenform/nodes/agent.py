@@ -46,6 +46,7 @@ from zenform.outputs.histogram import Histogram
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
     NO_ROBOT,
+    SETTLE_SLACK,
     Command,
     Control,
     DropCounter,
@@ -123,7 +124,10 @@ class AgentNode:
         self.run_token = run_token  # control messages without it are dropped (wire.py)
         self.start_step = 0  # worldsim's step when the start was sent (a late joiner's clock)
         self.gaps = GapCounter()  # lockstep: odometry, poses, leader states lost
-        self.seqs = SeqGaps()  # realtime's, from the senders' seq
+        # realtime's, from the senders' seq: no stream of the run is faster than
+        # its physics step (worldsim's odometry), twice that bounds a gap
+        hold = sc.network.likely_hold(("own_pose", "neighbour_pose", "leader"))
+        self.seqs = SeqGaps(2.0 / sc.dt, SETTLE_SLACK + hold)
         self.stats = AgentStats()
         self.odom: _Heard | None = None
         self.leader: _Heard | None = None
@@ -181,6 +185,9 @@ class AgentNode:
         self._odom_done = -1  # the newest odometry step computed from (odom trigger)
         self._gather: tuple[int, float] | None = None  # (odometry step, wall deadline)
         self._cells: dict[Cell, Any] = {}  # the grid cells subscribed to, by cell
+        # when each was subscribed, on worldsim's clock: a pose stamped before was
+        # sent before we heard the cell (held by the network), so its seq says nothing
+        self._cell_since: dict[Cell, float] = {}
         self._pumped_at = 0.0  # the wall time of the poll whose pump() is running
         self._left_out_said = False  # telemetry beyond the wire's bounds logged (_telemetry)
         # (arrival, future window, current step) of the inputs being taken in
@@ -297,7 +304,7 @@ class AgentNode:
             return self.odom.msg.x, self.odom.msg.y
         return float(self.sc.poses[self.i, 0]), float(self.sc.poses[self.i, 1])
 
-    def _follow(self, x: float, y: float, force: bool = False) -> None:
+    def _follow(self, x: float, y: float, force: bool = False, now: float = -math.inf) -> None:
         """Subscribe to the cells within reach of (x, y), new ones before old ones go."""
         assert self.grid is not None
         # cells cover reach + FOLLOW_QUANTUM, so moving less than the quantum since
@@ -314,9 +321,12 @@ class AgentNode:
         cb = self._pumped("pose") if deferred else self.inbox.callback("pose")
         for c in want - self._cells.keys():
             self._cells[c] = self.bus.subscribe(self.keys.cell_poses(c), cb, deferred=deferred)
+            self.seqs.forget_link(c, now)  # what was sent there while we did not hear it
+            self._cell_since[c] = now + self.offset.offset
         for c in self._cells.keys() - want:
             self._cells.pop(c).close()
-            self.seqs.forget_link(c)  # what it sends there unheard from now is no loss
+            self._cell_since.pop(c, None)
+            self.seqs.forget_link(c, now)  # what it sends there unheard from now is no loss
         self.stats.redeclares += 1
 
     def _cell_key(self, x: float, y: float) -> str:
@@ -505,6 +515,7 @@ class AgentNode:
             if start is None:
                 return
             (self.settings, self.wall0), self.started = start, True
+            self.seqs.max_rate = 2.0 / self.sc.dt * max(1.0, self.settings.speed)
             self.start_step = max(self.start_step, msg.step)
             # the robots alive at the start (or now, for one joining late): a robot
             # that was not there is never waited for (it would cost every step a step
@@ -530,7 +541,9 @@ class AgentNode:
             sender = NO_ROBOT if kind != "pose" else msg.robot
             if not lockstep:  # numbered by its sender per key: a pose's is its cell's
                 cell = self.grid.cell_of(msg.x, msg.y) if kind == "pose" and self.grid else None
-                self.seqs.see(kind, sender, msg.seq, cell)
+                # of a cell we hear now, sent since we hear it
+                if cell is None or msg.t_wall >= self._cell_since.get(cell, math.inf):
+                    self.seqs.see(kind, sender, msg.seq, cell, now)
             elif not (kind == "pose" and self.sense.on_delta):
                 self.gaps.see(kind, sender, msg.step)
             if kind == "odom":
@@ -724,7 +737,7 @@ class AgentNode:
             if j not in self.dead and far and t - p.t > gap:
                 del self.neighbours[j]
 
-    def _before_command(self, step: int) -> None:
+    def _before_command(self, step: int, now: float = -math.inf) -> None:
         """With spatial interest, follow our own position BEFORE the command goes:
         in lockstep, worldsim publishes step k + 1 only after every command of
         step k, so the cells declared here are in place (one router, in-order
@@ -732,7 +745,7 @@ class AgentNode:
         if self.grid is None or self.odom is None:
             return
         o = self.odom.msg
-        self._follow(o.x, o.y)
+        self._follow(o.x, o.y, now=now)
 
     def _hold(self, step: int, now: float) -> None:
         """Re-send the last command for this step (zero-order hold at the agent)."""
@@ -747,7 +760,7 @@ class AgentNode:
         v, w = self.last_cmd
         cmd = [self.i, step, t, now + self.offset.offset, v, w, sensed, *self.last_ref]
         cmd += (self.freeze.frozen, self._cmd_seq)
-        self._before_command(step)
+        self._before_command(step, now)
         self.bus.publish(self._cmd_key, encode_fields(Command, cmd))
         self._cmd_seq += 1
         if self._carries():
@@ -1046,6 +1059,8 @@ class AgentNode:
         for reason, n in sorted(self.drops.snapshot().items()):
             values[f"drop_{reason}"] = n
         gaps = self.gaps if self.settings.mode == "lockstep" else self.seqs
+        if gaps is self.seqs:
+            self.seqs.settle(now)  # what may still be on its way is no loss
         values["lost_total"] = gaps.total()
         for kind, n in sorted(gaps.per_kind().items()):
             values[f"lost_{kind}"] = n

@@ -242,7 +242,7 @@ def _run_all(
             # a round in which nobody said anything waits for a timeout: skip
             # ahead, faster the longer it lasts (a step timeout of 2 s was 20,000
             # rounds); a round that moved keeps the small step
-            idle = idle + 1 if hub.published == sent else 0
+            idle = min(idle + 1, 7) if hub.published == sent else 0  # 1e-4 · 2^7 > 1e-2
             if world.phase == "waiting":
                 clock[0] += 1e-2  # nothing moves while worldsim waits for the missing
             else:

@@ -67,10 +67,10 @@ What a receiver checks beyond the schema
   hostile "stop" on an open network from halting a run; it is no
   authentication (it travels in clear): `--secure` is the answer to a
   hostile network, where the ACL lets only worldsim publish control.
-* Lost messages are counted from `step` gaps on the streams that carry
-  exactly one message per step (lockstep odometry, poses, leader states and
-  commands), per kind and per sender → receiver link; no sequence number is
-  added to the wire for it.
+* Lost messages are counted per kind and per sender → receiver link: in
+  lockstep from `step` gaps on the streams that carry exactly one message per
+  step (odometry, poses, leader states and commands), in realtime from gaps
+  in `seq`, each sender's count of what it published on the key (SeqGaps).
 """
 
 from __future__ import annotations
@@ -108,6 +108,9 @@ MAX_FLOAT = 1e12
 # NO_SEQ where a sender counts none (its link's losses are then not counted).
 MAX_SEQ = 2**53  # exact as a JSON number
 NO_SEQ = -1
+# s a message may still be on its way at the run's end, beyond the injected
+# hold: a realtime receiver's open holes younger than that are no loss (SeqGaps)
+SETTLE_SLACK = 0.25
 
 _INT64 = (-(2**63), 2**63 - 1)
 
@@ -1112,43 +1115,102 @@ class SeqGaps(GapCounter):
     A sender numbers what it publishes on each key, so a link is (kind, sender,
     link): the link is the key where one sender publishes on several (its
     pose's grid cell under spatial interest), None otherwise. `see` a message
-    when it is used, after the impairment: a seq more than one past the newest
-    of its link counts those between as lost (in transport, by the impairment,
-    or pushed out of a full receive ring before it was read); an older or
-    repeated one counts nothing, and one far below it (RESTART) is a sender
-    started again; one far above it (MAX_GAP, hours of a 100 Hz stream) is no
-    sender's count (a forged one) and starts the link afresh too, uncounted.
-    `forget_link` when the receiver stops hearing a key (a cell left), `silent`
-    when its sender left: their next messages start afresh. A message without
-    a seq (NO_SEQ, an outside sender's) counts nothing.
+    when it is used, after the impairment, with the receiver's wall clock:
+
+    * a seq more than one past the newest of its link counts those between as
+      lost (in transport, by the impairment, or pushed out of a full receive
+      ring before it was read), and remembers them as holes (up to HOLES);
+    * an older one that fills a hole takes it back (it was late, not lost);
+      any other older or repeated one counts nothing;
+    * a hole younger than `undecided` s (the network's longest likely hold)
+      may still be filled: `settle` at the end and `forget_link` take those
+      back, as their messages may still have been on their way;
+    * a gap larger than its sender could have sent since the link's newest
+      (max_rate a wall second, plus one second of slack) is no sender's count
+      (a forged one): the message is not counted and moves nothing;
+    * two in a row far below the newest (RESTART) are a sender that started
+      again: the link starts afresh, uncounted (one alone moves nothing).
+
+    `forget_link` when the receiver stops or starts hearing a key (a cell),
+    `silent` when its sender left: their next messages start afresh. A
+    message without a seq (NO_SEQ, an outside sender's) counts nothing.
     """
 
     RESTART = 1000  # messages: more than any reordering holds back
-    MAX_GAP = 10**6
+    HOLES = 512  # per link: the late ones a reordering may still bring
 
-    def __init__(self) -> None:
+    def __init__(self, max_rate: float = 1000.0, undecided: float = SETTLE_SLACK) -> None:
         super().__init__()
-        self._seq: dict[tuple[str, int, Any], int] = {}
+        self.max_rate = max_rate  # messages per wall second one link can carry at most
+        self.undecided = undecided
+        self._seq: dict[tuple[str, int, Any], tuple[int, float]] = {}  # newest, when
+        self._holes: dict[tuple[str, int, Any], dict[int, float]] = {}  # seq → when
+        self._low: dict[tuple[str, int, Any], int] = {}
 
-    def see(self, kind: str, sender: int, step: int, link: Any = None) -> None:
-        """`step` is the message's seq here."""
+    def see(self, kind: str, sender: int, step: int, link: Any = None, now: float = 0.0) -> None:
+        """`step` is the message's seq here; now: the receiver's wall clock (s)."""
         if step < 0:
             return
         k = (kind, sender, link)
-        last = self._seq.get(k)
         self._last[(kind, sender)] = 0  # heard: per_kind lists it
-        if last is None or step > last:
-            self._seq[k] = step
-            if last is not None and last + 1 < step <= last + 1 + self.MAX_GAP:
-                self.lost[(kind, sender)] = self.lost.get((kind, sender), 0) + step - last - 1
+        got = self._seq.get(k)
+        if got is None:
+            self._seq[k] = (step, now)
+            return
+        last, then = got
+        if step > last:
+            gap = step - last - 1
+            if gap > self.max_rate * (max(0.0, now - then) + 1.0):
+                return  # more than its sender could have sent: not its count
+            self._seq[k] = (step, now)
+            self._low.pop(k, None)
+            if gap:
+                self.lost[(kind, sender)] = self.lost.get((kind, sender), 0) + gap
+                holes = self._holes.setdefault(k, {})
+                if gap <= self.HOLES:
+                    holes.update(dict.fromkeys(range(last + 1, step), now))
+                if len(holes) > self.HOLES:  # the oldest can no longer come: lost
+                    for old in sorted(holes)[: len(holes) - self.HOLES]:
+                        del holes[old]
+        elif step in self._holes.get(k, ()):
+            del self._holes[k][step]  # late, not lost
+            self.lost[(kind, sender)] -= 1
         elif step < last - self.RESTART:
-            self._seq[k] = step
+            low = self._low.get(k)
+            if low is not None and low < step <= low + self.RESTART:
+                self._forget(k)  # a second one: its sender started again
+                self._seq[k] = (step, now)
+            else:
+                self._low[k] = step
+
+    def _take_back(self, k: tuple[str, int, Any], now: float) -> None:
+        """The link's holes younger than `undecided`: no loss, undecided."""
+        holes = self._holes.get(k)
+        young = [s for s, at in holes.items() if now - at < self.undecided] if holes else []
+        for s in young:
+            del holes[s]  # type: ignore[index]
+        if young:
+            self.lost[(k[0], k[1])] -= len(young)
+
+    def settle(self, now: float) -> None:
+        """At the end: what may still be on its way is no loss."""
+        for k in list(self._holes):
+            self._take_back(k, now)
+
+    def _forget(self, k: tuple[str, int, Any], now: float | None = None) -> None:
+        if now is not None:  # a late one can no longer fill them: undecided ones go
+            self._take_back(k, now)
+        self._seq.pop(k, None)
+        self._low.pop(k, None)
+        self._holes.pop(k, None)
 
     def silent(self, kind: str, sender: int, step: int) -> None:
         """Its sender left (or a lockstep wait timed out on it): start afresh."""
         for k in [k for k in self._seq if k[0] == kind and k[1] == sender]:
-            del self._seq[k]
+            self._forget(k)
 
-    def forget_link(self, link: Any) -> None:
+    def forget_link(self, link: Any, now: float | None = None) -> None:
+        """The receiver stops (or starts) hearing this link's key; now: its wall
+        clock, to take back the holes a late message could still have filled."""
         for k in [k for k in self._seq if k[2] == link]:
-            del self._seq[k]
+            self._forget(k, now)

@@ -37,6 +37,7 @@ from zenform.outputs.results import dropped_summary, write_json, write_results
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
     NO_ROBOT,
+    SETTLE_SLACK,
     Clock,
     Command,
     Control,
@@ -113,7 +114,9 @@ class WorldNode:
         self.physics = Physics(sc.poses, sc.dt, sc.control.v_max, sc.control.w_max)
         self._clamping: set[int] = set()  # robots whose last command was clamped
         # commands and leader states lost: from step gaps in lockstep, seq gaps in realtime
-        self.gaps = GapCounter() if settings.mode == "lockstep" else SeqGaps()
+        rate = 2.0 / sc.dt * max(1.0, settings.speed)  # bounds a realtime gap (SeqGaps)
+        hold = SETTLE_SLACK + sc.network.likely_hold(("command", "leader"))
+        self.gaps = GapCounter() if settings.mode == "lockstep" else SeqGaps(rate, hold)
         # lockstep's watchdog counts steps of simulation time, realtime's wall seconds
         self.watchdog = Watchdog(self.n, settings.watchdog, sc.dt, settings.mode == "lockstep")
         self.slots = Slots(self.expected)
@@ -292,7 +295,7 @@ class WorldNode:
 
     def _latch(self, msg: Command, now: float) -> None:
         if self.settings.mode != "lockstep":
-            self.gaps.see("command", msg.robot, msg.seq)
+            self.gaps.see("command", msg.robot, msg.seq, None, now)
         else:
             self.gaps.see("command", msg.robot, msg.step)
             held = self._held.get(msg.robot)
@@ -377,8 +380,10 @@ class WorldNode:
             msg = safe_decode(payload, LeaderState, key, self.drops)
             if msg is None or from_future(msg.step, self.step, self._window(), self.drops):
                 return
-            lockstep = self.settings.mode == "lockstep"
-            self.gaps.see("leader", NO_ROBOT, msg.step if lockstep else msg.seq)
+            if self.settings.mode == "lockstep":
+                self.gaps.see("leader", NO_ROBOT, msg.step)
+            else:
+                self.gaps.see("leader", NO_ROBOT, msg.seq, None, now)
             self.leader_late = False
             if msg.step >= self.leader_step:
                 self.leader_step = msg.step
@@ -593,7 +598,7 @@ class WorldNode:
         for i, a in lat["agents"].items():
             s = self.summaries.get(int(i), {})
             lost = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
-            a["lost"] = lost if s else None  # no summary: not counted
+            a["lost"] = lost or None  # no summary, or an outside agent's: not counted
             a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
             # poses per second of simulation, over the run (docs/reckoning.md)
             sent, span = a.get("poses_sent"), self.step * self.sc.dt
@@ -606,6 +611,8 @@ class WorldNode:
         self._event(self.step * self.sc.dt, "run_finished", collisions=self.collisions)
         self.recorder.close()
         self.view.close()
+        if isinstance(self.gaps, SeqGaps):
+            self.gaps.settle(now)  # what may still be on its way is no loss
         lat = self.latency()
         write_json(self.out / "latency.json", lat)
         dropped = dropped_summary(lat)
