@@ -271,3 +271,13 @@ def test_zenform_run_lockstep_without_one_robot(tmp_path):
     events = read_events(out)
     assert [e["robots"] for e in events if e["kind"] == "start_without"] == [[3]]
     assert "leader_lost" not in [e["kind"] for e in events]
+
+
+def test_a_long_step_timeout_in_memory_ends(tmp_path):
+    """The runner's skip ahead grows with the quiet rounds up to a cap: 15 s of
+    quiet made 2 ** rounds overflow a float (OverflowError)."""
+    raw = small_raw(n=3, duration=1.0, dt=0.02)
+    raw["faults"] = [{"at": 0.5, "kind": "stop_agent", "robot": 1, "duration": 0.3}]
+    settings = RunSettings(mode="lockstep", step_timeout=15.0)
+    world = run_inproc(parse_scenario(raw), settings, tmp_path)
+    assert world.done and world.step_timeouts >= 1
