@@ -156,6 +156,8 @@ class Latency:
                 "ticks": s.get("ticks"),
                 "computes": s.get("computes"),
                 "dropped_messages": s.get("dropped"),
+                # its realtime rings found full (over Zenoh: pumps that found one full)
+                "ring_overflow": s.get("ring_overflow"),
                 "interest": s.get("interest"),
                 "in_range_unheard": s.get("in_range_unheard"),
                 "redeclares": s.get("redeclares"),
