@@ -617,7 +617,7 @@ def test_a_gap_after_a_sender_fell_silent_is_no_loss_before_it_still_is():
 
 
 def test_realtime_loss_is_counted_from_each_links_seq():
-    g = wire.SeqGaps(max_rate=200.0)
+    g = wire.SeqGaps(dt=0.01)  # at most 200 messages a second on a link
     for seq in (0, 1, 2, 5, 4, 5, 6):  # 3 and 4 missing when 5 came; then 4, late, and 5 again
         g.see("pose", 1, seq, (0, 0), now=0.01 * seq)
     assert g.lost == {("pose", 1): 1}  # 3 is lost; 4 was only late
@@ -634,7 +634,7 @@ def test_realtime_loss_is_counted_from_each_links_seq():
 def test_one_forged_seq_moves_no_count():
     """A forged seq far ahead (more than its sender could have sent since) or
     one far behind (a restart only when the next one confirms it) changes nothing."""
-    g = wire.SeqGaps(max_rate=200.0)
+    g = wire.SeqGaps(dt=0.01)  # at most 200 messages a second on a link
     for seq in range(6000):
         g.see("leader", -1, seq, now=0.01 * seq)
     g.see("leader", -1, 500_000, now=60.0)  # 200/s · (0.01 s + 1 s) at most: not its count

@@ -182,7 +182,7 @@ def test_fault_edges_fall_on_their_steps():
 def test_latency_report_per_robot_and_missing_summaries():
     lat = Latency(2)
     for s in (0.001, 0.002, 0.003):
-        lat.add(1, s)
+        lat.add(1, s, 0.0)
     rep = lat.report(
         {0: {"missed_deadlines": 4, "pose_age_ms_p99": 7.0, "dropped": 1}},
         mode="realtime",

@@ -46,7 +46,6 @@ from zenform.outputs.histogram import Histogram
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
     NO_ROBOT,
-    SETTLE_SLACK,
     Command,
     Control,
     DropCounter,
@@ -124,10 +123,8 @@ class AgentNode:
         self.run_token = run_token  # control messages without it are dropped (wire.py)
         self.start_step = 0  # worldsim's step when the start was sent (a late joiner's clock)
         self.gaps = GapCounter()  # lockstep: odometry, poses, leader states lost
-        # realtime's, from the senders' seq: no stream of the run is faster than
-        # its physics step (worldsim's odometry), twice that bounds a gap
-        hold = sc.network.likely_hold(("own_pose", "neighbour_pose", "leader"))
-        self.seqs = SeqGaps(2.0 / sc.dt, SETTLE_SLACK + hold)
+        # realtime's, from the senders' seq
+        self.seqs = SeqGaps(sc.dt, sc.network.likely_hold(("own_pose", "neighbour_pose", "leader")))
         self.stats = AgentStats()
         self.odom: _Heard | None = None
         self.leader: _Heard | None = None
@@ -515,7 +512,7 @@ class AgentNode:
             if start is None:
                 return
             (self.settings, self.wall0), self.started = start, True
-            self.seqs.max_rate = 2.0 / self.sc.dt * max(1.0, self.settings.speed)
+            self.seqs.max_rate = self.seqs.rate(self.settings.speed)
             self.start_step = max(self.start_step, msg.step)
             # the robots alive at the start (or now, for one joining late): a robot
             # that was not there is never waited for (it would cost every step a step

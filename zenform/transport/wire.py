@@ -1094,9 +1094,6 @@ class GapCounter:
             if gap > 0:
                 self.lost[k] = self.lost.get(k, 0) + gap
 
-    def forget_link(self, link: Any) -> None:
-        """Nothing to do: in lockstep `resumes` starts a routed-again link afresh."""
-
     def per_kind(self) -> dict[str, int]:
         """Lost messages per kind, 0 for a kind heard without loss."""
         out: dict[str, int] = {k[0]: 0 for k in self._last}
@@ -1139,49 +1136,57 @@ class SeqGaps(GapCounter):
     RESTART = 1000  # messages: more than any reordering holds back
     HOLES = 512  # per link: the late ones a reordering may still bring
 
-    def __init__(self, max_rate: float = 1000.0, undecided: float = SETTLE_SLACK) -> None:
+    def __init__(self, dt: float, hold: float = 0.0) -> None:
+        """dt: the run's physics step, no stream of which is faster (worldsim's
+        odometry); hold: the network's longest likely hold (s)."""
         super().__init__()
-        self.max_rate = max_rate  # messages per wall second one link can carry at most
-        self.undecided = undecided
+        self.dt = dt
+        self.max_rate = self.rate(1.0)
+        self.undecided = SETTLE_SLACK + hold
         self._seq: dict[tuple[str, int, Any], tuple[int, float]] = {}  # newest, when
         self._holes: dict[tuple[str, int, Any], dict[int, float]] = {}  # seq → when
         self._low: dict[tuple[str, int, Any], int] = {}
 
-    def see(self, kind: str, sender: int, step: int, link: Any = None, now: float = 0.0) -> None:
-        """`step` is the message's seq here; now: the receiver's wall clock (s)."""
-        if step < 0:
+    def rate(self, speed: float) -> float:
+        """Messages per wall second one link can carry at most: twice the
+        physics rate at `speed` (set max_rate to it when the run's speed is known)."""
+        return 2.0 / self.dt * max(1.0, speed)
+
+    def see(self, kind: str, sender: int, seq: int, link: Any = None, now: float = 0.0) -> None:
+        """A message's seq, used on `link`; now: the receiver's wall clock (s)."""
+        if seq < 0:
             return
         k = (kind, sender, link)
         self._last[(kind, sender)] = 0  # heard: per_kind lists it
         got = self._seq.get(k)
         if got is None:
-            self._seq[k] = (step, now)
+            self._seq[k] = (seq, now)
             return
         last, then = got
-        if step > last:
-            gap = step - last - 1
+        if seq > last:
+            gap = seq - last - 1
             if gap > self.max_rate * (max(0.0, now - then) + 1.0):
                 return  # more than its sender could have sent: not its count
-            self._seq[k] = (step, now)
+            self._seq[k] = (seq, now)
             self._low.pop(k, None)
             if gap:
                 self.lost[(kind, sender)] = self.lost.get((kind, sender), 0) + gap
                 holes = self._holes.setdefault(k, {})
                 if gap <= self.HOLES:
-                    holes.update(dict.fromkeys(range(last + 1, step), now))
+                    holes.update(dict.fromkeys(range(last + 1, seq), now))
                 if len(holes) > self.HOLES:  # the oldest can no longer come: lost
                     for old in sorted(holes)[: len(holes) - self.HOLES]:
                         del holes[old]
-        elif step in self._holes.get(k, ()):
-            del self._holes[k][step]  # late, not lost
+        elif seq in self._holes.get(k, ()):
+            del self._holes[k][seq]  # late, not lost
             self.lost[(kind, sender)] -= 1
-        elif step < last - self.RESTART:
+        elif seq < last - self.RESTART:
             low = self._low.get(k)
-            if low is not None and low < step <= low + self.RESTART:
+            if low is not None and low < seq <= low + self.RESTART:
                 self._forget(k)  # a second one: its sender started again
-                self._seq[k] = (step, now)
+                self._seq[k] = (seq, now)
             else:
-                self._low[k] = step
+                self._low[k] = seq
 
     def _take_back(self, k: tuple[str, int, Any], now: float) -> None:
         """The link's holes younger than `undecided`: no loss, undecided."""

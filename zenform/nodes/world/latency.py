@@ -94,19 +94,15 @@ class Latency:
         # each robot's poses sent so far, as its telemetry said: (sim time s, count)
         self.poses_sent: list[list[tuple[float, int]]] = [[] for _ in range(n)]
 
-    def add(self, robot: int, seconds: float, now_t: float = 0.0) -> None:
+    def add(self, robot: int, seconds: float, now_t: float) -> None:
         """A command's sense→act latency (s); now_t: the run's time worldsim is at."""
         self.sense_act.add(seconds)
         self.sense_act_robot[robot].add(seconds)
         self.sense_act_over.add(now_t, seconds)
 
-    def telemetry(
-        self, values: dict[str, Any], robot: int, t: float, now_t: float | None = None
-    ) -> None:
-        """An agent's telemetry values: its oldest neighbour's pose age (ms, raw)
-        and how many poses it has sent; now_t: the run's time worldsim is at (t,
-        the telemetry's own, where not given)."""
-        at = t if now_t is None else now_t
+    def telemetry(self, values: dict[str, Any], robot: int, t: float, now_t: float) -> None:
+        """An agent's telemetry values (of its time t): its oldest neighbour's pose
+        age (ms, raw) and how many poses it has sent; now_t: the run's time worldsim is at."""
         for key, hist, over in (
             ("pose_age_ms", self.pose_age, self.pose_age_over),
             ("pose_age_sim_ms", self.pose_age_sim, self.pose_age_sim_over),
@@ -114,7 +110,7 @@ class Latency:
             age = values.get(key)
             if isinstance(age, int | float) and not isinstance(age, bool):
                 hist.add(1e-3 * float(age))
-                over.add(at, 1e-3 * float(age))
+                over.add(now_t, 1e-3 * float(age))
         sent = values.get("poses_sent")
         if isinstance(sent, int) and not isinstance(sent, bool) and 0 <= robot < self.n:
             self.poses_sent[robot].append((t, sent))

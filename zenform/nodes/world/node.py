@@ -37,7 +37,6 @@ from zenform.outputs.results import dropped_summary, write_json, write_results
 from zenform.transport.base import Bus
 from zenform.transport.wire import (
     NO_ROBOT,
-    SETTLE_SLACK,
     Clock,
     Command,
     Control,
@@ -114,9 +113,11 @@ class WorldNode:
         self.physics = Physics(sc.poses, sc.dt, sc.control.v_max, sc.control.w_max)
         self._clamping: set[int] = set()  # robots whose last command was clamped
         # commands and leader states lost: from step gaps in lockstep, seq gaps in realtime
-        rate = 2.0 / sc.dt * max(1.0, settings.speed)  # bounds a realtime gap (SeqGaps)
-        hold = SETTLE_SLACK + sc.network.likely_hold(("command", "leader"))
-        self.gaps = GapCounter() if settings.mode == "lockstep" else SeqGaps(rate, hold)
+        if settings.mode == "lockstep":
+            self.gaps: GapCounter = GapCounter()
+        else:
+            self.gaps = seqs = SeqGaps(sc.dt, sc.network.likely_hold(("command", "leader")))
+            seqs.max_rate = seqs.rate(settings.speed)
         # lockstep's watchdog counts steps of simulation time, realtime's wall seconds
         self.watchdog = Watchdog(self.n, settings.watchdog, sc.dt, settings.mode == "lockstep")
         self.slots = Slots(self.expected)
