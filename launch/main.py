@@ -49,10 +49,10 @@ from launch.proc import (
 )
 from zenform.config.args import add_scenario_args, seconds
 from zenform.config.errors import ScenarioError, fmt
-from zenform.config.faults import PROCESS_KINDS
 from zenform.config.scenario import load_scenario, write_scenario
 from zenform.config.settings import RunSettings
 from zenform.console import console, error, metrics_table, progress_bar, warn_all
+from zenform.experiments.faults import process_schedule
 from zenform.nodes.program import (
     add_run_settings_args,
     add_secure_arg,
@@ -603,14 +603,15 @@ def run(ns: argparse.Namespace) -> int:
             json.dump({c.name: c.pid for c in children}, f)
         argvs = {c.name: c.argv for c in children}
 
-        def report_fault(index: int, edge: str) -> None:
-            msg = fault_report(index, edge)
+        def report_fault(index: int, edge: str, skipped: bool) -> None:
+            msg = fault_report(index, edge, skipped)
             params = with_token(msg.params, run_token)
             router.publish(keys.control(), encode(Control(command=msg.command, params=params)))
 
         faults = FaultRunner(
-            sc.faults, children, argvs, logs, out / "pids.json", report=report_fault
+            sc.faults, sc.dt, children, argvs, logs, out / "pids.json", report=report_fault
         )
+        warn_all(faults.not_here())
         deaths = DeathWatch(children, faults.killed)
         interrupted = _watch(
             world,
@@ -789,28 +790,43 @@ def _provenance(out: Path, ns: argparse.Namespace) -> None:
 
 
 class FaultRunner:
-    """Carries out the process faults of [[faults]] as the run's clock passes them.
+    """Carries out the process faults of [[faults]] as the run's steps pass them.
 
     The network faults (partition, cut_pose_feed) are carried out by the nodes
-    themselves; worldsim records every fault in events.jsonl.
+    themselves; worldsim records every fault in events.jsonl, a process fault
+    once reported here (report(index, edge, skipped)). A lockstep worldsim holds
+    the fault's step until the report comes, so each is reported even when there
+    was nothing to carry it out on: a process gone, or one another host runs.
     """
 
     def __init__(
         self,
         faults: tuple[Any, ...],
+        dt: float,
         children: list[Child],
         argvs: dict[str, list[str]],
         logs: Path,
         pids_file: Path,
-        report: Callable[[int, str], None] = lambda index, edge: None,
+        report: Callable[[int, str, bool], None] = lambda index, edge, skipped: None,
     ) -> None:
-        # (index in the scenario's faults, fault): worldsim records a process fault
-        # only when told it was carried out (report(index, "begin" | "end"))
-        self.todo = [(k, f) for k, f in enumerate(faults) if f.kind in PROCESS_KINDS]
+        # (step, index in the scenario's faults, fault, edge), in the order of steps
+        self.todo = process_schedule(faults, dt)
         self.report = report
-        self.resume: list[tuple[float, Child, int]] = []  # (sim time, stopped child, index)
+        self.stopped: dict[int, Child] = {}  # fault index → the child it stopped
         self.killed: set[int] = set()  # pids this runner killed: no failure to report
         self.children, self.argvs, self.logs, self.pids_file = children, argvs, logs, pids_file
+
+    def not_here(self) -> list[str]:
+        """The process faults aimed at a process this launcher does not run."""
+        return [
+            f"{f.describe()}: {self._name(f)} is not run here; not carried out, not recorded"
+            for _, _, f, edge in self.todo
+            if edge == "begin" and self._name(f) not in self.argvs
+        ]
+
+    @staticmethod
+    def _name(f: Any) -> str:
+        return "leader" if "leader" in f.kind else f"agent-{f.robot}"
 
     def _child(self, name: str) -> Child | None:
         alive = [c for c in self.children if c.name == name and c.alive()]
@@ -828,26 +844,38 @@ class FaultRunner:
         with open(self.pids_file, "w") as f:
             json.dump({c.name: c.pid for c in self.children if c.alive()}, f)
 
-    def tick(self, t: float) -> None:
-        for when, child, index in [r for r in self.resume if r[0] <= t]:
-            child.signal(signal.SIGCONT)
-            self.resume.remove((when, child, index))
-            self.report(index, "end")
-        while self.todo and self.todo[0][1].at <= t:
-            index, f = self.todo.pop(0)
-            name = "leader" if "leader" in f.kind else f"agent-{f.robot}"
-            child = self._child(name)
-            if f.kind in ("kill_agent", "kill_leader") and child is not None:
-                self.killed.add(child.pid)
-                child.signal(signal.SIGKILL)
-            elif f.kind == "stop_agent" and child is not None:
-                child.signal(signal.SIGSTOP)
-                self.resume.append((f.at + f.duration, child, index))
-            elif f.kind in ("restart_agent", "restart_leader"):
-                self._restart(name)
-            else:
-                continue  # nothing to act on (the process was already gone): nothing to record
-            self.report(index, "begin")
+    def _do(self, n: int, f: Any, edge: str) -> bool:
+        """Carry out one fault edge; False if there was nothing to carry it out on."""
+        name = self._name(f)
+        if name not in self.argvs:  # another host's, or a robot left out by --robots
+            return False
+        child = self._child(name)
+        if edge == "end":
+            stopped = self.stopped.pop(n, None)
+            if stopped is None:
+                return False
+            stopped.signal(signal.SIGCONT)
+            return True
+        if f.kind in ("kill_agent", "kill_leader"):
+            if child is None:
+                return False
+            self.killed.add(child.pid)
+            child.signal(signal.SIGKILL)
+        elif f.kind == "stop_agent":
+            if child is None:
+                return False
+            child.signal(signal.SIGSTOP)
+            self.stopped[n] = child
+        else:  # restart_agent, restart_leader: started whether or not it was alive
+            self._restart(name)
+        return True
+
+    def tick(self, step: int) -> None:
+        """Carry out (and report) every fault edge due by `step`, worldsim's step."""
+        while self.todo and self.todo[0][0] <= step:
+            _, n, f, edge = self.todo.pop(0)
+            done = self._do(n, f, edge)
+            self.report(n, edge, not done)
 
 
 def _watch(
@@ -863,16 +891,16 @@ def _watch(
 ) -> bool:
     """Wait for worldsim to finish, showing its live status; True if interrupted.
 
-    on_time(t) is called with the run's simulation time (the fault schedule),
+    on_time(step) is called with the run's step (the fault schedule),
     on_poll() on every poll (the children's deaths).
     """
 
     def sim_time() -> None:
         if on_time is not None:
             with lock:
-                t = status.get("t")
-            if t is not None:
-                on_time(float(t))
+                step = status.get("step")
+            if step is not None:
+                on_time(int(step))
         if on_poll is not None:
             on_poll()
 

@@ -183,8 +183,16 @@ def test_a_reported_fault_must_name_a_process_fault():
         {"at": 2.0, "kind": "kill_agent", "robot": 1},
     ]
     faults = parse_scenario(raw).faults
-    assert read_fault_report(fault_report(1, "begin").params, faults) == (faults[1], "begin")
+    assert read_fault_report(fault_report(1, "begin").params, faults) == (
+        1,
+        faults[1],
+        "begin",
+        False,
+    )
+    skipped = fault_report(1, "begin", skipped=True).params
+    assert read_fault_report(skipped, faults) == (1, faults[1], "begin", True)
     for params in (
+        {"index": 1, "edge": "begin", "skipped": 1},  # true or false only
         fault_report(0, "begin").params,  # worldsim records network faults itself
         fault_report(1, "end").params,  # only a stop has an end
         {"index": 7, "edge": "begin"},
@@ -281,3 +289,114 @@ def test_a_long_step_timeout_in_memory_ends(tmp_path):
     settings = RunSettings(mode="lockstep", step_timeout=15.0)
     world = run_inproc(parse_scenario(raw), settings, tmp_path)
     assert world.done and world.step_timeouts >= 1
+
+
+def test_lockstep_holds_a_process_fault_s_step_until_its_executor_reports_it(tmp_path):
+    """The launcher sees the run's step only through status (0.2 s apart): a
+    lockstep worldsim waits at the fault's step for its report, so the fault acts
+    at its step, not where the launcher happened to look (it came 0.48 s late)."""
+    from zenform.nodes.world import WorldNode
+    from zenform.transport.memory import InMemoryBus
+    from zenform.transport.wire import Keys, encode
+
+    raw = small_raw(n=2, duration=0.2, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.04, "kind": "kill_agent", "robot": 1},
+        {"at": 0.1, "kind": "restart_leader"},
+    ]
+    sc = parse_scenario(raw)
+    keys, bus = Keys("zenform/x"), InMemoryBus()
+    settings = RunSettings(mode="lockstep", start_timeout=1.0, step_timeout=2.0)
+    world = WorldNode(bus, keys, sc, settings, tmp_path)
+    world.start(0.0)
+    world.poll(0.0)
+    world.poll(5.0)  # started without anyone: no command is awaited
+    now = 5.0
+    for _ in range(50):  # far more polls than the steps before the fault
+        now += 0.01
+        world.poll(now)
+    assert world.step == 2  # the fault's step: its report has not come
+    bus.publish(keys.control(), encode(fault_report(0, "begin")))
+    for _ in range(10):
+        now += 0.01
+        world.poll(now)
+    assert world.step == 5  # the next fault's step: held again
+    now += 2.5  # past step_timeout without its report: the run goes on, and says so
+    while not world.done and now < 20.0:
+        now += 0.01
+        world.poll(now)
+    assert world.done
+    events = read_events(tmp_path)
+    assert _fault_events(tmp_path) == [("fault", 0.04)]  # the unreported one did not happen
+    (timeout,) = [e for e in events if e["kind"] == "step_timeout"]
+    assert timeout["t"] == pytest.approx(0.1) and timeout["leader"] is False
+    assert timeout["faults"] == ["restart_leader at t=0.1 s (begin)"]
+    assert world.metrics["deterministic"] is False
+
+
+def test_a_skipped_report_releases_the_step_and_records_nothing(tmp_path):
+    from zenform.nodes.world import WorldNode
+    from zenform.transport.memory import InMemoryBus
+    from zenform.transport.wire import Keys, encode
+
+    raw = small_raw(n=2, duration=0.1, dt=0.02)
+    raw["faults"] = [{"at": 0.04, "kind": "kill_agent", "robot": 1}]
+    sc = parse_scenario(raw)
+    keys, bus = Keys("zenform/x"), InMemoryBus()
+    settings = RunSettings(mode="lockstep", start_timeout=1.0)
+    world = WorldNode(bus, keys, sc, settings, tmp_path, run_token="t0k")
+    world.start(0.0)
+    world.poll(0.0)
+    world.poll(5.0)
+    now = 5.0
+    for _ in range(20):
+        now += 0.01
+        world.poll(now)
+    assert world.step == 2
+    # without the run's token: anyone's, dropped (it would record what did not happen)
+    bus.publish(keys.control(), encode(fault_report(0, "begin")))
+    world.poll(now + 0.01)
+    assert world.step == 2 and world.drops.snapshot().get("token") == 1
+    forged = fault_report(0, "begin", skipped=True)
+    forged.params["run_token"] = "t0k"
+    bus.publish(keys.control(), encode(forged))
+    while not world.done and now < 10.0:
+        now += 0.01
+        world.poll(now)
+    assert world.done and world.step_timeouts == 0
+    assert _fault_events(tmp_path) == []
+
+
+def test_the_launcher_reports_faults_it_cannot_carry_out_and_says_so(tmp_path):
+    """A fault aimed at a robot `--robots` left out (or another host runs) is
+    named at the start and reported skipped: it crashed the launcher (KeyError)."""
+    from launch.main import FaultRunner
+
+    raw = small_raw(n=3, duration=1.0, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.2, "kind": "restart_agent", "robot": 2},
+        {"at": 0.3, "kind": "stop_agent", "robot": 1, "duration": 0.1},
+        {"at": 0.5, "kind": "kill_agent", "robot": 0},
+    ]
+    sc = parse_scenario(raw)
+    reports: list[tuple[int, str, bool]] = []
+    runner = FaultRunner(
+        sc.faults,
+        sc.dt,
+        [],
+        {"agent-0": ["true"]},  # agent 0 only, and no child alive to act on
+        tmp_path,
+        tmp_path / "pids.json",
+        report=lambda n, edge, skipped: reports.append((n, edge, skipped)),
+    )
+    said = runner.not_here()
+    assert len(said) == 2 and "agent-2 is not run here" in said[0]
+    assert "agent-1" in said[1] and "not recorded" in said[1]
+    runner.tick(9)
+    assert reports == []
+    runner.tick(14)
+    assert reports == [(0, "begin", True)]
+    runner.tick(15)  # step_of(0.3) = 15: due by worldsim's step, not by a float time
+    assert reports == [(0, "begin", True), (1, "begin", True)]
+    runner.tick(100)
+    assert reports[2:] == [(1, "end", True), (2, "begin", True)]

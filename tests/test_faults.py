@@ -177,6 +177,42 @@ def test_process_faults_for_real(tmp_path: Path) -> None:
             os.kill(pid, 0)
 
 
+@pytest.mark.zenoh
+def test_lockstep_process_faults_over_zenoh_act_at_their_step(tmp_path: Path) -> None:
+    """The launcher hears the run's step through status, at most every 0.2 s:
+    a kill_leader at 0.5 s was carried out at 0.98 s and its restart at 1.01 s
+    (the leader gone 0.03 s instead of 0.4). worldsim holds a fault's step for
+    the launcher's report, so each acts at its own step; and the restarted
+    leader answers its first step at once (it cost a step timeout)."""
+    raw = small_raw(n=3, duration=1.5, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.3, "kind": "stop_agent", "robot": 1, "duration": 0.2},
+        {"at": 0.5, "kind": "kill_leader"},
+        {"at": 0.9, "kind": "restart_leader"},
+    ]
+    f = tmp_path / "faults.toml"
+    f.write_text(tomli_w.dumps(raw))
+    out = tmp_path / "run"
+    args = [str(f), "--out", str(out), "--run-mode", "lockstep", "--quiet", "--no-rerun"]
+    code, log = _run([*args, "--no-report", "--step-timeout", "1.0"], 240)
+    assert code == 0, log
+    events = read_events(out)
+    faults = [(e["kind"], e["t"], e["what"].split()[0]) for e in events if "fault" in e["kind"]]
+    assert faults == [
+        ("fault", pytest.approx(0.3), "stop_agent"),
+        ("fault_end", pytest.approx(0.5), "stop_agent"),
+        ("fault", pytest.approx(0.5), "kill_leader"),
+        ("fault", pytest.approx(0.9), "restart_leader"),
+    ], faults
+    timeouts = [e for e in events if e["kind"] == "step_timeout"]
+    # the stopped agent's first step, and nothing for the leader or a fault report
+    assert [e["robots"] for e in timeouts] == [[1]], timeouts
+    assert not any(e["leader"] or e.get("faults") for e in timeouts)
+    tr, _ = load_record(out)
+    gone = (tr.t > 0.55) & (tr.t < 0.9)  # no leader: the live agents hold their references
+    assert tr.frozen[gone][:, [0, 2]].all()
+
+
 def test_a_fault_after_the_run_s_end_is_a_warning() -> None:
     """It never happened, and nothing said so (events.jsonl records only what did)."""
     from zenform.config.scenario import parse_scenario
@@ -197,3 +233,31 @@ def test_a_fault_after_the_run_s_end_is_a_warning() -> None:
         "[[faults]] kill_agent robot 1 at t=100 s: at or after the run's last step "
         "(t = 2.95 s); it will not happen",
     ), said
+
+
+def test_a_worldsim_alone_refuses_process_faults_naming_them(tmp_path: Path) -> None:
+    """Under docker compose nobody owns the processes: a kill_agent there was
+    neither carried out nor refused. worldsim alone now refuses it, before any
+    network; --external-faults lets an outside executor take them on."""
+    import subprocess
+    import sys
+
+    from zenform.outputs.provenance import PROVENANCE_WRITTEN_ENV
+
+    raw = small_raw(n=3, duration=1.0, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.2, "kind": "partition", "robots": [0], "duration": 0.1},
+        {"at": 0.5, "kind": "kill_agent", "robot": 2},
+    ]
+    f = tmp_path / "faults.toml"
+    f.write_text(tomli_w.dumps(raw))
+    env = {k: v for k, v in os.environ.items() if k != PROVENANCE_WRITTEN_ENV}
+    argv = [sys.executable, "-m", "worldsim", str(f), "--out", str(tmp_path / "out")]
+    argv += ["--mode", "peer", "--no-multicast-scouting", "--start-timeout", "0.5"]
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "faults[1] kill_agent robot 2 at t=0.5 s" in proc.stderr, proc.stderr
+    assert "partition" not in proc.stderr and "Traceback" not in proc.stderr
+    assert "--external-faults" in proc.stderr
+    assert not (tmp_path / "out" / "events.jsonl").exists()

@@ -8,7 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-from zenform.config.scenario import load_scenario
+from zenform.config.errors import ScenarioError
+from zenform.config.faults import PROCESS_KINDS
+from zenform.config.scenario import Scenario, load_scenario
 from zenform.nodes.program import (
     add_node_args,
     add_run_settings_args,
@@ -41,6 +43,27 @@ def add_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="clear an earlier run's results from --out first (docker compose reuses its volume)",
     )
+    p.add_argument(
+        "--external-faults",
+        action="store_true",
+        help="a program of yours carries out the scenario's process faults and reports "
+        "them (docs/wire.md, Control); without it a worldsim no launcher started "
+        "refuses them: nobody would carry them out",
+    )
+
+
+def refuse_unowned_faults(sc: Scenario) -> None:
+    """A worldsim alone (docker compose): nobody owns the processes, so a
+    scenario's process faults would never happen; the run is refused naming them."""
+    faults = enumerate(sc.faults)
+    names = [f"faults[{n}] {f.describe()}" for n, f in faults if f.kind in PROCESS_KINDS]
+    if names:
+        raise ScenarioError(
+            f"{'; '.join(names)}: a process fault is carried out by the program that runs "
+            "the processes (zenform run, or --transport memory), and this worldsim was "
+            "started alone (docker compose), where nobody does; remove it, or pass "
+            "--external-faults if a program of yours carries them out and reports them"
+        )
 
 
 def identity(ns: argparse.Namespace) -> str:
@@ -52,6 +75,9 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
     expected = set(parse_robots(ns.robots, sc.n_robots)) if ns.robots else None
     settings = settings_from_args(ns)
     launched = bool(os.environ.get(PROVENANCE_WRITTEN_ENV))  # the launcher prepared --out
+    executor = launched or ns.external_faults
+    if not executor:
+        refuse_unowned_faults(sc)
     if not launched:
         # A hand-made run owns its folder as `zenform run` does: an earlier run's
         # record/ chunks or run.rrd must not pass for this one's.
@@ -69,6 +95,7 @@ def main(conf: ZenohConfig, ns: argparse.Namespace) -> int:
         report=not ns.no_report,
         viz=viz,
         run_token=ns.run_token,
+        executor=executor,
     )
 
     if not launched:  # no launcher wrote it

@@ -8,7 +8,11 @@ Process faults are carried out by whoever owns the processes: the launcher
 (launch/main.py) or the in-memory runner (zenform.nodes.inproc). worldsim
 cannot know that a process was killed or stopped, so it records a process
 fault only when its executor reports it on the control key with
-`fault_report` (under docker compose nobody does, and nothing is recorded).
+`fault_report`. In lockstep worldsim holds a fault's step until that report
+comes (or a step timeout passes), so a fault acts at its step whatever the
+executor's view of the run's time lags by; a worldsim no launcher started
+refuses a scenario with process faults unless told another program carries
+them out (worldsim's --external-faults; under docker compose nobody does).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from zenform.transport.wire import Control
 
 REPORT = "fault"  # the Control command: a process fault was carried out
 EDGES = ("begin", "end")  # "end": a stopped process resumed
+SKIPPED = "skipped"  # a report's param: the executor had nothing to carry it out on
 
 
 def partitioned(faults: tuple[Fault, ...], t: float, a: int, b: int) -> bool:
@@ -40,32 +45,45 @@ def step_of(t: float, dt: float) -> int:
     return max(0, math.ceil(t / dt - 1e-9))
 
 
-def process_edges(faults: tuple[Fault, ...], k: int, dt: float) -> list[tuple[int, Fault, str]]:
-    """(index in `faults`, fault, "begin" or "end") of the process faults to
-    carry out at step k; "end" is a stopped agent's resumption."""
+def process_schedule(faults: tuple[Fault, ...], dt: float) -> list[tuple[int, int, Fault, str]]:
+    """(step, index in `faults`, fault, "begin" or "end") of every process fault
+    edge, in the order to carry them out; "end" is a stopped agent's resumption."""
     out = []
     for n, f in enumerate(faults):
         if f.kind not in PROCESS_KINDS:
             continue
-        if step_of(f.at, dt) == k:
-            out.append((n, f, "begin"))
-        if f.kind == "stop_agent" and step_of(f.at + f.duration, dt) == k:
-            out.append((n, f, "end"))
-    return out
+        out.append((step_of(f.at, dt), n, f, "begin"))
+        if f.kind == "stop_agent":
+            out.append((step_of(f.at + f.duration, dt), n, f, "end"))
+    return sorted(out, key=lambda e: (e[0], e[1], e[3] == "end"))
 
 
-def fault_report(index: int, edge: str) -> Control:
+def process_edges(faults: tuple[Fault, ...], k: int, dt: float) -> list[tuple[int, Fault, str]]:
+    """(index in `faults`, fault, edge) of the process fault edges to carry out
+    at step k (process_schedule)."""
+    return [(n, f, edge) for step, n, f, edge in process_schedule(faults, dt) if step == k]
+
+
+def fault_report(index: int, edge: str, skipped: bool = False) -> Control:
     """The message an executor publishes on Keys.control() once it HAS carried
-    out process fault `index` of the scenario's faults (edge "begin"/"end")."""
+    out process fault `index` of the scenario's faults (edge "begin"/"end"), or
+    (skipped) once it reached it and had nothing to carry it out on: a process
+    already gone, or one it does not own. A lockstep worldsim holds the fault's
+    step until the report comes (docs/wire.md, "Control")."""
     if edge not in EDGES:
         raise ValueError(f"fault edge {edge!r}: expected one of {list(EDGES)}")
-    return Control(command=REPORT, params={"index": index, "edge": edge})
+    params: dict[str, Any] = {"index": index, "edge": edge}
+    if skipped:
+        params[SKIPPED] = True
+    return Control(command=REPORT, params=params)
 
 
-def read_fault_report(params: dict[str, Any], faults: tuple[Fault, ...]) -> tuple[Fault, str]:
-    """The (fault, edge) a report names; ValueError for one naming no process
-    fault of this scenario (a receiver drops and counts it)."""
-    index, edge = params.get("index"), params.get("edge")
+def read_fault_report(
+    params: dict[str, Any], faults: tuple[Fault, ...]
+) -> tuple[int, Fault, str, bool]:
+    """(index, fault, edge, skipped) of a report; ValueError for one naming no
+    process fault of this scenario (a receiver drops and counts it)."""
+    index, edge, skipped = params.get("index"), params.get("edge"), params.get(SKIPPED, False)
     if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(faults):
         raise ValueError(f"fault report: index {index!r} is not a fault of the scenario")
     f = faults[index]
@@ -73,7 +91,9 @@ def read_fault_report(params: dict[str, Any], faults: tuple[Fault, ...]) -> tupl
         raise ValueError(f"fault report: {f.kind} is a network fault, recorded by worldsim")
     if edge not in EDGES or (edge == "end" and f.kind != "stop_agent"):
         raise ValueError(f"fault report: edge {edge!r} of {f.kind}")
-    return f, edge
+    if not isinstance(skipped, bool):
+        raise ValueError(f"fault report: {SKIPPED} {skipped!r} is not true or false")
+    return index, f, edge, skipped
 
 
 def robots_mask(robots: set[int] | list[int]) -> str:

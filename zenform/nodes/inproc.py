@@ -92,9 +92,10 @@ class _Cast:
         while self.step_done < self.world.step:
             self.step_done += 1
             for n, f, edge in process_edges(self.sc.faults, self.step_done, self.sc.dt):
-                if self._do(f.kind, f.robot, edge):
-                    msg = encode(fault_report(n, edge))
-                    self.reporter.publish(self.keys.control(), msg)
+                # reported either way: a lockstep worldsim holds the step until then
+                done = self._do(f.kind, f.robot, edge)
+                msg = encode(fault_report(n, edge, skipped=not done))
+                self.reporter.publish(self.keys.control(), msg)
 
     def _do(self, kind: str, robot: int | None, edge: str) -> bool:
         """Carry out one fault edge; False if there was nothing to do it to."""

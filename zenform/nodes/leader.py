@@ -105,6 +105,10 @@ class LeaderNode:
                     return
                 (self.settings, self.wall0), self.started = start, True
                 self.step = max(self.step, msg.step)
+                if self.settings.mode == "lockstep":
+                    # a leader restarted mid-run missed its step's clock: worldsim
+                    # would wait a step timeout for its state (at the start: step 0's)
+                    self._answer(msg.step)
                 if self.settings.mode == "realtime":  # its clock drives the publications
                     self.offset = measure(self.bus, self.keys, self.inbox.clock, drops=self.drops)
                     if self._clock_sub is not None:
@@ -119,19 +123,25 @@ class LeaderNode:
             window = future_window(self.sc.dt, self.settings.speed)
             if from_future(msg.step, self.step, window, self.drops):
                 return
-            if msg.running and msg.step not in self._answered:
-                # each step once: a flood of forged clocks of a past step made it
-                # publish ~9,000 states a second, and the run crawled at a step a
-                # second. Not "each step above the newest answered": two forged
-                # clocks ahead then silenced it for every real step between.
-                if len(self._answered) == ANSWERED:
-                    self._answered.pop(next(iter(self._answered)))  # the oldest
-                self._answered[msg.step] = None
-                self.step = max(self.step, msg.step)
-                # the step's own time (worldsim's t is step × dt): a forged clock's
-                # t of 1e12 put the leader beyond the wire's bound, and its encode
-                # then killed it
-                self.publish(msg.step, msg.step * self.sc.dt)
+            if msg.running:
+                self._answer(msg.step)
+
+    def _answer(self, step: int) -> None:
+        """Lockstep: publish the state of `step`, once."""
+        # each step once: a flood of forged clocks of a past step made it
+        # publish ~9,000 states a second, and the run crawled at a step a
+        # second. Not "each step above the newest answered": two forged
+        # clocks ahead then silenced it for every real step between.
+        if step in self._answered:
+            return
+        if len(self._answered) == ANSWERED:
+            self._answered.pop(next(iter(self._answered)))  # the oldest
+        self._answered[step] = None
+        self.step = max(self.step, step)
+        # the step's own time (worldsim's t is step × dt): a forged clock's
+        # t of 1e12 put the leader beyond the wire's bound, and its encode
+        # then killed it
+        self.publish(step, step * self.sc.dt)
 
     def publish(self, step: int, t: float) -> None:
         pose, v, w = self.sc.leader.states(t)

@@ -20,7 +20,13 @@ import numpy as np
 
 from zenform.config.scenario import Scenario, write_scenario
 from zenform.config.settings import RunSettings
-from zenform.experiments.faults import REPORT, pose_feed_cut, read_fault_report, robots_mask
+from zenform.experiments.faults import (
+    REPORT,
+    pose_feed_cut,
+    process_edges,
+    read_fault_report,
+    robots_mask,
+)
 from zenform.experiments.netfilter import NetFilter
 from zenform.nodes.inbox import Inbox, Subscriptions
 from zenform.nodes.world.collisions import Collisions
@@ -54,6 +60,7 @@ from zenform.transport.wire import (
     from_future,
     future_window,
     safe_decode,
+    token_ok,
     with_token,
 )
 
@@ -93,6 +100,7 @@ class WorldNode:
         viz: Any = None,
         viz_period: float = 0.1,
         run_token: str | None = None,
+        executor: bool = True,
     ) -> None:
         self.bus, self.keys, self.sc, self.settings = bus, keys, sc, settings
         self._odom_keys = [keys.odom(i) for i in range(sc.n_robots)]
@@ -110,6 +118,11 @@ class WorldNode:
         self.recorder = Recorder(self.out, self.n)
         self.net = NetFilter(sc, "world", settings.mode)
         self.faults = sc.faults
+        # lockstep with an executor of the process faults (launcher, in-memory
+        # runner): a fault's step is held until the executor reports it, since
+        # the launcher sees the run's time only through status (0.2 s apart)
+        self.hold_faults = executor and settings.mode == "lockstep"
+        self._reported: set[tuple[int, str]] = set()  # (fault index, edge) reported
         self.physics = Physics(sc.poses, sc.dt, sc.control.v_max, sc.control.w_max)
         self._clamping: set[int] = set()  # robots whose last command was clamped
         # commands and leader states lost: from step gaps in lockstep, seq gaps in realtime
@@ -400,10 +413,17 @@ class WorldNode:
         msg = safe_decode(payload, Control, key, self.drops)
         if msg is None or msg.command != REPORT:
             return
+        # the launcher's reports carry the run's token: anyone else's would record
+        # a fault that did not happen
+        if not token_ok(msg.params, self.run_token, self.drops):
+            return
         try:
-            f, edge = read_fault_report(msg.params, self.faults)
+            index, f, edge, skipped = read_fault_report(msg.params, self.faults)
         except ValueError:
             self.drops.count("fault_report")
+            return
+        self._reported.add((index, edge))
+        if skipped:  # reached, with nothing to carry it out on: nothing happened
             return
         kind = "fault" if edge == "begin" else "fault_end"
         self._event(self.step * self.sc.dt, kind, what=f.describe())
@@ -436,8 +456,25 @@ class WorldNode:
         self.bus.publish(self.keys.clock(), encode(Clock(step=k, t=t, running=True)))
         self.step_since = now
 
+    def _unreported(self, k: int) -> list[str]:
+        """The process faults of step k whose executor has not reported them."""
+        if not self.hold_faults:
+            return []
+        edges = process_edges(self.faults, k, self.sc.dt)
+        return [f"{f.describe()} ({e})" for n, f, e in edges if (n, e) not in self._reported]
+
     def _lockstep_advance(self, now: float) -> None:
         k = self.step
+        unreported = self._unreported(k)
+        if unreported:
+            if now - self.step_since < self.settings.step_timeout:
+                # the executor acts on the status's time: it must see this step's
+                if self.status.due(now):
+                    self._publish_status()
+                return
+            self.step_timeouts += 1
+            self._event(k * self.sc.dt, "step_timeout", robots=[], leader=False, faults=unreported)
+            self._reported.update((n, e) for n, _, e in process_edges(self.faults, k, self.sc.dt))
         live = self.expected & self.alive
         pending = [i for i in live if self.arrived_cmd[i] < k and i not in self.late]
         leader_pending = self.leader_alive and self.leader_step < k and not self.leader_late
@@ -445,7 +482,9 @@ class WorldNode:
             if now - self.step_since < self.settings.step_timeout:
                 return
             self.step_timeouts += 1
-            self._event(k * self.sc.dt, "step_timeout", robots=sorted(pending))
+            self._event(
+                k * self.sc.dt, "step_timeout", robots=sorted(pending), leader=leader_pending
+            )
             self.late.update(pending)
             self.leader_late = self.leader_late or leader_pending
             for i in pending:  # what they did not send from here is no loss
