@@ -355,6 +355,32 @@ def test_a_forged_summary_or_claim_is_dropped_and_counted(tmp_path):
     assert held == {"summary": True}  # kept without its two counts
 
 
+def test_a_summary_s_losses_that_are_no_counts_stop_no_run_s_end(tmp_path):
+    """worldsim sums the agents' lost_* values at the end: a forged summary's
+    string there raised (int("x"), or a str added to an int) and lost the
+    run's latency.json and metrics.json; only counts are taken."""
+    from zenform.nodes.world import WorldNode
+    from zenform.transport.memory import InMemoryBus
+
+    sc = _scenario()
+    world = WorldNode(InMemoryBus(), KEYS, sc, RunSettings(mode="lockstep"), tmp_path)
+    world.summaries[1] = {
+        "summary": True,
+        "lost_total": "x",
+        "lost_pose": 1.5,
+        "lost_pose_from_2": "y",
+        "lost_odom": 3,
+        "lost_odom_from_world": 3,
+    }
+    lat = world.latency()
+    assert lat["agents"]["1"]["lost"] == {
+        "total": 0,
+        "per_kind": {"odom": 3},
+        "per_link": {"odom:world->1": 3},
+    }
+    assert lat["lost_per_kind"]["odom"] == 3 and lat["lost_total"] == 0
+
+
 # --- item 3: strings where numbers belong, and an open stop ----------------------------
 
 
@@ -498,12 +524,54 @@ def test_counted_pose_loss_matches_the_injected_loss(tmp_path):
         assert a.net.lost - 3 * 10 <= counted <= a.net.lost
         p, sd = 0.2, math.sqrt(0.2 * 0.8 / sent)
         assert abs(counted / sent - p) < 5 * sd
-        assert lat["agents"][str(a.i)]["lost"]["pose"] == counted
-        links = {k: v for k, v in lat["agents"][str(a.i)]["lost"].items() if "_from_" in k}
+        lost = lat["agents"][str(a.i)]["lost"]
+        assert lost["per_kind"]["pose"] == counted
+        links = lost["per_link"]
         assert sum(links.values()) == counted and len(links) == 3
+        others = {j for j in range(sc.n_robots) if j != a.i}
+        assert set(links) == {f"pose:{j}->{a.i}" for j in others}
         assert a.gaps.per_kind()["odom"] == 0 and a.gaps.per_kind()["leader"] == 0
     assert lat["lost_total"] == sum(a.gaps.total() for a in agents) + world.gaps.total()
     assert world.metrics["lost_messages"] == lat["lost_total"]
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("kind", ["command", "leader", "own_pose"])
+def test_counted_loss_of_every_kind_matches_the_injected_loss(tmp_path, kind, mode):
+    """Commands at worldsim, the leader's states and odometry at the agents: what
+    the impairment dropped is counted, on its link, within statistical bounds
+    (realtime misses the drops after a link's last message, and takes back the
+    holes still young at the end: it may have been sent late)."""
+    raw = small_raw(n=4, duration=3.0)
+    raw["network"] = {"kinds": {kind: {"loss": 0.2}}}
+    raw["runtime"] = {"interest": False}
+    sc = parse_scenario(raw)
+    seen: dict[int, AgentNode] = {}
+
+    def grab(now, world, agents, leader):
+        seen.update({a.i: a for a in agents})
+
+    world = run_inproc(sc, RunSettings(mode=mode), tmp_path, hook=grab)
+    lat = json.loads((tmp_path / "latency.json").read_text())
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    wire_kind = {"command": "command", "leader": "leader", "own_pose": "odom"}[kind]
+    if kind == "command":  # at worldsim, one link per robot
+        receivers = [(world.net.lost, lat["worldsim_lost"], 4)]
+        names = {f"command:{i}->world" for i in range(4)}
+    else:  # at every agent, from worldsim or the leader
+        receivers = [(seen[i].net.lost, lat["agents"][str(i)]["lost"], 1) for i in range(4)]
+        sender = "leader" if kind == "leader" else "world"
+        names = {f"{wire_kind}:{sender}->{i}" for i in range(4)}
+    p = 0.2
+    for injected, lost, links in receivers:
+        counted = lost["per_kind"][wire_kind]
+        assert 0.75 * injected <= counted <= injected, (counted, injected)
+        sent = links * sc.n_steps  # about one a step on each link
+        assert abs(counted / sent - p) < 5 * math.sqrt(p * (1 - p) / sent), (counted, sent)
+        assert sum(lost["per_link"].values()) == counted
+    assert set(m["lost_per_link"]) == names  # every link lost some, each named
+    assert m["lost_per_kind"][wire_kind] == m["lost_messages"] == lat["lost_total"]
+    assert sum(n for k, n in m["lost_per_kind"].items() if k != wire_kind) == 0
 
 
 def test_realtime_counts_the_injected_loss_from_the_senders_seq(tmp_path):
@@ -528,7 +596,7 @@ def test_realtime_counts_the_injected_loss_from_the_senders_seq(tmp_path):
         assert a.net.lost - 3 * 10 <= counted <= a.net.lost
         p, sd = 0.2, math.sqrt(0.2 * 0.8 / sent)
         assert abs(counted / sent - p) < 5 * sd
-        assert lat["agents"][str(a.i)]["lost"]["pose"] == counted
+        assert lat["agents"][str(a.i)]["lost"]["per_kind"]["pose"] == counted
         assert a.seqs.per_kind()["odom"] == 0 and a.seqs.per_kind()["leader"] == 0
     assert world.gaps.per_kind() == {"command": 0, "leader": 0}  # heard, none lost
     assert lat["lost_total"] == sum(a.seqs.total() for a in agents) > 0
@@ -555,7 +623,7 @@ def test_realtime_loss_under_interest_and_jitter_is_the_injected_loss(tmp_path, 
     lat = json.loads((tmp_path / "latency.json").read_text())
     assert all(a.grid is not None and a.stats.redeclares > 5 for a in seen.values())
     for i, a in seen.items():
-        counted = lat["agents"][str(i)]["lost"]["pose"]
+        counted = lat["agents"][str(i)]["lost"]["per_kind"]["pose"]
         if not loss:
             assert counted == 0, (i, counted)
         else:

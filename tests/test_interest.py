@@ -119,9 +119,9 @@ def test_lockstep_with_interest_equals_without_under_impairment(paper_short, tmp
     # interest (the same draws), which counts no loss for steps it did not route
     assert lat["lost_total"] > 0
     for i, a in lat["agents"].items():
-        b = lat_off["agents"][i]["lost"]
-        links = [k for k in a["lost"] if "_from_" in k]
-        assert all(a["lost"][k] <= b.get(k, 0) for k in links), (i, a["lost"], b)
+        b = lat_off["agents"][i]["lost"]["per_link"]
+        links = a["lost"]["per_link"]
+        assert all(n <= b.get(k, 0) for k, n in links.items()), (i, links, b)
     ages = [a["pose_age_sim_ms"]["p50"] for a in [*agents, *lat_off["agents"].values()]]
     assert min(ages) >= 100.0
 

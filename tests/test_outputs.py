@@ -198,13 +198,21 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert upper[-1] >= lat["sense_act_ms"]["max"]  # the largest sample is binned
     per_robot = [bin_edges(a["sense_act_ms_bins"])[2].sum() for a in lat["agents"].values()]
     assert sum(per_robot) == count.sum()
+    for key in ("pose_age_ms", "pose_age_sim_ms"):  # each agent's share of the run's
+        per_agent = [bin_edges(a[f"{key}_bins"])[2] for a in lat["agents"].values()]
+        assert all(c.sum() > 0 for c in per_agent)
+        assert sum(c.sum() for c in per_agent) == bin_edges(dist[key])[2].sum()
     ages = bin_edges(dist["pose_age_ms"])[2]
     assert ages.sum() > 0 and "worldsim's" in dist["pose_age_ms"]["clock"]
     # realtime counts its losses from the senders' seq: on a perfect network none
     assert lat["lost_total"] == 0
     assert lat["worldsim_lost"]["per_kind"] == {"command": 0, "leader": 0}
-    assert all(a["lost"]["total"] == 0 and "pose" in a["lost"] for a in lat["agents"].values())
-    assert json.loads((tmp_path / "metrics.json").read_text())["lost_messages"] == 0
+    assert all(
+        a["lost"]["total"] == 0 and "pose" in a["lost"]["per_kind"] for a in lat["agents"].values()
+    )
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["lost_messages"] == 0 and m["lost_per_link"] == {}
+    assert m["lost_per_kind"] == {"command": 0, "leader": 0, "odom": 0, "pose": 0}
 
     fig = build_figure(simulate(sc), sc, None, read_latency(tmp_path))
     titles = [ax.get_title(loc="left") for ax in fig.axes]
@@ -226,6 +234,37 @@ def test_latency_json_keeps_distributions_and_report_draws_them(tmp_path: Path) 
     assert [fig.axes[i].get_title(loc="left") for i in (15, 16)] == list(OVER_TIME_TITLES)
     stairs = [a for a in fig.axes[15].patches if a.get_label() in ("p50", "p99", "max")]
     assert len(stairs) == 3 and not fig.axes[17].axison
+    # every agent measured its clock offset: no age is raw
+    assert dist["pose_age_ms"]["raw_agents"] == []
+    assert all(a["pose_age_ms"]["clock"] == "worldsim's" for a in lat["agents"].values())
+
+
+def test_ages_of_an_agent_whose_clock_was_not_measured_are_labelled_raw() -> None:
+    """Across hosts an age compares two clocks: corrected where the agent measured
+    its offset to worldsim, and said to be raw wherever it did not."""
+    from zenform.nodes.world.latency import Latency
+    from zenform.outputs.report import build_figure
+
+    sc = parse_scenario(small_raw(n=3, duration=0.2, dt=0.02))
+    summaries = {
+        0: {"clock_measured": True, "pose_age_ms_p50": 3.0},
+        1: {"clock_measured": False, "pose_age_ms_p50": 900.0},  # no worldsim answered
+        2: {"computes": 5},  # an outside agent's summary: it says nothing of its clock
+    }
+    lat = Latency(3, sc.duration).report(
+        summaries, mode="realtime", speed=1.0, settings={}, dropped={}, step_timeouts=0,
+        watchdog_stops=0,
+    )  # fmt: skip
+    assert [lat["agents"][str(i)]["pose_age_ms"]["clock"] for i in range(3)] == [
+        "worldsim's",
+        "raw",
+        "raw",
+    ]
+    ages = lat["distributions"]["pose_age_ms"]
+    assert ages["raw_agents"] == [1, 2] and "raw for the agents in raw_agents" in ages["clock"]
+    fig = build_figure(simulate(sc), sc, None, lat)
+    assert "raw for agents 1, 2" in fig.axes[13].get_xlabel()
+    assert "raw for agents 1, 2" in fig.axes[14].texts[0].get_text()
 
 
 def test_a_lockstep_run_s_injected_delay_shows_in_its_pose_ages_and_report(tmp_path: Path) -> None:

@@ -63,6 +63,7 @@ from zenform.transport.wire import (
     from_future,
     future_window,
     safe_decode,
+    sender_name,
     token_ok,
     wire_values,
 )
@@ -1064,7 +1065,7 @@ class AgentNode:
         # per link (sender → this robot), the worst first, as many as the summary holds
         links = sorted(gaps.lost.items(), key=lambda kv: (-kv[1], kv[0]))
         for (kind, j), n in links[: max(0, SUMMARY_ITEMS - len(values))]:
-            values[f"lost_{kind}_from_{'leader' if j == NO_ROBOT else j}"] = n
+            values[f"lost_{kind}_from_{sender_name(kind, j)}"] = n
         step = self.odom.msg.step if self.odom else 0
         return self._telemetry(step, self._sim_time(now), None, values)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Container, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -527,7 +527,19 @@ def _age_view(lat: Mapping[str, Any]) -> _AgeView:
     of earlier versions have only wall-clock ones, drawn as before)."""
     dist = lat.get("distributions")
     sim = lat.get("mode") == "lockstep" and isinstance(dist, Mapping) and _SIM_AGES.bins in dist
-    return _SIM_AGES if sim else _WALL_AGES
+    if sim:
+        return _SIM_AGES
+    ages = dist.get(_WALL_AGES.bins) if isinstance(dist, Mapping) else None
+    raw = ages.get("raw_agents") if isinstance(ages, Mapping) else None
+    if not raw or not isinstance(raw, list):
+        return _WALL_AGES
+    # agents whose clock offsets were not measured: their ages are two clocks' raw difference
+    ids = ", ".join(str(i) for i in raw[:8]) + (", …" if len(raw) > 8 else "")
+    return replace(
+        _WALL_AGES,
+        xlabel=f"ms (worldsim's clock; raw for agents {ids})",
+        about=(*_WALL_AGES.about[:2], f"measured at the start; raw for agents {ids}."),
+    )
 
 
 def _panel_latency_info(ax: Axes, lat: Mapping[str, Any]) -> None:

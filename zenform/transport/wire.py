@@ -1104,6 +1104,23 @@ class GapCounter:
     def total(self) -> int:
         return sum(self.lost.values())
 
+    def per_link(self, receiver: str) -> dict[str, int]:
+        """Lost messages per link, named as link_name names them."""
+        return {link_name(kind, j, receiver): n for (kind, j), n in self.lost.items()}
+
+
+def sender_name(kind: str, sender: int) -> str:
+    """Who sends a kind: a robot's id; "world" for odometry, "leader" for its state."""
+    if sender != NO_ROBOT:
+        return str(sender)
+    return "leader" if kind == "leader" else "world"
+
+
+def link_name(kind: str, sender: int, receiver: str) -> str:
+    """A link of latency.json and metrics.json: "pose:2->5", "odom:world->5",
+    "command:3->world", "leader:leader->world"."""
+    return f"{kind}:{sender_name(kind, sender)}->{receiver}"
+
 
 class SeqGaps(GapCounter):
     """Realtime's losses: messages its senders numbered (seq, MAX_SEQ) and this

@@ -75,6 +75,9 @@ class OverTime:
         return {name: list(col) for name, col in zip(names, cols, strict=True)}
 
 
+WORLD, RAW = "worldsim's", "raw"  # the clock an agent's wall-clock pose ages are on
+
+
 class Latency:
     """Sense→act histograms, over all robots and per robot, and over time."""
 
@@ -91,6 +94,9 @@ class Latency:
         # the same poses' age in simulation time: in lockstep an injected delay
         # is whole steps of it, while the wall clock says only how fast the run went
         self.pose_age_sim = Histogram()
+        # the same per robot, so agents can be compared and plotted one by one
+        self.pose_age_robot = [Histogram() for _ in range(n)]
+        self.pose_age_sim_robot = [Histogram() for _ in range(n)]
         # each robot's poses sent so far, as its telemetry said: (sim time s, count)
         self.poses_sent: list[list[tuple[float, int]]] = [[] for _ in range(n)]
 
@@ -103,14 +109,17 @@ class Latency:
     def telemetry(self, values: dict[str, Any], robot: int, t: float, now_t: float) -> None:
         """An agent's telemetry values (of its time t): its oldest neighbour's pose
         age (ms, raw) and how many poses it has sent; now_t: the run's time worldsim is at."""
-        for key, hist, over in (
-            ("pose_age_ms", self.pose_age, self.pose_age_over),
-            ("pose_age_sim_ms", self.pose_age_sim, self.pose_age_sim_over),
+        mine = 0 <= robot < self.n
+        for key, hist, over, per_robot in (
+            ("pose_age_ms", self.pose_age, self.pose_age_over, self.pose_age_robot),
+            ("pose_age_sim_ms", self.pose_age_sim, self.pose_age_sim_over, self.pose_age_sim_robot),
         ):
             age = values.get(key)
             if isinstance(age, int | float) and not isinstance(age, bool):
                 hist.add(1e-3 * float(age))
                 over.add(now_t, 1e-3 * float(age))
+                if mine:
+                    per_robot[robot].add(1e-3 * float(age))
         sent = values.get("poses_sent")
         if isinstance(sent, int) and not isinstance(sent, bool) and 0 <= robot < self.n:
             self.poses_sent[robot].append((t, sent))
@@ -144,10 +153,18 @@ class Latency:
             agents[str(i)] = {
                 "sense_act_ms": self.sense_act_robot[i].summary(),
                 "sense_act_ms_bins": self.sense_act_robot[i].bins(),
-                "pose_age_ms": {q: s.get(f"pose_age_ms_{q}") for q in ("p50", "p99", "max")},
+                "pose_age_ms": {
+                    **{q: s.get(f"pose_age_ms_{q}") for q in ("p50", "p99", "max")},
+                    # on worldsim's clock only if this agent measured its offset;
+                    # an outside agent's summary may not say: its ages are raw
+                    "clock": (RAW if s.get("clock_measured") is not True else WORLD) if s else None,
+                },
                 "pose_age_sim_ms": {
                     q: s.get(f"pose_age_sim_ms_{q}") for q in ("p50", "p99", "max")
                 },
+                # worldsim's bins of its telemetry's oldest pose ages, wall and sim
+                "pose_age_ms_bins": self.pose_age_robot[i].bins(),
+                "pose_age_sim_ms_bins": self.pose_age_sim_robot[i].bins(),
                 "missed_deadlines": s.get("missed_deadlines"),
                 "ticks": s.get("ticks"),
                 "computes": s.get("computes"),
@@ -173,6 +190,14 @@ class Latency:
                 "summary_received": bool(s),
             }
 
+        raw = sorted(int(i) for i, a in agents.items() if a["pose_age_ms"]["clock"] == RAW)
+        clock = (
+            "worldsim's: receiver and sender corrected by their measured offsets "
+            "(agents.<i>.clock; an offset within its error bound is 0)"
+        )
+        if raw:
+            clock += "; raw for the agents in raw_agents, whose offsets were not measured"
+
         def max_p99(key: str) -> float | None:  # over the agents that told one
             p99 = [a[key]["p99"] for a in agents.values() if a[key]["p99"] is not None]
             return max(p99) if p99 else None
@@ -187,8 +212,9 @@ class Latency:
                 "sense_act_ms": self.sense_act.bins(),
                 "pose_age_ms": {
                     **self.pose_age.bins(),
-                    "clock": "worldsim's: receiver and sender corrected by their measured "
-                    "offsets (agents.<i>.clock; an offset within its error bound is 0)",
+                    "clock": clock,
+                    # their ages compare two clocks uncorrected (another host's: raw)
+                    "raw_agents": raw,
                     "sampled": "the oldest neighbour pose of each telemetry message",
                 },
                 "pose_age_sim_ms": {

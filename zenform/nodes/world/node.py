@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -631,20 +632,31 @@ class WorldNode:
         lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
         # lockstep counts step gaps, realtime the senders' seq gaps (SeqGaps)
         lat["worldsim_lost"] = {
+            "total": self.gaps.total(),
             "per_kind": self.gaps.per_kind(),
-            "per_link": {f"{kind}:{j}->world": n for (kind, j), n in self.gaps.lost.items()},
+            "per_link": self.gaps.per_link("world"),
         }
         lost_total = self.gaps.total()
         for i, a in lat["agents"].items():
             s = self.summaries.get(int(i), {})
-            lost = {k[len("lost_") :]: v for k, v in s.items() if k.startswith("lost_")}
-            a["lost"] = lost or None  # no summary, or an outside agent's: not counted
+            a["lost"] = agent_losses(i, s)  # no summary, or an outside agent's: None
             a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
             # poses per second of simulation, over the run (docs/reckoning.md)
             sent, span = a.get("poses_sent"), self.step * self.sc.dt
             a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
-            lost_total += int(s.get("lost_total", 0))
+            lost_total += (a["lost"] or {}).get("total", 0)
         lat["lost_total"] = lost_total
+        # every receiver's, summed per kind, and every link with a loss, the worst first
+        per_kind: dict[str, int] = dict(self.gaps.per_kind())
+        links = dict(self.gaps.per_link("world"))
+        for a in lat["agents"].values():
+            for kind, n in ((a["lost"] or {}).get("per_kind") or {}).items():
+                per_kind[kind] = per_kind.get(kind, 0) + n
+            links.update((a["lost"] or {}).get("per_link") or {})
+        lat["lost_per_kind"] = dict(sorted(per_kind.items()))
+        lat["lost_per_link"] = dict(
+            sorted(((k, n) for k, n in links.items() if n > 0), key=lambda kv: (-kv[1], kv[0]))
+        )
         return lat
 
     def _finish(self, now: float) -> None:
@@ -679,6 +691,8 @@ class WorldNode:
             and not any(s.get("waits_timed_out") for s in self.summaries.values()),
             "duplicated_robots": sorted(self.duplicated),
             "lost_messages": lat["lost_total"],
+            "lost_per_kind": lat["lost_per_kind"],
+            "lost_per_link": lat["lost_per_link"],
             "commands_clamped": lat["commands_clamped"],
         }
         _hold_first_heard(tr.leader, tr.desired)
@@ -687,6 +701,27 @@ class WorldNode:
             self.out, tr, self.sc, extra_metrics=extra, report=self.report, pose_series=series
         )
         self.phase = DONE
+
+
+def agent_losses(robot: str, summary: Mapping[str, Any]) -> dict[str, Any] | None:
+    """An agent's losses from its summary's lost_* values, as worldsim's:
+    total, per_kind and per_link (link_name's names; the summary holds the
+    worst links, as many as fit). None where it counted none (no summary)."""
+    # counts only (type int: worldsim bounded them on arrival); a forged
+    # summary's string or float must not stop the run's end
+    lost = {
+        k[len("lost_") :]: v for k, v in summary.items() if k.startswith("lost_") and type(v) is int
+    }
+    if not lost:
+        return None
+    out: dict[str, Any] = {"total": lost.pop("total", 0), "per_kind": {}, "per_link": {}}
+    for key, n in sorted(lost.items()):
+        kind, _, sender = key.partition("_from_")
+        if sender:
+            out["per_link"][f"{kind}:{sender}->{robot}"] = n
+        else:
+            out["per_kind"][kind] = n
+    return out
 
 
 def _hold_first_heard(*series: np.ndarray) -> None:
