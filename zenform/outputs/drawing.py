@@ -12,7 +12,9 @@ of the CPUs it may use (`loop_cpus`): until then their work is ahead of need,
 and the loop's time is the command's. When another program keeps a core busy,
 the scheduler then no longer puts a worker beside the loop (docs/performance.md,
 "three changes around the command"; with nothing else running it leaves the
-loop a core anyway). After the loop each draws its rows of panels and
+loop a core anyway). After the loop each draws its rows of panels while the
+parent computes the metrics, all but what the metrics bring (the text cell,
+the suptitle), which it paints over them once they come; it then
 deflates the chunks of report.png's stream that its painted rows fill
 (zenform/outputs/png.py); the parent deflates the few other chunks (the
 white margins, the rows where one band ends and the next begins) and joins
@@ -68,6 +70,9 @@ from zenform.outputs.png import (
 # the paper's report: rows 0-1 draw in about the time of rows 2-3 (their text
 # cell and 105 distance lines).
 BANDS = {4: ((0, 1), (2, 3)), 6: ((0, 1), (2, 3, 4, 5))}
+
+# The Report axes that add_metrics draws into: the text cell and the latency rows
+AFTER_METRICS = frozenset(range(11, 18))
 
 _LEN = struct.Struct("<Q")
 # How long the parent waits on a worker's pipe before drawing the report itself
@@ -272,10 +277,22 @@ def _draw_band(
     if isinstance(tr, str) and tr == SHARED and shared is not None:
         tr = shared  # the parent's loop wrote it where this process sees it
     report.add_trajectory(tr, only=only)
+    # While the parent computes the metrics: paint every panel they do not
+    # change. What they bring (the text cell, the latency rows, the suptitle)
+    # is painted over it after, in the order of one pass: those axes come last
+    # among the figure's and the suptitle after every axes (tests/test_drawing.py)
+    late = sorted(only & AFTER_METRICS)
+    for i in late:
+        report.axes[i].set_visible(False)
+    report.fig.canvas.draw()
     metrics, latency = receive(rfd)
     report.add_metrics(metrics, latency, only=only)
     report.show_only(only)
-    report.fig.canvas.draw()
+    for i in late:
+        report.fig.draw_artist(report.axes[i])
+    suptitle = report.fig._suptitle  # None until add_metrics(…, only ∋ 0)
+    if suptitle is not None and suptitle.get_visible():
+        report.fig.draw_artist(suptitle)
     rgba = np.asarray(report.fig.canvas.buffer_rgba())
     # deflated here, beside the other bands: the parent only joins the pieces
     send(wfd, ("ok", rgba.shape, band_image(rgba), report.fig.dpi, SOFTWARE))
