@@ -609,7 +609,14 @@ def run(ns: argparse.Namespace) -> int:
             router.publish(keys.control(), encode(Control(command=msg.command, params=params)))
 
         faults = FaultRunner(
-            sc.faults, sc.dt, children, argvs, logs, out / "pids.json", report=report_fault
+            sc.faults,
+            sc.dt,
+            sc.n_steps,
+            children,
+            argvs,
+            logs,
+            out / "pids.json",
+            report=report_fault,
         )
         warn_all(faults.not_here())
         deaths = DeathWatch(children, faults.killed)
@@ -803,6 +810,7 @@ class FaultRunner:
         self,
         faults: tuple[Any, ...],
         dt: float,
+        n_steps: int,
         children: list[Child],
         argvs: dict[str, list[str]],
         logs: Path,
@@ -810,7 +818,7 @@ class FaultRunner:
         report: Callable[[int, str, bool], None] = lambda index, edge, skipped: None,
     ) -> None:
         # (step, index in the scenario's faults, fault, edge), in the order of steps
-        self.todo = process_schedule(faults, dt)
+        self.todo = process_schedule(faults, dt, n_steps)
         self.report = report
         self.stopped: dict[int, Child] = {}  # fault index → the child it stopped
         self.killed: set[int] = set()  # pids this runner killed: no failure to report
@@ -852,7 +860,7 @@ class FaultRunner:
         child = self._child(name)
         if edge == "end":
             stopped = self.stopped.pop(n, None)
-            if stopped is None:
+            if stopped is None or not stopped.alive():  # killed or restarted meanwhile
                 return False
             stopped.signal(signal.SIGCONT)
             return True
@@ -862,7 +870,7 @@ class FaultRunner:
             self.killed.add(child.pid)
             child.signal(signal.SIGKILL)
         elif f.kind == "stop_agent":
-            if child is None:
+            if child is None or child in self.stopped.values():  # gone, or stopped already
                 return False
             child.signal(signal.SIGSTOP)
             self.stopped[n] = child

@@ -280,3 +280,51 @@ def test_arrays_cross_the_pipe_whole():
     for f in tr.FIELDS:
         a, b = getattr(back, f), getattr(tr, f)
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), f
+
+
+def _latency(n: int, duration: float) -> dict:
+    """A latency.json of a realtime run with a few samples of everything."""
+    from zenform.nodes.world.latency import Latency
+
+    lat = Latency(n, duration)
+    rng = np.random.default_rng(7)
+    for k in range(200):
+        t = duration * k / 200
+        lat.add(k % n, 0.002 + 0.01 * rng.random(), t)
+        lat.telemetry({"pose_age_ms": 5 + 20 * rng.random(), "poses_sent": k}, k % n, t, t)
+    summaries = {i: {"summary": True, "clock_measured": True} for i in range(n)}
+    return lat.report(
+        summaries, mode="realtime", speed=1.0, settings={}, dropped={}, step_timeouts=0,
+        watchdog_stops=0,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("rows", [4, 6])
+def test_a_band_painted_ahead_of_its_metrics_is_the_one_pass_band(rows):
+    """Workers paint what the metrics do not change while they are computed, and
+    the text cell, the latency rows and the suptitle over it after: every band's
+    pixels are those of one pass (the 6-row report of a distributed run too)."""
+    from zenform.outputs.drawing import BANDS, paint_ahead, paint_rest, panels_of
+    from zenform.outputs.report import Report
+
+    sc = parse_scenario(small_raw(n=3, duration=2.0, dt=0.02, obstacles=[[1.0, 2.0]]))
+    tr = simulate(sc)
+    metrics = compute_metrics(tr, sc)
+    latency = _latency(3, sc.duration) if rows == 6 else None
+    for band in BANDS[rows]:
+        only = panels_of(band)
+        ahead = Report(sc, rows=rows)
+        ahead.show_only(only)
+        ahead.add_trajectory(tr, only=only)
+        late = paint_ahead(ahead, only)
+        assert late or 0 in only  # the text cell, latency rows or suptitle come after
+        ahead.add_metrics(metrics, latency, only=only)
+        paint_rest(ahead, only, late)
+        one = Report(sc, rows=rows)
+        one.add_trajectory(tr, only=only)
+        one.add_metrics(metrics, latency, only=only)
+        one.show_only(only)
+        one.fig.canvas.draw()
+        a = np.asarray(ahead.fig.canvas.buffer_rgba())
+        b = np.asarray(one.fig.canvas.buffer_rgba())
+        assert a.shape == b.shape and np.array_equal(a, b), (rows, band)

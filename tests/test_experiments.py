@@ -339,8 +339,11 @@ def test_a_skipped_report_releases_the_step_and_records_nothing(tmp_path):
     from zenform.transport.memory import InMemoryBus
     from zenform.transport.wire import Keys, encode
 
-    raw = small_raw(n=2, duration=0.1, dt=0.02)
-    raw["faults"] = [{"at": 0.04, "kind": "kill_agent", "robot": 1}]
+    raw = small_raw(n=2, duration=0.2, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.04, "kind": "kill_agent", "robot": 1},
+        {"at": 0.1, "kind": "kill_agent", "robot": 0},
+    ]
     sc = parse_scenario(raw)
     keys, bus = Keys("zenform/x"), InMemoryBus()
     settings = RunSettings(mode="lockstep", start_timeout=1.0)
@@ -357,13 +360,22 @@ def test_a_skipped_report_releases_the_step_and_records_nothing(tmp_path):
     bus.publish(keys.control(), encode(fault_report(0, "begin")))
     world.poll(now + 0.01)
     assert world.step == 2 and world.drops.snapshot().get("token") == 1
+    early = fault_report(1, "begin")  # the second fault's, before its step
+    early.params["run_token"] = "t0k"
+    bus.publish(keys.control(), encode(early))
+    world.poll(now + 0.01)
+    assert world.drops.snapshot().get("fault_report") == 1
     forged = fault_report(0, "begin", skipped=True)
     forged.params["run_token"] = "t0k"
     bus.publish(keys.control(), encode(forged))
+    bus.publish(keys.control(), encode(forged))  # a replay: taken once
+    world.poll(now + 0.01)
+    assert world.drops.snapshot().get("fault_report") == 2
+    assert world._unreported(5) == ["kill_agent robot 0 at t=0.1 s (begin)"]  # still held
     while not world.done and now < 10.0:
         now += 0.01
         world.poll(now)
-    assert world.done and world.step_timeouts == 0
+    assert world.done and world.step_timeouts == 1  # the second one's report never came
     assert _fault_events(tmp_path) == []
 
 
@@ -383,6 +395,7 @@ def test_the_launcher_reports_faults_it_cannot_carry_out_and_says_so(tmp_path):
     runner = FaultRunner(
         sc.faults,
         sc.dt,
+        sc.n_steps,
         [],
         {"agent-0": ["true"]},  # agent 0 only, and no child alive to act on
         tmp_path,
@@ -400,3 +413,60 @@ def test_the_launcher_reports_faults_it_cannot_carry_out_and_says_so(tmp_path):
     assert reports == [(0, "begin", True), (1, "begin", True)]
     runner.tick(100)
     assert reports[2:] == [(1, "end", True), (2, "begin", True)]
+
+
+def test_a_fault_past_the_run_never_happens_and_a_stop_ends_with_it():
+    """As late_faults warns: a fault from the run's last step on is not carried
+    out; a stop that would outlast the run is ended with it (the stopped agent
+    then sends its summary; it was never resumed)."""
+    from zenform.experiments.faults import process_schedule
+
+    raw = small_raw(n=2, duration=1.0, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.9, "kind": "stop_agent", "robot": 0, "duration": 5.0},
+        {"at": 1.0, "kind": "kill_agent", "robot": 1},
+    ]
+    sc = parse_scenario(raw)
+    sched = [(k, n, e) for k, n, _, e in process_schedule(sc.faults, sc.dt, sc.n_steps)]
+    assert sched == [(45, 0, "begin"), (50, 0, "end")]
+
+
+def test_the_launcher_resumes_no_process_it_did_not_stop(tmp_path):
+    """A stop's end after its agent was killed (or restarted) meanwhile, and a
+    second stop of a stopped agent, are skipped as the in-memory runner skips
+    them: the launcher reported them carried out."""
+    from launch.main import FaultRunner
+    from launch.proc import Child
+
+    raw = small_raw(n=2, duration=2.0, dt=0.02)
+    raw["faults"] = [
+        {"at": 0.2, "kind": "stop_agent", "robot": 0, "duration": 0.6},
+        {"at": 0.3, "kind": "stop_agent", "robot": 0, "duration": 0.1},
+        {"at": 0.6, "kind": "kill_agent", "robot": 0},
+    ]
+    sc = parse_scenario(raw)
+    child = Child("agent-0", ["sleep", "60"], tmp_path / "agent-0.log")
+    reports: list[tuple[int, str, bool]] = []
+    try:
+        runner = FaultRunner(
+            sc.faults,
+            sc.dt,
+            sc.n_steps,
+            [child],
+            {"agent-0": child.argv},
+            tmp_path,
+            tmp_path / "pids.json",
+            report=lambda n, edge, skipped: reports.append((n, edge, skipped)),
+        )
+        runner.tick(30)  # the stops, then the kill
+        child.proc.wait(timeout=10)  # gone before the first stop's end comes
+        runner.tick(sc.n_steps)
+    finally:
+        child.signal(9)
+    assert reports == [
+        (0, "begin", False),  # stopped
+        (1, "begin", True),  # stopped already
+        (1, "end", True),  # not its stop
+        (2, "begin", False),  # killed
+        (0, "end", True),  # nothing left to resume
+    ]

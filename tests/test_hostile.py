@@ -397,6 +397,22 @@ def test_a_start_with_a_string_wall0_kills_no_one(tmp_path, undisturbed):
     assert [a.drops["bad_start"] for a in agents] == [1, 1, 1, 1]
 
 
+def test_a_start_of_a_step_beyond_the_run_kills_no_leader(tmp_path, undisturbed):
+    """A lockstep leader answers the step of a start at once (a restarted one
+    missed its clock): a forged start of step 2^62, the run's own settings and
+    token (it travels in clear), put its state's t beyond the wire's bound,
+    and its encode killed the leader."""
+    sc = _scenario()
+
+    def forge(world, evil):
+        params = {**world._start_params, "run_token": TOKEN}
+        evil.publish(KEYS.control(), encode(Control(command="start", params=params, step=2**62)))
+
+    _, _, leader = _lockstep(sc, tmp_path, _once(20, forge))  # its poll raised, before
+    assert np.array_equal(load_record(tmp_path)[0].pose, undisturbed)
+    assert leader.published == sc.n_steps  # each step's state once, and no other
+
+
 def test_a_stop_without_the_run_token_halts_no_agent(tmp_path, undisturbed):
     sc = _scenario()
     forge = _once(20, lambda w, evil: evil.publish(KEYS.control(), encode(Control(command="stop"))))

@@ -448,3 +448,14 @@ def test_over_time_keeps_each_bin_s_percentiles_of_its_samples() -> None:
         "count": [100, 2],
     }
     assert OverTime(1.0).series() == {"t_s": [], "p50": [], "p99": [], "max": [], "count": []}
+
+
+def test_the_text_cell_lists_the_figures_not_the_loss_tables() -> None:
+    """metrics.json's lost_per_link is a table of every link (hundreds on a
+    lossy run): as a line of the text cell it ran off the figure."""
+    from zenform.outputs.report import build_figure
+
+    sc = parse_scenario(small_raw(n=3, duration=0.2, dt=0.02))
+    metrics = {"collisions": 0, "lost_per_link": {f"pose:{i}->0": i for i in range(300)}}
+    text = build_figure(simulate(sc), sc, metrics).axes[11].texts[0].get_text()
+    assert "collisions" in text and "lost_per_link" not in text and "pose:" not in text

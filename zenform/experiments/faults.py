@@ -45,23 +45,31 @@ def step_of(t: float, dt: float) -> int:
     return max(0, math.ceil(t / dt - 1e-9))
 
 
-def process_schedule(faults: tuple[Fault, ...], dt: float) -> list[tuple[int, int, Fault, str]]:
+def process_schedule(
+    faults: tuple[Fault, ...], dt: float, n_steps: int
+) -> list[tuple[int, int, Fault, str]]:
     """(step, index in `faults`, fault, "begin" or "end") of every process fault
-    edge, in the order to carry them out; "end" is a stopped agent's resumption."""
+    edge of a run of n_steps, in the order to carry them out; "end" is a stopped
+    agent's resumption. A fault that begins at or after the last step never
+    happens (Scenario's late_faults warns of it); a stop that would end after
+    it ends with the run, so the agent resumes and sends its summary."""
     out = []
     for n, f in enumerate(faults):
-        if f.kind not in PROCESS_KINDS:
+        begin = step_of(f.at, dt)
+        if f.kind not in PROCESS_KINDS or begin >= n_steps:
             continue
-        out.append((step_of(f.at, dt), n, f, "begin"))
+        out.append((begin, n, f, "begin"))
         if f.kind == "stop_agent":
-            out.append((step_of(f.at + f.duration, dt), n, f, "end"))
+            out.append((min(step_of(f.at + f.duration, dt), n_steps), n, f, "end"))
     return sorted(out, key=lambda e: (e[0], e[1], e[3] == "end"))
 
 
-def process_edges(faults: tuple[Fault, ...], k: int, dt: float) -> list[tuple[int, Fault, str]]:
+def process_edges(
+    faults: tuple[Fault, ...], k: int, dt: float, n_steps: int
+) -> list[tuple[int, Fault, str]]:
     """(index in `faults`, fault, edge) of the process fault edges to carry out
     at step k (process_schedule)."""
-    return [(n, f, edge) for step, n, f, edge in process_schedule(faults, dt) if step == k]
+    return [(n, f, e) for step, n, f, e in process_schedule(faults, dt, n_steps) if step == k]
 
 
 def fault_report(index: int, edge: str, skipped: bool = False) -> Control:

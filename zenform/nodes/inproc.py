@@ -91,7 +91,8 @@ class _Cast:
             return
         while self.step_done < self.world.step:
             self.step_done += 1
-            for n, f, edge in process_edges(self.sc.faults, self.step_done, self.sc.dt):
+            edges = process_edges(self.sc.faults, self.step_done, self.sc.dt, self.sc.n_steps)
+            for n, f, edge in edges:
                 # reported either way: a lockstep worldsim holds the step until then
                 done = self._do(f.kind, f.robot, edge)
                 msg = encode(fault_report(n, edge, skipped=not done))

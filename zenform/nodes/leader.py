@@ -105,9 +105,11 @@ class LeaderNode:
                     return
                 (self.settings, self.wall0), self.started = start, True
                 self.step = max(self.step, msg.step)
-                if self.settings.mode == "lockstep":
+                if self.settings.mode == "lockstep" and 0 <= msg.step <= self.sc.n_steps:
                     # a leader restarted mid-run missed its step's clock: worldsim
-                    # would wait a step timeout for its state (at the start: step 0's)
+                    # would wait a step timeout for its state (at the start: step
+                    # 0's). A step of the run only: a forged one of 2^62 put t
+                    # beyond the wire's bound, and its encode killed the leader
                     self._answer(msg.step)
                 if self.settings.mode == "realtime":  # its clock drives the publications
                     self.offset = measure(self.bus, self.keys, self.inbox.clock, drops=self.drops)

@@ -277,25 +277,36 @@ def _draw_band(
     if isinstance(tr, str) and tr == SHARED and shared is not None:
         tr = shared  # the parent's loop wrote it where this process sees it
     report.add_trajectory(tr, only=only)
-    # While the parent computes the metrics: paint every panel they do not
-    # change. What they bring (the text cell, the latency rows, the suptitle)
-    # is painted over it after, in the order of one pass: those axes come last
-    # among the figure's and the suptitle after every axes (tests/test_drawing.py)
+    late = paint_ahead(report, only)  # while the parent computes the metrics
+    metrics, latency = receive(rfd)
+    report.add_metrics(metrics, latency, only=only)
+    paint_rest(report, only, late)
+    rgba = np.asarray(report.fig.canvas.buffer_rgba())
+    # deflated here, beside the other bands: the parent only joins the pieces
+    send(wfd, ("ok", rgba.shape, band_image(rgba), report.fig.dpi, SOFTWARE))
+
+
+def paint_ahead(report: Any, only: frozenset[int]) -> list[int]:
+    """Paint the band's panels the metrics do not change (they are computed
+    meanwhile); returns the axes left for paint_rest. What the metrics bring,
+    the text cell, the latency rows and the suptitle, is painted over it after
+    in the order of one pass: those axes come last among the figure's, and the
+    suptitle after every axes (tests/test_drawing.py: the same pixels)."""
     late = sorted(only & AFTER_METRICS)
     for i in late:
         report.axes[i].set_visible(False)
     report.fig.canvas.draw()
-    metrics, latency = receive(rfd)
-    report.add_metrics(metrics, latency, only=only)
+    return late
+
+
+def paint_rest(report: Any, only: frozenset[int], late: Sequence[int]) -> None:
+    """After add_metrics: paint the axes paint_ahead left, then the suptitle."""
     report.show_only(only)
     for i in late:
         report.fig.draw_artist(report.axes[i])
     suptitle = report.fig._suptitle  # None until add_metrics(…, only ∋ 0)
     if suptitle is not None and suptitle.get_visible():
         report.fig.draw_artist(suptitle)
-    rgba = np.asarray(report.fig.canvas.buffer_rgba())
-    # deflated here, beside the other bands: the parent only joins the pieces
-    send(wfd, ("ok", rgba.shape, band_image(rgba), report.fig.dpi, SOFTWARE))
 
 
 def _serve(

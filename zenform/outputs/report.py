@@ -438,8 +438,10 @@ def _panel_info(ax: Axes, sc: Scenario, k: int, metrics: Mapping[str, Any] | Non
         lines.append("limited: " + ", ".join(limits))
     if metrics:
         lines += ["", "metrics:"]
-        width = max(len(str(k)) for k in metrics)
-        lines += [f"  {k:<{width}}  {_fmt(v)}" for k, v in metrics.items()]
+        # the figures only: a table (lost_per_link) is no line of the list
+        flat = {k: v for k, v in metrics.items() if not isinstance(v, Mapping)}
+        width = max((len(str(k)) for k in flat), default=0)
+        lines += [f"  {k:<{width}}  {_fmt(v)}" for k, v in flat.items()]
     ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=9,
             transform=ax.transAxes,
             bbox={"boxstyle": "round", "fc": "0.96", "ec": "0.7"})  # fmt: skip

@@ -24,7 +24,7 @@ from zenform.config.settings import RunSettings
 from zenform.experiments.faults import (
     REPORT,
     pose_feed_cut,
-    process_edges,
+    process_schedule,
     read_fault_report,
     robots_mask,
 )
@@ -124,6 +124,11 @@ class WorldNode:
         # the launcher sees the run's time only through status (0.2 s apart)
         self.hold_faults = executor and settings.mode == "lockstep"
         self._reported: set[tuple[int, str]] = set()  # (fault index, edge) reported
+        # (fault index, edge) → its step: a report is taken once, and only from its step on
+        self._edge_step = {
+            (n, e): k for k, n, _, e in process_schedule(sc.faults, sc.dt, sc.n_steps)
+        }
+        self._given_up: set[int] = set()  # steps whose reports did not come in time
         self.physics = Physics(sc.poses, sc.dt, sc.control.v_max, sc.control.w_max)
         self._clamping: set[int] = set()  # robots whose last command was clamped
         # commands and leader states lost: from step gaps in lockstep, seq gaps in realtime
@@ -423,6 +428,12 @@ class WorldNode:
         except ValueError:
             self.drops.count("fault_report")
             return
+        # once, and not before its step: a replayed or early report (the token
+        # travels in clear) would record a fault again, or where it was not
+        step = self._edge_step.get((index, edge))
+        if step is None or step > self.step or (index, edge) in self._reported:
+            self.drops.count("fault_report")
+            return
         self._reported.add((index, edge))
         if skipped:  # reached, with nothing to carry it out on: nothing happened
             return
@@ -459,33 +470,32 @@ class WorldNode:
 
     def _unreported(self, k: int) -> list[str]:
         """The process faults of step k whose executor has not reported them."""
-        if not self.hold_faults:
+        if not self.hold_faults or k in self._given_up:
             return []
-        edges = process_edges(self.faults, k, self.sc.dt)
-        return [f"{f.describe()} ({e})" for n, f, e in edges if (n, e) not in self._reported]
+        edges = sorted(edge for edge, step in self._edge_step.items() if step == k)
+        return [
+            f"{self.faults[n].describe()} ({e})" for n, e in edges if (n, e) not in self._reported
+        ]
 
     def _lockstep_advance(self, now: float) -> None:
         k = self.step
         unreported = self._unreported(k)
-        if unreported:
-            if now - self.step_since < self.settings.step_timeout:
-                # the executor acts on the status's time: it must see this step's
-                if self.status.due(now):
-                    self._publish_status()
-                return
-            self.step_timeouts += 1
-            self._event(k * self.sc.dt, "step_timeout", robots=[], leader=False, faults=unreported)
-            self._reported.update((n, e) for n, _, e in process_edges(self.faults, k, self.sc.dt))
         live = self.expected & self.alive
         pending = [i for i in live if self.arrived_cmd[i] < k and i not in self.late]
         leader_pending = self.leader_alive and self.leader_step < k and not self.leader_late
-        if pending or leader_pending:
+        if unreported or pending or leader_pending:
             if now - self.step_since < self.settings.step_timeout:
+                # the executor acts on the status's step: it must see this one
+                if unreported and self.status.due(now):
+                    self._publish_status()
                 return
+            # one step timeout for the step, whoever it waited for
             self.step_timeouts += 1
-            self._event(
-                k * self.sc.dt, "step_timeout", robots=sorted(pending), leader=leader_pending
-            )
+            waited: dict[str, Any] = {"robots": sorted(pending), "leader": leader_pending}
+            if unreported:
+                waited["faults"] = unreported
+                self._given_up.add(k)
+            self._event(k * self.sc.dt, "step_timeout", **waited)
             self.late.update(pending)
             self.leader_late = self.leader_late or leader_pending
             for i in pending:  # what they did not send from here is no loss
@@ -646,7 +656,7 @@ class WorldNode:
             a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
             lost_total += (a["lost"] or {}).get("total", 0)
         lat["lost_total"] = lost_total
-        # every receiver's, summed per kind, and every link with a loss, the worst first
+        # every receiver's, summed per kind, and every link with a loss
         per_kind: dict[str, int] = dict(self.gaps.per_kind())
         links = dict(self.gaps.per_link("world"))
         for a in lat["agents"].values():
@@ -654,9 +664,7 @@ class WorldNode:
                 per_kind[kind] = per_kind.get(kind, 0) + n
             links.update((a["lost"] or {}).get("per_link") or {})
         lat["lost_per_kind"] = dict(sorted(per_kind.items()))
-        lat["lost_per_link"] = dict(
-            sorted(((k, n) for k, n in links.items() if n > 0), key=lambda kv: (-kv[1], kv[0]))
-        )
+        lat["lost_per_link"] = {k: n for k, n in sorted(links.items()) if n > 0}
         return lat
 
     def _finish(self, now: float) -> None:
