@@ -48,7 +48,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="a program of yours carries out the scenario's process faults and reports "
         "them (docs/wire.md, Control); without it a worldsim no launcher started "
-        "refuses them: nobody would carry them out",
+        "refuses them: nobody would carry them out. Give it --run-token too: "
+        "reports without the token are then dropped, else anyone's are taken",
     )
 
 
