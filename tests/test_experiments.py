@@ -470,3 +470,17 @@ def test_the_launcher_resumes_no_process_it_did_not_stop(tmp_path):
         (2, "begin", False),  # killed
         (0, "end", True),  # nothing left to resume
     ]
+
+
+def test_in_memory_a_fault_on_a_robot_not_run_is_skipped_as_by_the_launcher(tmp_path):
+    """With --robots leaving robot 2 out, a restart_agent of it started an agent
+    the run never had (the launcher skips it: "not run here")."""
+    raw = small_raw(n=3, duration=1.0, dt=0.02)
+    raw["faults"] = [{"at": 0.2, "kind": "restart_agent", "robot": 2}]
+    sc = parse_scenario(raw)
+    settings = RunSettings(mode="lockstep", start_timeout=1.0)
+    world = run_inproc(sc, settings, tmp_path, robots=[0, 1])
+    assert world.done and _fault_events(tmp_path) == []
+    tr, _ = load_record(tmp_path)
+    assert np.all(tr.v[:, 2] == 0.0) and np.any(tr.v[:, 0] != 0.0)
+    assert world.step_timeouts == 0

@@ -51,6 +51,7 @@ class _Cast:
         self.world = world
         self.leader: LeaderNode | None = self._leader()
         self.agents: dict[int, AgentNode] = {i: self._agent(i) for i in robots}
+        self.ids = frozenset(robots)  # the robots run here: a fault on another is not ours
         self.paused: set[int] = set()  # robots whose agent is stopped
         self.last: LeaderNode = self.leader  # for the hook: the newest leader, even dead
         self.reporter = hub.client()  # the executor's own session, as the launcher's
@@ -111,6 +112,8 @@ class _Cast:
                 self._born(self.leader, now)
             return old is not None or kind == "restart_leader"
         assert robot is not None
+        if robot not in self.ids:  # left out of the run (--robots): as the launcher does
+            return False
         agent = self.agents.get(robot)
         if kind == "stop_agent":
             if edge == "begin":
