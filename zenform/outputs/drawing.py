@@ -71,9 +71,6 @@ from zenform.outputs.png import (
 # cell and 105 distance lines).
 BANDS = {4: ((0, 1), (2, 3)), 6: ((0, 1), (2, 3, 4, 5))}
 
-# The Report axes that add_metrics draws into: the text cell and the latency rows
-AFTER_METRICS = frozenset(range(11, 18))
-
 _LEN = struct.Struct("<Q")
 # How long the parent waits on a worker's pipe before drawing the report itself
 # (a band takes under a second on the paper's report; a stopped or wedged
@@ -292,7 +289,7 @@ def paint_ahead(report: Any, only: frozenset[int]) -> list[int]:
     the text cell, the latency rows and the suptitle, is painted over it after
     in the order of one pass: those axes come last among the figure's, and the
     suptitle after every axes (tests/test_drawing.py: the same pixels)."""
-    late = sorted(only & AFTER_METRICS)
+    late = sorted(only & report.METRICS_AXES)
     for i in late:
         report.axes[i].set_visible(False)
     report.fig.canvas.draw()

@@ -590,6 +590,9 @@ class Report:
     n: robots (the scenario's by default); rows: LATENCY_ROWS for the latency rows.
     """
 
+    # the axes add_metrics draws into: the text cell and the latency rows
+    METRICS_AXES = frozenset(range(11, 3 * LATENCY_ROWS))
+
     def __init__(self, sc: Scenario, *, n: int | None = None, rows: int = 4) -> None:
         self.sc = sc
         self.n = sc.n_robots if n is None else n

@@ -1106,7 +1106,9 @@ class GapCounter:
 
     def per_link(self, receiver: str) -> dict[str, int]:
         """Lost messages per link, named as link_name names them."""
-        return {link_name(kind, j, receiver): n for (kind, j), n in self.lost.items()}
+        return {
+            link_name(kind, sender_name(kind, j), receiver): n for (kind, j), n in self.lost.items()
+        }
 
 
 def sender_name(kind: str, sender: int) -> str:
@@ -1116,10 +1118,10 @@ def sender_name(kind: str, sender: int) -> str:
     return "leader" if kind == "leader" else "world"
 
 
-def link_name(kind: str, sender: int, receiver: str) -> str:
-    """A link of latency.json and metrics.json: "pose:2->5", "odom:world->5",
-    "command:3->world", "leader:leader->world"."""
-    return f"{kind}:{sender_name(kind, sender)}->{receiver}"
+def link_name(kind: str, sender: str, receiver: str) -> str:
+    """A link of latency.json and metrics.json, between two sender_names:
+    "pose:2->5", "odom:world->5", "command:3->world", "leader:leader->world"."""
+    return f"{kind}:{sender}->{receiver}"
 
 
 class SeqGaps(GapCounter):

@@ -78,6 +78,13 @@ class OverTime:
 WORLD, RAW = "worldsim's", "raw"  # the clock an agent's wall-clock pose ages are on
 
 
+def _age_clock(summary: dict[str, Any]) -> str | None:
+    """The clock of an agent's wall-clock pose ages; None without its summary."""
+    if not summary:
+        return None
+    return WORLD if summary.get("clock_measured") is True else RAW
+
+
 class Latency:
     """Sense→act histograms, over all robots and per robot, and over time."""
 
@@ -116,12 +123,13 @@ class Latency:
         ):
             age = values.get(key)
             if isinstance(age, int | float) and not isinstance(age, bool):
-                hist.add(1e-3 * float(age))
-                over.add(now_t, 1e-3 * float(age))
+                seconds = 1e-3 * float(age)
+                hist.add(seconds)
+                over.add(now_t, seconds)
                 if mine:
-                    per_robot[robot].add(1e-3 * float(age))
+                    per_robot[robot].add(seconds)
         sent = values.get("poses_sent")
-        if isinstance(sent, int) and not isinstance(sent, bool) and 0 <= robot < self.n:
+        if isinstance(sent, int) and not isinstance(sent, bool) and mine:
             self.poses_sent[robot].append((t, sent))
 
     def pose_series(self, summaries: dict[int, dict[str, Any]], t_end: float) -> list[Any]:
@@ -157,7 +165,7 @@ class Latency:
                     **{q: s.get(f"pose_age_ms_{q}") for q in ("p50", "p99", "max")},
                     # on worldsim's clock only if this agent measured its offset;
                     # an outside agent's summary may not say: its ages are raw
-                    "clock": (RAW if s.get("clock_measured") is not True else WORLD) if s else None,
+                    "clock": _age_clock(s),
                 },
                 "pose_age_sim_ms": {
                     q: s.get(f"pose_age_sim_ms_{q}") for q in ("p50", "p99", "max")

@@ -60,6 +60,7 @@ from zenform.transport.wire import (
     fitted,
     from_future,
     future_window,
+    link_name,
     safe_decode,
     token_ok,
     with_token,
@@ -641,28 +642,29 @@ class WorldNode:
         lat["command_bounds"] = {"v_max": b.v_max, "w_max": b.w_max}
         lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
         # lockstep counts step gaps, realtime the senders' seq gaps (SeqGaps)
+        world_links = self.gaps.per_link("world")
         lat["worldsim_lost"] = {
             "total": self.gaps.total(),
             "per_kind": self.gaps.per_kind(),
-            "per_link": self.gaps.per_link("world"),
+            "per_link": world_links,
         }
+        # every receiver's, summed: in all, per kind, and every link with a loss
         lost_total = self.gaps.total()
+        per_kind: dict[str, int] = dict(self.gaps.per_kind())
+        links = dict(world_links)
         for i, a in lat["agents"].items():
             s = self.summaries.get(int(i), {})
-            a["lost"] = agent_losses(i, s)  # no summary, or an outside agent's: None
+            a["lost"] = lost = agent_losses(i, s)  # no summary, or an outside agent's: None
             a["drops"] = {k[len("drop_") :]: v for k, v in s.items() if k.startswith("drop_")}
             # poses per second of simulation, over the run (docs/reckoning.md)
             sent, span = a.get("poses_sent"), self.step * self.sc.dt
             a["poses_per_s"] = sent / span if isinstance(sent, int) and span > 0 else None
-            lost_total += (a["lost"] or {}).get("total", 0)
+            if lost is not None:
+                lost_total += lost["total"]
+                for kind, n in lost["per_kind"].items():
+                    per_kind[kind] = per_kind.get(kind, 0) + n
+                links.update(lost["per_link"])
         lat["lost_total"] = lost_total
-        # every receiver's, summed per kind, and every link with a loss
-        per_kind: dict[str, int] = dict(self.gaps.per_kind())
-        links = dict(self.gaps.per_link("world"))
-        for a in lat["agents"].values():
-            for kind, n in ((a["lost"] or {}).get("per_kind") or {}).items():
-                per_kind[kind] = per_kind.get(kind, 0) + n
-            links.update((a["lost"] or {}).get("per_link") or {})
         lat["lost_per_kind"] = dict(sorted(per_kind.items()))
         lat["lost_per_link"] = {k: n for k, n in sorted(links.items()) if n > 0}
         return lat
@@ -726,7 +728,7 @@ def agent_losses(robot: str, summary: Mapping[str, Any]) -> dict[str, Any] | Non
     for key, n in sorted(lost.items()):
         kind, _, sender = key.partition("_from_")
         if sender:
-            out["per_link"][f"{kind}:{sender}->{robot}"] = n
+            out["per_link"][link_name(kind, sender, robot)] = n
         else:
             out["per_kind"][kind] = n
     return out
