@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from zenform.config.args import add_scenario_args
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import load_scenario
 from zenform.console import console, metrics_table, progress_bar, warn_all
+
+if TYPE_CHECKING:
+    from zenform.outputs.drawing import ReportWorkers
 
 
 def add_simulate_args(p: argparse.ArgumentParser) -> None:
@@ -34,23 +38,35 @@ def add_simulate_args(p: argparse.ArgumentParser) -> None:
 
 
 def simulate(ns: argparse.Namespace) -> int:
+    from zenform.outputs.drawing import ReportWorkers
+
+    # forked first of all: the lead imports matplotlib on the other core while
+    # this process reads the scenario, then builds the report's frame while the
+    # loop runs (zenform/outputs/drawing.py)
+    workers = None if ns.no_report else ReportWorkers.start()
+    try:
+        return _simulate(ns, workers)
+    finally:
+        if workers is not None:
+            workers.close()  # a refused scenario, a failed or interrupted run: no worker left
+
+
+def _simulate(ns: argparse.Namespace, workers: ReportWorkers | None) -> int:
     import numpy as np
 
     from zenform.law.simulate import reference_sensing, samples
     from zenform.law.simulate import simulate as run
-    from zenform.outputs.drawing import ReportWorkers
     from zenform.outputs.provenance import write_provenance
     from zenform.outputs.results import Background, prepare_out, write_results
 
     sc = load_scenario(ns.scenario, ns.overrides)
+    # the loop writes its samples where the workers read them (ReportWorkers.shared)
+    k = samples(sc, ns.log_every) if ns.log_every >= 1 else 0
+    if workers is not None:
+        workers.begin(sc, samples=k)
     # before the run: its results only, never an earlier run's
     prepare_out(ns.out, ns.force, scenario=ns.scenario)
     warn_all(sc.warnings)
-    # forked before any thread (the progress bar's) starts: they build the
-    # report's frame on the other core while the loop runs (zenform/outputs/drawing.py)
-    # the loop writes its samples where they read them (ReportWorkers.shared)
-    k = samples(sc, ns.log_every) if ns.log_every >= 1 else 0
-    workers = None if ns.no_report else ReportWorkers.start(sc, samples=k)
     # beside the loop (after the fork: the workers start no thread's copy): its
     # git calls take 10-30 ms (zenform/outputs/provenance.py)
     command = ["zenform", *getattr(ns, "argv", sys.argv[1:])]

@@ -134,6 +134,65 @@ def test_failed_workers_fall_back_to_the_same_report_and_say_so(tmp_path, mode, 
     assert drawn == one_process_png(scenario, tmp_path / "one.png")
 
 
+def zenform_command(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """`zenform …` in a fresh interpreter (whose workers are not refused), its
+    output in files: its end is the command's own, not that of the last
+    process holding its output open (a worker would)."""
+    code = "import sys; from launch.cli import main; sys.exit(main(sys.argv[1:]))"
+    with open(tmp_path / "stdout", "w+") as out, open(tmp_path / "stderr", "w+") as err:
+        proc = subprocess.run(
+            [sys.executable, "-c", code, *args], stdout=out, stderr=err, cwd=ROOT, timeout=120
+        )
+    return subprocess.CompletedProcess(
+        proc.args,
+        proc.returncode,
+        (tmp_path / "stdout").read_text(),
+        (tmp_path / "stderr").read_text(),
+    )
+
+
+def left_behind(token: str) -> list[int]:
+    """Processes whose command line holds `token`: a forked worker keeps its parent's."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and token in (entry / "cmdline").read_text():
+                pids.append(int(entry.name))
+        except OSError:  # gone meanwhile
+            continue
+    return pids
+
+
+def test_the_command_forks_its_workers_before_it_reads_the_scenario(tmp_path):
+    # the workers are forked before the scenario is read and told it after
+    # (ReportWorkers.begin): the command's report is still the one-process file
+    scenario = tiny_scenario(tmp_path)
+    out = tmp_path / "run"
+    proc = zenform_command(tmp_path, "simulate", str(scenario), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "one process" not in proc.stdout + proc.stderr  # the workers drew it
+    assert (out / "report.png").read_bytes() == one_process_png(scenario, tmp_path / "one.png")
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds processes in /proc")
+@pytest.mark.parametrize("refused", ["scenario", "out"])
+def test_a_command_refused_before_its_run_leaves_no_worker(tmp_path, refused):
+    # its workers were forked first of all, and wait for a scenario that never comes
+    scenario = tiny_scenario(tmp_path)
+    out = tmp_path / "stale-run"
+    if refused == "scenario":
+        scenario.write_text(scenario.read_text().replace("dt = 0.02", 'dt = "fast"'))
+        expected = 'scenario.dt = "fast"'
+    else:
+        out.mkdir()
+        (out / "metrics.json").write_text("{}")
+        expected = "--force"
+    proc = zenform_command(tmp_path, "simulate", str(scenario), "--out", str(out))
+    assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr  # no worker's either
+    assert left_behind(str(out)) == []  # when the command has ended
+
+
 # A fresh interpreter: workers started for the scenario at argv[1], each CPU
 # set they keep to while the loop runs (the lead's, and its copy's once it has
 # forked it) and once the trajectory is taken, then the report at argv[2].

@@ -2,9 +2,10 @@
 
 `zenform simulate` spent as long drawing its report as simulating
 (docs/performance.md): matplotlib's import, the figure's frame, then one draw
-of twelve panels whose cost is their ticks and text. One worker forked before the loop
-imports matplotlib and builds the scenario's part of the figure (`Report(sc)`)
-on the other core while the loop runs, then forks one copy of itself per
+of twelve panels whose cost is their ticks and text. One worker, forked first of
+all, imports matplotlib on the other core while the parent reads the scenario,
+builds the scenario's part of the figure (`Report(sc)`) once it is told it
+(`ReportWorkers.begin`) while the loop runs, then forks one copy of itself per
 further band of rows (the frame is built once), and each lays its band's frame
 out once, unpainted, so that its text is measured by the time the data comes.
 The workers run WORKER_NICE below the parent and, until the loop ends, off one
@@ -20,8 +21,9 @@ deflates the chunks of report.png's stream that its painted rows fill
 white margins, the rows where one band ends and the next begins) and joins
 the pieces into the file.
 Given the number of samples, the workers share the run's trajectory with the
-parent (`ReportWorkers.shared`, memory mapped before the fork, which the loop
-writes into): after the loop they are told so, and no byte of it is piped.
+parent (`ReportWorkers.shared`, a file both map: made before the fork, sized by
+`begin`; the loop writes into it): after the loop they are told so, and no byte
+of it is piped.
 
 Where the bands' ink does not meet (no artist of one band reaches into the
 pixel rows of another) the joined image is the one-pass image pixel for pixel,
@@ -128,7 +130,11 @@ def _write_all(fd: int, data: bytes | memoryview, deadline: float | None) -> Non
     view = memoryview(data).cast("B")
     while view:
         _ready(fd, select.POLLOUT, deadline)
-        view = view[os.write(fd, view) :]
+        try:
+            view = view[os.write(fd, view) :]
+        except BlockingIOError:  # a non-blocking pipe with less room than the data
+            if deadline is None:
+                select.select([], [fd], [])
 
 
 def _read_exactly(fd: int, n: int, deadline: float | None) -> bytearray:
@@ -262,9 +268,6 @@ def _draw_band(
     # data comes (matplotlib caches text layouts), a sixth of a band's drawing.
     report.show_only(only)
     report.fig.draw_without_rendering()
-    # the frame's objects outlive the band: the collections its data's artists
-    # set off need not walk them again (a worker's heap is the parent's too)
-    gc.freeze()
     tr = receive(rfd)
     # the loop is over: every CPU the parent may use (ReportWorkers.take has
     # set it already where Linux's /proc lists the lead's copies)
@@ -306,34 +309,55 @@ def paint_rest(report: Any, only: frozenset[int], late: Sequence[int]) -> None:
         report.fig.draw_artist(suptitle)
 
 
+def _shared_trajectory(memory: int, sc: Scenario, samples: int) -> Trajectory | None:
+    """The trajectory of `samples` samples the parent's loop writes into `memory`
+    (a file both map: ReportWorkers.begin sizes it first); None for none."""
+    if samples <= 0:
+        return None
+    n = sc.n_robots
+    return Trajectory.in_buffer(samples, n, mmap.mmap(memory, Trajectory.nbytes(samples, n)))
+
+
 def _serve(
-    sc: Scenario,
     rows: int,
     pipes: Sequence[tuple[int, int]],
-    shared: Trajectory | None,
+    memory: int,
     cpus: frozenset[int] | None = None,
 ) -> NoReturn:
-    """The lead worker: the frame once, then a forked copy per further band;
-    each draws its band (pipes[i]: its input and output fds), on `cpus` once
-    the trajectory has come."""
+    """The lead worker: matplotlib imported, then the scenario awaited (on the
+    first band's pipe: (scenario, samples) from ReportWorkers.begin, or None),
+    the frame built once, then a forked copy per further band; each draws its
+    band (pipes[i]: its input and output fds), on `cpus` once the trajectory
+    has come. `memory`: the file the parent's loop writes its samples into."""
     status, mine, kids = 1, 0, []
+    # no cyclic collection in a worker: it lives for one report, whose cycles
+    # (figure, axes, transforms) hold a megabyte or so in all, while the ~250
+    # collections the figure's objects set off cost 5 % of its frame's CPU
+    # (docs/performance.md, "the report's frame, lighter")
+    gc.disable()
     try:
+        # imported while the parent reads the scenario (ReportWorkers.fork)
         from zenform.outputs.report import Report
 
-        # no text is measured or drawn before the copies fork: the fonts
-        # FreeType opens would be shared with them (see ReportWorkers.start)
-        report = Report(sc, rows=rows)
-        for i in range(1, len(pipes)):
-            pid = os.fork()
-            if pid == 0:
-                mine, kids = i, []
-                break
-            kids.append(pid)
-        for j, fds in enumerate(pipes):
-            if j != mine:  # only its own pipe stays open: EOF reaches the others
-                for fd in fds:
-                    os.close(fd)
-        _draw_band(report, BANDS[rows][mine], *pipes[mine], shared, cpus)
+        begun = receive(pipes[0][0])
+        if begun is not None:  # None: the run stopped before it began (a refused scenario)
+            sc, samples = begun
+            shared = _shared_trajectory(memory, sc, samples)
+            os.close(memory)  # the mapping stays
+            # no text is measured or drawn before the copies fork: the fonts
+            # FreeType opens would be shared with them (see ReportWorkers.start)
+            report = Report(sc, rows=rows)
+            for i in range(1, len(pipes)):
+                pid = os.fork()
+                if pid == 0:
+                    mine, kids = i, []
+                    break
+                kids.append(pid)
+            for j, fds in enumerate(pipes):
+                if j != mine:  # only its own pipe stays open: EOF reaches the others
+                    for fd in fds:
+                        os.close(fd)
+            _draw_band(report, BANDS[rows][mine], *pipes[mine], shared, cpus)
         status = 0
     except BaseException as exc:  # told to the parent, which draws the report itself
         with contextlib.suppress(BaseException):  # else the parent has gone: none to tell
@@ -348,31 +372,40 @@ def _serve(
         os._exit(status)  # never the parent's atexit handlers, buffers or finalizers
 
 
-class ReportWorkers:
-    """Workers drawing one report of `sc` in bands (`BANDS[rows]`), one process
-    group led by the worker the parent forked.
+def _memory_file() -> int:
+    """An empty file to share a trajectory through, by descriptor (a forked
+    worker inherits it; ReportWorkers.begin sizes it once the scenario is
+    read): Linux's memfd, else an unlinked temporary file."""
+    if hasattr(os, "memfd_create"):
+        return os.memfd_create("zenform-trajectory")
+    import tempfile
 
-    Start them before the run (`start`), hand them the trajectory as soon as it
-    exists (`take`) and the metrics (`finish`), then `draw(path)` writes
-    report.png. `close()` reaps them, killing what
-    does not exit by itself: no worker outlives it. The parent waits at most
-    PATIENCE s on a worker before drawing the report itself.
+    fd, name = tempfile.mkstemp(prefix="zenform-trajectory-")
+    os.unlink(name)
+    return fd
+
+
+class ReportWorkers:
+    """Workers drawing one report in bands (`BANDS[rows]`), one process group
+    led by the worker the parent forked.
+
+    Fork them first of all (`start()`: the lead imports matplotlib while the
+    parent reads the scenario), tell them the scenario (`begin`) and, before the
+    run, hand them the trajectory as soon as it exists (`take`) and the metrics
+    (`finish`), then `draw(path)` writes report.png. `close()` reaps them,
+    killing what does not exit by itself: no worker outlives it. The parent
+    waits at most PATIENCE s on a worker before drawing the report itself.
     """
 
-    def __init__(
-        self, sc: Scenario, rows: int = 4, patience: float = PATIENCE, samples: int = 0
-    ) -> None:
-        self.sc = sc
+    def __init__(self, rows: int = 4, patience: float = PATIENCE) -> None:
+        self.sc: Scenario | None = None
         self.rows = rows
         self.patience = patience
-        # `samples` > 0: the run's trajectory in memory the workers share (an
-        # anonymous shared mapping made before they fork); the loop writes into
-        # it (simulate's `out`), and `take` then sends them none of its bytes
+        # the run's trajectory in memory the workers share, where `begin` asks
+        # for it; the loop writes into it (simulate's `out`), and `take` then
+        # sends them none of its bytes
         self.shared: Trajectory | None = None
-        if samples > 0:
-            n = sc.n_robots
-            buffer = mmap.mmap(-1, Trajectory.nbytes(samples, n))
-            self.shared = Trajectory.in_buffer(samples, n, buffer)
+        self._memory: int | None = None  # the file behind `shared`, until begin
         self._pid: int | None = None
         self._fds: list[tuple[int, int]] = []  # per band: to it, from it
         self._taken: Trajectory | None = None
@@ -385,11 +418,17 @@ class ReportWorkers:
         sys.stderr.flush()
         theirs: list[tuple[int, int]] = []
         try:
+            self._memory = _memory_file()
             for _ in BANDS[rows]:
                 to_r, to_w = os.pipe()
                 from_r, from_w = os.pipe()
                 theirs.append((to_r, from_w))
                 self._fds.append((to_w, from_r))
+                # a blocking write waits for all its bytes to fit, deadline or
+                # not: a worker that stops reading (stopped, or still importing
+                # while the scenario and a piped trajectory fill its pipe) must
+                # cost the parent no more than its patience
+                os.set_blocking(to_w, False)
             pid = os.fork()
             if pid == 0:  # the lead worker: whatever happens, it never returns from here
                 try:
@@ -403,7 +442,7 @@ class ReportWorkers:
                     for fds in self._fds:
                         for fd in fds:
                             os.close(fd)
-                    _serve(sc, rows, theirs, self.shared, None if cpus is None else cpus[0])
+                    _serve(rows, theirs, self._memory, None if cpus is None else cpus[0])
                 finally:
                     os._exit(1)
             self._pid = pid
@@ -423,10 +462,14 @@ class ReportWorkers:
 
     @classmethod
     def start(
-        cls, sc: Scenario, rows: int = 4, patience: float = PATIENCE, samples: int = 0
+        cls,
+        sc: Scenario | None = None,
+        rows: int = 4,
+        patience: float = PATIENCE,
+        samples: int = 0,
     ) -> ReportWorkers | None:
-        """Workers for this scenario's report, or None where they cannot help;
-        samples > 0: with `shared`, a trajectory of that many samples to run into."""
+        """Workers for a report, or None where they cannot help; with `sc`,
+        begun at once (`begin(sc, samples)`)."""
         if not hasattr(os, "fork") or (os.cpu_count() or 1) < 2:
             return None  # one core: a worker would only take turns with the loop
         if "matplotlib" in sys.modules:
@@ -434,10 +477,32 @@ class ReportWorkers:
             # through file offsets the forked workers would share: glyphs read
             # amiss, seen as FT_Load_Glyph errors); it also gains no import
             return None
-        return cls(sc, rows, patience, samples)
+        workers = cls(rows, patience)
+        if sc is not None:
+            workers.begin(sc, samples)
+        return workers
+
+    def begin(self, sc: Scenario, samples: int = 0) -> None:
+        """The report is of `sc`: the lead builds its frame now. samples > 0:
+        with `shared`, a trajectory of that many samples to run into."""
+        if self.sc is not None or self._memory is None:
+            raise ValueError("begin() was called already, or the workers are closed")
+        self.sc = sc
+        try:
+            if samples > 0:  # sized before the lead is told: it maps the same bytes
+                os.ftruncate(self._memory, Trajectory.nbytes(samples, sc.n_robots))
+                self.shared = _shared_trajectory(self._memory, sc, samples)
+            send(self._fds[0][0], (sc, samples), time.monotonic() + self.patience)
+        except (OSError, WorkerError) as exc:  # a dead or wedged worker: draw() falls back
+            self._failed = exc
+        finally:
+            os.close(self._memory)
+            self._memory = None
 
     def take(self, tr: Trajectory) -> None:
         """Hand every band's worker the trajectory (they draw its panels meanwhile)."""
+        if self.sc is None:
+            raise ValueError("begin(sc) first")
         if self._taken is not None:
             raise ValueError("take() was called already")
         self._taken = tr
@@ -460,8 +525,8 @@ class ReportWorkers:
 
     def finish(self, metrics: Mapping[str, Any] | None, latency: Mapping[str, Any] | None) -> None:
         """Hand every worker the metrics (and a run's latency.json): they draw now."""
-        tr = self._taken
-        if tr is None:
+        tr, sc = self._taken, self.sc
+        if tr is None or sc is None:
             raise ValueError("take(tr) first")
         self._finished = (metrics, latency)
         try:
@@ -471,8 +536,8 @@ class ReportWorkers:
                 rows = LATENCY_ROWS
             else:
                 rows = 4
-            if rows != self.rows or tr.pose.shape[0] == 0 or tr.pose.shape[1] != self.sc.n_robots:
-                raise WorkerError(f"started for {self.rows} rows of {self.sc.n_robots} robots")
+            if rows != self.rows or tr.pose.shape[0] == 0 or tr.pose.shape[1] != sc.n_robots:
+                raise WorkerError(f"started for {self.rows} rows of {sc.n_robots} robots")
             deadline = time.monotonic() + self.patience
             for to_w, _ in self._fds:
                 send(to_w, (metrics, latency), deadline)
@@ -481,8 +546,8 @@ class ReportWorkers:
 
     def draw(self, path: str | Path, warn: Callable[[str], None] = print) -> Path:
         """report.png at `path` from the workers' bands, or drawn here if they failed."""
-        tr, finished = self._taken, self._finished
-        if tr is None or finished is None:
+        tr, finished, sc = self._taken, self._finished, self.sc
+        if tr is None or finished is None or sc is None:
             raise ValueError("take(tr) and finish(metrics, latency) first")
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -503,7 +568,7 @@ class ReportWorkers:
 
             self.close()  # no copy left drawing on the other core meanwhile
             warn(f"report: drawn in one process (the workers': {exc})")
-            return write_report(tr, self.sc, path, *finished)
+            return write_report(tr, sc, path, *finished)
         finally:
             self.close()
         return write_atomic(path, png_from_pieces(shape[1], shape[0], 3, pieces, dpi, software))
@@ -516,6 +581,10 @@ class ReportWorkers:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._fds = []
+        if self._memory is not None:  # never begun
+            with contextlib.suppress(OSError):
+                os.close(self._memory)
+            self._memory = None
         if self._pid is None:
             return
         pid, self._pid = self._pid, None

@@ -619,11 +619,10 @@ class Report:
                 loc="best",
                 fontsize=7,
             )
-        ylabels = (
-            "$x_d - x$ [m]",
-            "$y_d - y$ [m]",
-            r"$\theta_d - \theta$ [rad], wrapped to (−π, π]",
-        )
+        # plain text, not mathtext ($x_d$): matplotlib builds its math parser on
+        # first use, 0.035 s of CPU in a report worker's frame, a third of its
+        # band's layout (docs/performance.md, "the report's frame, lighter")
+        ylabels = ("x_d − x [m]", "y_d − y [m]", "θ_d − θ [rad], wrapped to (−π, π]")
         for j, ylabel in enumerate(ylabels):
             ax = axes[4 + j]
             _time_axes(ax, PANEL_TITLES[4 + j], ylabel)
