@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from zenform.config.args import add_scenario_args
+from zenform.config.args import add_scenario_args, positive_int
 from zenform.config.errors import ScenarioError, fmt
 from zenform.config.scenario import load_scenario
 from zenform.console import console, metrics_table, progress_bar, warn_all
@@ -26,7 +26,7 @@ def add_simulate_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--log-every",
-        type=int,
+        type=positive_int,
         default=1,
         help="record every k-th step (the metrics are then those of the samples kept)",
     )
@@ -60,12 +60,11 @@ def _simulate(ns: argparse.Namespace, workers: ReportWorkers | None) -> int:
     from zenform.outputs.results import Background, prepare_out, write_results
 
     sc = load_scenario(ns.scenario, ns.overrides)
-    # the loop writes its samples where the workers read them (ReportWorkers.shared)
-    k = samples(sc, ns.log_every) if ns.log_every >= 1 else 0
-    if workers is not None:
-        workers.begin(sc, samples=k)
     # before the run: its results only, never an earlier run's
     prepare_out(ns.out, ns.force, scenario=ns.scenario)
+    if workers is not None:
+        # the loop writes its samples where they read them (ReportWorkers.shared)
+        workers.begin(sc, samples=samples(sc, ns.log_every))
     warn_all(sc.warnings)
     # beside the loop (after the fork: the workers start no thread's copy): its
     # git calls take 10-30 ms (zenform/outputs/provenance.py)

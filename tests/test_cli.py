@@ -65,6 +65,18 @@ def test_bad_scenario_is_a_clear_error_not_a_traceback(tmp_path, capsys):
     assert "scenario.dt = -1" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("value", ["0", "-2", "two"])
+def test_a_log_step_below_one_is_refused_before_the_out_folder_is_touched(tmp_path, value, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")  # an earlier run's: --force would clear it
+    f = _write(tmp_path, small_raw())
+    with pytest.raises(SystemExit):
+        main(["simulate", str(f), "--out", str(out), "--force", "--log-every", value])
+    assert f'"{value}": expected an integer >= 1' in capsys.readouterr().err
+    assert (out / "metrics.json").read_text() == "{}"
+
+
 def test_parser_knows_the_subcommands():
     p = build_parser()
     ns = p.parse_args(["simulate", "x.toml", "--log-every", "5"])

@@ -163,14 +163,52 @@ def left_behind(token: str) -> list[int]:
     return pids
 
 
+# A fresh interpreter: `zenform` with argv[1:], which says as it loads the
+# scenario how many children it has and whether it has imported matplotlib.
+SPY = textwrap.dedent(
+    """
+    import json, os, sys
+    import launch.offline as offline
+    from launch.cli import main
+
+    seen = {}
+    load = offline.load_scenario
+
+    def spy(*args, **kwargs):
+        pid = os.getpid()
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            seen["children"] = len(f.read().split())
+        seen["matplotlib"] = "matplotlib" in sys.modules
+        return load(*args, **kwargs)
+
+    offline.load_scenario = spy
+    rc = main(sys.argv[1:])
+    print(json.dumps(seen))
+    sys.exit(rc)
+    """
+)
+
+
+@pytest.mark.skipif(
+    not Path(f"/proc/{os.getpid()}/task/{os.getpid()}/children").exists(),
+    reason="counts the command's children in /proc (CONFIG_PROC_CHILDREN)",
+)
 def test_the_command_forks_its_workers_before_it_reads_the_scenario(tmp_path):
-    # the workers are forked before the scenario is read and told it after
-    # (ReportWorkers.begin): the command's report is still the one-process file
+    # forked before the scenario is read, told it after (ReportWorkers.begin):
+    # the report is still the one-process file, drawn by the workers
     scenario = tiny_scenario(tmp_path)
     out = tmp_path / "run"
-    proc = zenform_command(tmp_path, "simulate", str(scenario), "--out", str(out))
+    proc = subprocess.run(
+        [sys.executable, "-c", SPY, "simulate", str(scenario), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
-    assert "one process" not in proc.stdout + proc.stderr  # the workers drew it
+    seen = json.loads(proc.stdout.splitlines()[-1])
+    assert seen == {"children": 1, "matplotlib": False}  # the lead, and matplotlib is its
+    assert "one process" not in proc.stdout + proc.stderr
     assert (out / "report.png").read_bytes() == one_process_png(scenario, tmp_path / "one.png")
 
 
@@ -191,6 +229,117 @@ def test_a_command_refused_before_its_run_leaves_no_worker(tmp_path, refused):
     assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr  # no worker's either
     assert left_behind(str(out)) == []  # when the command has ended
+
+
+# A fresh interpreter, argv[1] the mode:
+# "stopped": workers whose lead is stopped at once are begun with a scenario
+#   larger than a pipe holds, then handed a piped trajectory larger than one:
+#   what failed where, and the sends made after the first failure;
+# "no-memfd": a system without memfd (the scenario through an unlinked
+#   temporary file): the trajectory is piped, not shared, and the report drawn
+#   by the workers into argv[3] from the scenario at argv[2];
+# "memfd-fails": memfd_create raises: no workers (the report in one process).
+HANDOVER = textwrap.dedent(
+    """
+    import errno, json, os, signal, sys
+    from pathlib import Path
+    import zenform.outputs.drawing as drawing
+    from zenform.law.simulate import Trajectory, samples, simulate
+    from zenform.outputs.metrics import compute_metrics
+
+    mode = sys.argv[1]
+    if mode == "stopped":
+        sys.path.insert(0, os.getcwd())
+        from tests.test_drawing import big_scenario
+        import pickle
+
+        sc = big_scenario()
+        sends = []
+        real_send = drawing.send
+        drawing.send = lambda *a, **k: (sends.append(1), real_send(*a, **k))[1]
+        workers = drawing.ReportWorkers.start(patience=1.0)
+        pid = workers._pid
+        os.killpg(pid, signal.SIGSTOP)
+        workers.begin(sc)
+        told = {"pickled": len(pickle.dumps(sc)), "begin": repr(workers._failed)}
+        workers.take(Trajectory.empty(10, sc.n_robots))
+        told["take"] = type(workers._failed).__name__
+        before = len(sends)
+        workers.finish({}, None)
+        told["sends after"] = len(sends) - before
+        workers.close()
+        try:
+            os.killpg(pid, 0)
+            told["left"] = True
+        except ProcessLookupError:
+            told["left"] = False
+    elif mode == "no-memfd":
+        del os.memfd_create
+        from zenform.config.scenario import load_scenario
+
+        sc = load_scenario(Path(sys.argv[2]))
+        workers = drawing.ReportWorkers.start(sc, samples=samples(sc))
+        tr = simulate(sc, out=workers.shared)
+        workers.take(tr)
+        workers.finish(compute_metrics(tr, sc), None)
+        warned = []
+        workers.draw(Path(sys.argv[3]), warn=warned.append)
+        told = {"shared": workers.shared is not None, "warned": warned}
+    else:
+        def refuse(*args):
+            raise OSError(errno.ENOSYS, "no memfd here")
+
+        os.memfd_create = refuse
+        told = {"workers": drawing.ReportWorkers.start() is not None}
+    print(json.dumps(told))
+    """
+)
+
+
+def big_scenario():
+    """A scenario whose pickle is larger than a pipe's 64 kB."""
+    obstacles = [[500.0 + 3.0 * i, 500.0] for i in range(1000)]
+    raw = small_raw(n=1000, duration=1.0, dt=0.1, obstacles=obstacles)
+    raw["robots"]["ring"]["radius"] = 200.0
+    raw["robots"]["random_poses"] = {
+        "x": [-400.0, -250.0],
+        "y": [-300.0, 300.0],
+        "min_spacing": 1.5,
+    }
+    return parse_scenario(raw)
+
+
+def handover(*args: str) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-c", HANDOVER, *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.splitlines()[-1])
+
+
+def test_a_stopped_worker_costs_the_parent_one_patience_and_is_killed():
+    told = handover("stopped")
+    assert told["pickled"] > 65536  # more than a pipe holds: it goes through the file
+    assert told["begin"] == "None"  # begun though the lead reads nothing
+    assert told["take"] == "WorkerError"  # the piped trajectory: given up after patience
+    assert told["sends after"] == 0  # and not waited on again
+    assert told["left"] is False
+
+
+def test_without_memfd_the_trajectory_is_piped_and_the_report_the_same(tmp_path):
+    scenario = tiny_scenario(tmp_path)
+    told = handover("no-memfd", str(scenario), str(tmp_path / "report.png"))
+    assert told == {"shared": False, "warned": []}
+    drawn = (tmp_path / "report.png").read_bytes()
+    assert drawn == one_process_png(scenario, tmp_path / "one.png")
+
+
+def test_no_memfd_to_be_had_is_no_workers():
+    assert handover("memfd-fails") == {"workers": False}
 
 
 # A fresh interpreter: workers started for the scenario at argv[1], each CPU

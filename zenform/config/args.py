@@ -38,3 +38,14 @@ def seconds(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f'"{text}": expected a finite number of seconds > 0')
     return v
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1, or an error quoting it."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f'"{text}": expected an integer >= 1')
+    return v

@@ -132,7 +132,7 @@ def _write_all(fd: int, data: bytes | memoryview, deadline: float | None) -> Non
         _ready(fd, select.POLLOUT, deadline)
         try:
             view = view[os.write(fd, view) :]
-        except BlockingIOError:  # a non-blocking pipe with less room than the data
+        except BlockingIOError:  # a non-blocking pipe with no room for any of it now
             if deadline is None:
                 select.select([], [fd], [])
 
@@ -309,13 +309,32 @@ def paint_rest(report: Any, only: frozenset[int], late: Sequence[int]) -> None:
         report.fig.draw_artist(suptitle)
 
 
-def _shared_trajectory(memory: int, sc: Scenario, samples: int) -> Trajectory | None:
+def _shared_trajectory(
+    memory: int, sc: Scenario, samples: int, access: int = mmap.ACCESS_WRITE
+) -> Trajectory | None:
     """The trajectory of `samples` samples the parent's loop writes into `memory`
-    (a file both map: ReportWorkers.begin sizes it first); None for none."""
+    (a memfd both map, the first bytes of the file ReportWorkers.begin wrote);
+    None for none. The workers map it read-only (`access`): what they do can
+    never change the trajectory the parent saves."""
     if samples <= 0:
         return None
     n = sc.n_robots
-    return Trajectory.in_buffer(samples, n, mmap.mmap(memory, Trajectory.nbytes(samples, n)))
+    buffer = mmap.mmap(memory, Trajectory.nbytes(samples, n), access=access)
+    return Trajectory.in_buffer(samples, n, buffer)
+
+
+def _read_scenario(memory: int, offset: int, length: int) -> Scenario:
+    """The scenario ReportWorkers.begin pickled into the file at `offset`."""
+    data = bytearray()
+    while len(data) < length:
+        got = os.pread(memory, length - len(data), offset + len(data))
+        if not got:
+            raise WorkerError(f"the scenario's {length} bytes end after {len(data)}")
+        data += got
+    sc = pickle.loads(data)
+    if not isinstance(sc, Scenario):
+        raise WorkerError(f"expected a scenario, got {type(sc).__name__}")
+    return sc
 
 
 def _serve(
@@ -325,10 +344,11 @@ def _serve(
     cpus: frozenset[int] | None = None,
 ) -> NoReturn:
     """The lead worker: matplotlib imported, then the scenario awaited (on the
-    first band's pipe: (scenario, samples) from ReportWorkers.begin, or None),
-    the frame built once, then a forked copy per further band; each draws its
-    band (pipes[i]: its input and output fds), on `cpus` once the trajectory
-    has come. `memory`: the file the parent's loop writes its samples into."""
+    first band's pipe: where ReportWorkers.begin wrote it into `memory`, or
+    EOF if it never will), the frame built once, then a forked copy per
+    further band; each draws its band (pipes[i]: its input and output fds), on
+    `cpus` once the trajectory has come. `memory`: also the file the parent's
+    loop writes its samples into, where they are shared."""
     status, mine, kids = 1, 0, []
     # no cyclic collection in a worker: it lives for one report, whose cycles
     # (figure, axes, transforms) hold a megabyte or so in all, while the ~250
@@ -336,14 +356,18 @@ def _serve(
     # (docs/performance.md, "the report's frame, lighter")
     gc.disable()
     try:
-        # imported while the parent reads the scenario (ReportWorkers.fork)
+        # imported while the parent reads the scenario (ReportWorkers.start)
         from zenform.outputs.report import Report
 
-        begun = receive(pipes[0][0])
-        if begun is not None:  # None: the run stopped before it began (a refused scenario)
-            sc, samples = begun
-            shared = _shared_trajectory(memory, sc, samples)
-            os.close(memory)  # the mapping stays
+        try:
+            samples, offset, length = receive(pipes[0][0])
+            begun = True
+        except WorkerError:  # closed unbegun: the run stopped first (a refused scenario)
+            begun = False
+        if begun:
+            sc = _read_scenario(memory, offset, length)
+            shared = _shared_trajectory(memory, sc, samples, mmap.ACCESS_READ)
+            os.close(memory)  # (mmap keeps a duplicate of its own while it lives)
             # no text is measured or drawn before the copies fork: the fonts
             # FreeType opens would be shared with them (see ReportWorkers.start)
             report = Report(sc, rows=rows)
@@ -372,17 +396,19 @@ def _serve(
         os._exit(status)  # never the parent's atexit handlers, buffers or finalizers
 
 
-def _memory_file() -> int:
-    """An empty file to share a trajectory through, by descriptor (a forked
-    worker inherits it; ReportWorkers.begin sizes it once the scenario is
-    read): Linux's memfd, else an unlinked temporary file."""
+def _memory_file() -> tuple[int, bool]:
+    """An empty file to hand the workers the scenario through, by descriptor (a
+    forked worker inherits it; ReportWorkers.begin writes it once it is read),
+    and whether it may hold the shared trajectory too: Linux's memfd (memory),
+    else an unlinked temporary file, written only (a mapping of a file on a
+    full disk would kill the loop with SIGBUS: the trajectory is piped there)."""
     if hasattr(os, "memfd_create"):
-        return os.memfd_create("zenform-trajectory")
+        return os.memfd_create("zenform-report"), True
     import tempfile
 
-    fd, name = tempfile.mkstemp(prefix="zenform-trajectory-")
+    fd, name = tempfile.mkstemp(prefix="zenform-report-")
     os.unlink(name)
-    return fd
+    return fd, False
 
 
 class ReportWorkers:
@@ -390,11 +416,12 @@ class ReportWorkers:
     led by the worker the parent forked.
 
     Fork them first of all (`start()`: the lead imports matplotlib while the
-    parent reads the scenario), tell them the scenario (`begin`) and, before the
-    run, hand them the trajectory as soon as it exists (`take`) and the metrics
-    (`finish`), then `draw(path)` writes report.png. `close()` reaps them,
-    killing what does not exit by itself: no worker outlives it. The parent
-    waits at most PATIENCE s on a worker before drawing the report itself.
+    parent reads the scenario), tell them the scenario before the run
+    (`begin`), hand them the trajectory as soon as it exists (`take`) and the
+    metrics (`finish`), then `draw(path)` writes report.png. `close()` reaps
+    them, killing what does not exit by itself: no worker outlives it. The
+    parent waits at most PATIENCE s at a hand-over before drawing the report
+    itself, and once it has given up on them, at none after.
     """
 
     def __init__(self, rows: int = 4, patience: float = PATIENCE) -> None:
@@ -405,7 +432,9 @@ class ReportWorkers:
         # for it; the loop writes into it (simulate's `out`), and `take` then
         # sends them none of its bytes
         self.shared: Trajectory | None = None
-        self._memory: int | None = None  # the file behind `shared`, until begin
+        self._memory: int | None = None  # the scenario's file (and `shared`'s), until begin
+        self._sharable = False  # whether `shared` may live in it (_memory_file)
+        self._drawn = False  # every band came: the workers exit by themselves
         self._pid: int | None = None
         self._fds: list[tuple[int, int]] = []  # per band: to it, from it
         self._taken: Trajectory | None = None
@@ -418,7 +447,7 @@ class ReportWorkers:
         sys.stderr.flush()
         theirs: list[tuple[int, int]] = []
         try:
-            self._memory = _memory_file()
+            self._memory, self._sharable = _memory_file()
             for _ in BANDS[rows]:
                 to_r, to_w = os.pipe()
                 from_r, from_w = os.pipe()
@@ -477,26 +506,42 @@ class ReportWorkers:
             # through file offsets the forked workers would share: glyphs read
             # amiss, seen as FT_Load_Glyph errors); it also gains no import
             return None
-        workers = cls(rows, patience)
+        try:
+            workers = cls(rows, patience)
+        except OSError:  # no memfd, pipe or fork to be had (a sandbox, EMFILE): one process
+            return None
         if sc is not None:
             workers.begin(sc, samples)
         return workers
 
     def begin(self, sc: Scenario, samples: int = 0) -> None:
         """The report is of `sc`: the lead builds its frame now. samples > 0:
-        with `shared`, a trajectory of that many samples to run into."""
+        with `shared`, a trajectory of that many samples to run into (where
+        the file allows: else take() pipes the trajectory)."""
         if self.sc is not None or self._memory is None:
             raise ValueError("begin() was called already, or the workers are closed")
         self.sc = sc
+        memory = self._memory
         try:
-            if samples > 0:  # sized before the lead is told: it maps the same bytes
-                os.ftruncate(self._memory, Trajectory.nbytes(samples, sc.n_robots))
-                self.shared = _shared_trajectory(self._memory, sc, samples)
-            send(self._fds[0][0], (sc, samples), time.monotonic() + self.patience)
-        except (OSError, WorkerError) as exc:  # a dead or wedged worker: draw() falls back
-            self._failed = exc
+            # the scenario after the trajectory's bytes, in the file: a pipe
+            # holds 64 kB, which a large scenario exceeds, and the lead reads
+            # it only once matplotlib is imported (this process must not wait)
+            if not self._sharable:
+                samples = 0
+            offset = Trajectory.nbytes(samples, sc.n_robots) if samples > 0 else 0
+            data = pickle.dumps(sc, protocol=pickle.HIGHEST_PROTOCOL)
+            os.ftruncate(memory, offset + len(data))
+            view = memoryview(data)
+            while view:
+                view = view[os.pwrite(memory, view, offset + len(data) - len(view)) :]
+            self.shared = _shared_trajectory(memory, sc, samples)
+            send(self._fds[0][0], (samples, offset, len(data)), time.monotonic() + self.patience)
+        except Exception as exc:  # a dead worker, a full disk, a scenario that would not pickle
+            # draw() says it and draws in one process
+            failed = isinstance(exc, (OSError, WorkerError))
+            self._failed = exc if failed else WorkerError(f"{type(exc).__name__}: {exc}")
         finally:
-            os.close(self._memory)
+            os.close(memory)
             self._memory = None
 
     def take(self, tr: Trajectory) -> None:
@@ -506,6 +551,8 @@ class ReportWorkers:
         if self._taken is not None:
             raise ValueError("take() was called already")
         self._taken = tr
+        if self._failed is not None:  # given up on already: not waited for again
+            return
         if self._narrowed and self._pid is not None:
             # the loop is over: the lead, then the copies it has forked, on
             # every CPU this process may use now (`taskset -p` may have changed
@@ -529,6 +576,8 @@ class ReportWorkers:
         if tr is None or sc is None:
             raise ValueError("take(tr) first")
         self._finished = (metrics, latency)
+        if self._failed is not None:  # given up on already: not waited for again
+            return
         try:
             if latency:  # a distributed run's report (not simulate's: matplotlib is no cost then)
                 from zenform.outputs.report import LATENCY_ROWS
@@ -561,6 +610,7 @@ class ReportWorkers:
                 if reply[0] != "ok":
                     raise WorkerError(reply[1])
                 bands.append(reply[1:])
+            self._drawn = True
             shape, dpi, software = bands[0][0], bands[0][2], bands[0][3]
             pieces = join_bands(shape, [band for _, band, _, _ in bands])
         except (WorkerError, OSError, EOFError, pickle.UnpicklingError) as exc:
@@ -574,8 +624,10 @@ class ReportWorkers:
         return write_atomic(path, png_from_pieces(shape[1], shape[0], 3, pieces, dpi, software))
 
     def close(self, grace: float = 2.0) -> None:
-        """Reap the workers: they exit by themselves once their pipes close (the
-        lead after reaping its copies); whatever is left after `grace` s is killed."""
+        """Reap the workers. Once every band has come they exit by themselves
+        (the lead after reaping its copies), given `grace` s; before that,
+        nothing they would still do is wanted (a refused or failed run, an
+        interrupt, a fallback to one process), and they are killed at once."""
         for fds in self._fds:
             for fd in fds:
                 with contextlib.suppress(OSError):
@@ -588,17 +640,24 @@ class ReportWorkers:
         if self._pid is None:
             return
         pid, self._pid = self._pid, None
-        end = time.monotonic() + grace
+        end = time.monotonic() + (grace if self._drawn else 0.0)
+        status: int | None = None
         try:
-            while os.waitpid(pid, os.WNOHANG) == (0, 0):
-                if time.monotonic() > end:
+            while True:
+                got, code = os.waitpid(pid, os.WNOHANG)
+                if got:
+                    status = code
+                    break
+                if time.monotonic() >= end:
                     break
                 time.sleep(0.005)
-            else:
-                return  # it exited by itself and is reaped
         except ChildProcessError:
             return  # reaped already
+        if status is not None and not os.WIFSIGNALED(status):
+            return  # it exited by itself, having reaped its copies
+        # still running, or killed (its copies then left): the whole group
         with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(pid, signal.SIGKILL)  # a worker that would not stop
-        with contextlib.suppress(ChildProcessError):
-            os.waitpid(pid, 0)
+            os.killpg(pid, signal.SIGKILL)
+        if status is None:
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
