@@ -86,18 +86,23 @@ def tiny_scenario(tmp_path: Path) -> Path:
     return path
 
 
-def run_child(scenario: Path, out: Path, mode: str) -> dict:
-    import json
-
+def fresh(code: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """`code` run in a fresh interpreter (whose workers are not refused) with
+    argv[1:] = args; it must succeed."""
     proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(scenario), str(out), mode],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=ROOT, timeout=120
     )
     assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def told_by(proc: subprocess.CompletedProcess[str]) -> dict:
+    """What a fresh interpreter printed last, as JSON."""
     return json.loads(proc.stdout.splitlines()[-1])
+
+
+def run_child(scenario: Path, out: Path, mode: str) -> dict:
+    return told_by(fresh(CHILD, str(scenario), str(out), mode))
 
 
 def one_process_png(scenario: Path, out: Path) -> bytes:
@@ -198,15 +203,8 @@ def test_the_command_forks_its_workers_before_it_reads_the_scenario(tmp_path):
     # the report is still the one-process file, drawn by the workers
     scenario = tiny_scenario(tmp_path)
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "-c", SPY, "simulate", str(scenario), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr
-    seen = json.loads(proc.stdout.splitlines()[-1])
+    proc = fresh(SPY, "simulate", str(scenario), "--out", str(out))
+    seen = told_by(proc)
     assert seen == {"children": 1, "matplotlib": False}  # the lead, and matplotlib is its
     assert "one process" not in proc.stdout + proc.stderr
     assert (out / "report.png").read_bytes() == one_process_png(scenario, tmp_path / "one.png")
@@ -310,15 +308,7 @@ def big_scenario():
 
 
 def handover(*args: str) -> dict:
-    proc = subprocess.run(
-        [sys.executable, "-c", HANDOVER, *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.splitlines()[-1])
+    return told_by(fresh(HANDOVER, *args))
 
 
 def test_a_stopped_worker_costs_the_parent_one_patience_and_is_killed():
@@ -382,17 +372,9 @@ AFFINITY = textwrap.dedent(
 )
 def test_workers_keep_off_one_cpu_until_the_loop_ends(tmp_path):
     scenario = tiny_scenario(tmp_path)
-    proc = subprocess.run(
-        [sys.executable, "-c", AFFINITY, str(scenario), str(tmp_path / "report.png")],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr
-    *warned, last = proc.stdout.splitlines()
-    assert warned == []  # drawn by the workers, not in one process
-    told = json.loads(last)
+    proc = fresh(AFFINITY, str(scenario), str(tmp_path / "report.png"))
+    assert proc.stdout.splitlines()[:-1] == []  # drawn by the workers, not in one process
+    told = told_by(proc)
     every = told["all"]
     assert told["loop"] == [every[1:], every[1:]]  # the lowest left to the loop
     assert told["after"] == [every, every]

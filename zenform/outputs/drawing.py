@@ -21,9 +21,9 @@ deflates the chunks of report.png's stream that its painted rows fill
 white margins, the rows where one band ends and the next begins) and joins
 the pieces into the file.
 Given the number of samples, the workers share the run's trajectory with the
-parent (`ReportWorkers.shared`, a file both map: made before the fork, sized by
-`begin`; the loop writes into it): after the loop they are told so, and no byte
-of it is piped.
+parent (`ReportWorkers.shared`, in a memfd made before the fork, which `begin`
+sizes and both map; the loop writes into it): after the loop they are told so,
+and no byte of it is piped. Where there is no memfd it is piped.
 
 Where the bands' ink does not meet (no artist of one band reaches into the
 pixel rows of another) the joined image is the one-pass image pixel for pixel,

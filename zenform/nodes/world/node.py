@@ -642,16 +642,15 @@ class WorldNode:
         lat["command_bounds"] = {"v_max": b.v_max, "w_max": b.w_max}
         lat["worldsim_ring_overflow"] = int(getattr(self.bus, "ring_overflow", 0))
         # lockstep counts step gaps, realtime the senders' seq gaps (SeqGaps)
-        world_links = self.gaps.per_link("world")
-        lat["worldsim_lost"] = {
+        mine = lat["worldsim_lost"] = {
             "total": self.gaps.total(),
             "per_kind": self.gaps.per_kind(),
-            "per_link": world_links,
+            "per_link": self.gaps.per_link("world"),
         }
         # every receiver's, summed: in all, per kind, and every link with a loss
-        lost_total = self.gaps.total()
-        per_kind: dict[str, int] = dict(self.gaps.per_kind())
-        links = dict(world_links)
+        lost_total: int = mine["total"]
+        per_kind: dict[str, int] = dict(mine["per_kind"])
+        links: dict[str, int] = dict(mine["per_link"])
         for i, a in lat["agents"].items():
             s = self.summaries.get(int(i), {})
             a["lost"] = lost = agent_losses(i, s)  # no summary, or an outside agent's: None
