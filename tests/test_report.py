@@ -11,7 +11,7 @@ from matplotlib.image import imread
 
 from zenform.config.scenario import Scenario, parse_scenario
 from zenform.law.simulate import Trajectory, simulate
-from zenform.outputs.metrics import compute_metrics
+from zenform.outputs.metrics import BLOCK, compute_metrics, robot_distances
 from zenform.outputs.report import (
     DPI,
     FIGSIZE,
@@ -19,6 +19,7 @@ from zenform.outputs.report import (
     MAX_POINTS,
     PANEL_TITLES,
     build_figure,
+    distance_envelope,
     envelope,
     unwrapped_headings,
     write_report,
@@ -224,6 +225,32 @@ def test_envelope_keeps_spikes_and_bounds_points():
     ts, ys = envelope(t[:100], y[:100])
     np.testing.assert_array_equal(ys, y[:100])
     np.testing.assert_array_equal(ts[:, 1], t[:100])
+
+
+@pytest.mark.parametrize("k", [3, MAX_POINTS, MAX_POINTS + 1, BLOCK + 7, 3 * BLOCK, 25000])
+def test_the_pair_distances_in_blocks_are_those_of_the_whole_run(k: int) -> None:
+    """Panel k's envelope and closest approach, a block of buckets at a time:
+    the whole run's, NaN poses, a tie across blocks and an all-NaN block included."""
+    rng = np.random.default_rng(k)
+    pose = np.cumsum(rng.normal(0.0, 0.05, (k, 6, 3)), axis=0) % 3.0
+    pose[k // 3, 2, 0] = np.nan
+    if k > 2 * BLOCK:
+        pose[BLOCK : BLOCK + BLOCK // 2] = np.nan
+        pose[k - 2, :2, :2] = pose[5, :2, :2]  # the first closest pair again, later
+        pose[5, 1, :2] = pose[5, 0, :2] + [1e-6, 0.0]
+        pose[k - 2, 1, :2] = pose[k - 2, 0, :2] + [1e-6, 0.0]
+    t = np.arange(k) * 0.01
+    d = robot_distances(pose)
+    tt, dd = envelope(t, d)
+    got = distance_envelope(t, pose)
+    np.testing.assert_array_equal(got.t, tt)
+    np.testing.assert_array_equal(got.d, dd)
+    assert got.pairs == d.shape[1] == 15
+    cols = d.T  # the first smallest in row-major order, as np.nanargmin gives it
+    kk, p = np.unravel_index(int(np.nanargmin(d)), d.shape)
+    assert got.closest == (kk, p, float(d[kk, p]))
+    assert k <= 2 * BLOCK or (kk, p) == (5, 0)
+    assert np.nanmin(cols) == got.closest[2]
 
 
 def test_unwrapped_headings_follow_the_reference():

@@ -17,12 +17,28 @@ from zenform.law.simulate import Trajectory
 
 SETTLE_TOL = 0.1  # m, the issue's "within 0.1 m of its reference"
 
+# Samples per block of the distance scans: a block's temporaries (a megabyte or
+# so for the paper's 105 pairs) are reused from block to block, where the
+# whole run's would be some 150 MB of fresh memory, which a new process pays
+# for page by page: 0.29 s of the paper's metrics in a fresh process, 0.08 s
+# in blocks (docs/performance.md, "the metrics in blocks").
+BLOCK = 1024
+
 
 def position_error(tr: Trajectory, sc: Scenario) -> FloatArray:
-    """(K, N) distance (m) of each robot to its *live* desired point x_l + d_i."""
-    live = tr.leader[:, None, :2] + sc.displacements[None]
-    d = live - tr.pose[..., :2]
-    return np.hypot(d[..., 0], d[..., 1])
+    """(K, N) distance (m) of each robot to its *live* desired point x_l + d_i.
+
+    A BLOCK of samples at a time, into one result (see BLOCK): the same values."""
+    k = tr.pose.shape[0]
+    err = np.empty(tr.pose.shape[:2])
+    d = np.empty((min(k, BLOCK), *tr.pose.shape[1:2], 2))
+    for a in range(0, k, BLOCK):
+        b = min(k, a + BLOCK)
+        part = d[: b - a]
+        np.add(tr.leader[a:b, None, :2], sc.displacements[None], out=part)
+        np.subtract(part, tr.pose[a:b, :, :2], out=part)
+        np.hypot(part[..., 0], part[..., 1], out=err[a:b])
+    return err
 
 
 def robot_distances(pose: FloatArray) -> FloatArray:
@@ -52,12 +68,57 @@ def obstacle_distances(pose: FloatArray, obstacles: FloatArray) -> FloatArray:
     return _norm(dx, dy)
 
 
-def _entries(inside: np.ndarray) -> int:
-    """Times a (K, P) boolean signal switches on (a signal on at k=0 counts once)."""
-    if inside.shape[0] == 0:
-        return 0
-    prev = np.vstack([np.zeros((1, *inside.shape[1:]), dtype=bool), inside[:-1]])
-    return int(np.count_nonzero(inside & ~prev))
+class _Entries:
+    """Times a (K, P) boolean signal switches on (a signal on at k=0 counts
+    once), fed a block of its rows at a time."""
+
+    def __init__(self, p: int) -> None:
+        self.count = 0
+        self._prev = np.zeros(p, dtype=bool)  # the row before the first: off
+
+    def add(self, inside: np.ndarray) -> None:
+        if not inside.shape[0]:
+            return
+        self.count += int(np.count_nonzero(inside[0] & ~self._prev))
+        self.count += int(np.count_nonzero(inside[1:] & ~inside[:-1]))
+        self._prev = inside[-1].copy()
+
+
+def _distance_scan(pose: FloatArray, sc: Scenario) -> tuple[int, int, float, float]:
+    """Collisions, body contacts (entries, as compute_metrics says) and the
+    least robot–robot and robot–obstacle distances (inf where there is no
+    such pair, NaN where a pose is) over the (K, N, 3) poses, a BLOCK of
+    samples at a time: the same counts and minima as over the whole run."""
+    n, m = sc.n_robots, sc.n_obstacles
+    iu, ju = np.triu_indices(n, 1)
+    # l < r_j for the pair seen from either robot: the larger radius decides
+    rr_collide = np.maximum(sc.radius[iu], sc.radius[ju])
+    rr_touch = sc.radius[iu] + sc.radius[ju]
+    ro_collide = np.broadcast_to(sc.obstacle_radius[None], (n, m)).reshape(-1)
+    ro_touch = (sc.obstacle_radius[None] + sc.radius[:, None]).reshape(-1)
+    counts = [_Entries(iu.size), _Entries(iu.size), _Entries(n * m), _Entries(n * m)]
+    least_rr: list[float] = [np.inf]
+    least_ro: list[float] = [np.inf]
+    for a in range(0, pose.shape[0], BLOCK):
+        block = pose[a : a + BLOCK]
+        if n > 1:
+            dist = robot_distances(block)
+            counts[0].add(dist < rr_collide)
+            counts[1].add(dist < rr_touch)
+            least_rr.append(dist.min())
+        if m:
+            lo = obstacle_distances(block, sc.obstacles).reshape(block.shape[0], -1)
+            counts[2].add(lo < ro_collide)
+            counts[3].add(lo < ro_touch)
+            least_ro.append(lo.min())
+    # np.min, not min(): a NaN distance (a run that blew up) is the minimum, as
+    # it is of the whole array
+    return (
+        counts[0].count + counts[2].count,
+        counts[1].count + counts[3].count,
+        float(np.min(least_rr)),
+        float(np.min(least_ro)),
+    )
 
 
 def _duration(t: FloatArray, dt: float, n_steps: int, log_every: int | None) -> float:
@@ -91,22 +152,8 @@ def compute_metrics(tr: Trajectory, sc: Scenario, log_every: int | None = None) 
     out["complete"] = bool(tr.t.size) and out["duration_s"] >= sc.n_steps * sc.dt
     collisions = contacts = 0
     min_rr = min_ro = float("inf")
-    if n > 1 and tr.t.size:
-        iu, ju = np.triu_indices(n, 1)
-        dist = robot_distances(tr.pose)
-        # l < r_j for the pair seen from either robot: the larger radius decides
-        collisions += _entries(dist < np.maximum(sc.radius[iu], sc.radius[ju]))
-        contacts += _entries(dist < sc.radius[iu] + sc.radius[ju])
-        min_rr = float(dist.min())
-    if sc.n_obstacles and tr.t.size:
-        lo = obstacle_distances(tr.pose, sc.obstacles)
-        collisions += _entries((lo < sc.obstacle_radius[None, None]).reshape(lo.shape[0], -1))
-        contacts += _entries(
-            (lo < sc.obstacle_radius[None, None] + sc.radius[None, :, None]).reshape(
-                lo.shape[0], -1
-            )
-        )
-        min_ro = float(lo.min())
+    if tr.t.size and (n > 1 or sc.n_obstacles):
+        collisions, contacts, min_rr, min_ro = _distance_scan(tr.pose, sc)
     out["collisions"] = collisions
     out["body_contacts"] = contacts
     out["min_robot_distance"] = min_rr if np.isfinite(min_rr) else None

@@ -17,7 +17,7 @@ import math
 from collections.abc import Container, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import matplotlib
 import numpy as np
@@ -31,7 +31,7 @@ from zenform.config.scenario import Scenario
 from zenform.law.kinematics import FloatArray, wrap_angle
 from zenform.law.simulate import Trajectory
 from zenform.outputs.canvas import Canvas
-from zenform.outputs.metrics import robot_distances
+from zenform.outputs.metrics import BLOCK, robot_distances
 from zenform.outputs.palette import robot_rgb
 from zenform.outputs.png import save_png
 
@@ -146,10 +146,20 @@ def envelope(
     """
     k = y.shape[0]
     y = y.reshape(k, -1)
-    p = y.shape[1]
     if k <= max_points:
-        return np.broadcast_to(t[:, None], (k, p)), y
-    b = math.ceil(k / max(1, max_points // 2))  # samples per bucket
+        return np.broadcast_to(t[:, None], (k, y.shape[1])), y
+    return _bucket_extremes(t, y, _bucket(k, max_points))
+
+
+def _bucket(k: int, max_points: int = MAX_POINTS) -> int:
+    """Samples per bucket of envelope's decimation of k > max_points samples."""
+    return math.ceil(k / max(1, max_points // 2))
+
+
+def _bucket_extremes(t: FloatArray, y: FloatArray, b: int) -> tuple[FloatArray, FloatArray]:
+    """envelope's (K,), (K, P) → (2 nb, P), buckets of b samples from the first
+    (the last one short of b where K is not a multiple of b: padded with NaN)."""
+    k, p = y.shape
     nb = math.ceil(k / b)
     pad = nb * b - k
     yp = np.concatenate([y, np.full((pad, p), np.nan)]) if pad else y
@@ -168,6 +178,54 @@ def envelope(
     base = (np.arange(nb) * b)[:, None]
     idx = np.stack([first + base, second + base], axis=1).reshape(2 * nb, p)
     return tp[idx], np.take_along_axis(yp, idx, axis=0)
+
+
+class PairDistances(NamedTuple):
+    """What panel k draws of the robot pairs' distances (distance_envelope)."""
+
+    t: FloatArray  # (L, P) envelope's times
+    d: FloatArray  # (L, P) envelope's values
+    pairs: int  # P
+    closest: tuple[int, int, float] | None  # _first_min's (k, p) and d[k, p]; None: no number
+
+
+def distance_envelope(
+    t: FloatArray, pose: FloatArray, max_points: int = MAX_POINTS
+) -> PairDistances:
+    """envelope(t, robot_distances(pose)) and the closest approach, computed a
+    block of whole buckets at a time: the same values, without the whole run's
+    distances (21 MB for the paper, and some 60 MB more of temporaries, which a
+    report worker pays for page by page: docs/performance.md, "the metrics in
+    blocks")."""
+    k = pose.shape[0]
+    if k <= max_points:  # nothing decimated: one block
+        d = robot_distances(pose)
+        tt, dd = envelope(t, d, max_points)
+        return PairDistances(tt, dd, d.shape[1], _closest(d, 0, None))
+    b = _bucket(k, max_points)
+    step = max(1, BLOCK // b) * b  # samples per block: whole buckets
+    ts, ds = [], []
+    closest: tuple[int, int, float] | None = None
+    for a in range(0, k, step):
+        d = robot_distances(pose[a : a + step])
+        tt, dd = _bucket_extremes(t[a : a + step], d, b)
+        ts.append(tt)
+        ds.append(dd)
+        closest = _closest(d, a, closest)
+    return PairDistances(np.concatenate(ts), np.concatenate(ds), ds[0].shape[1], closest)
+
+
+def _closest(
+    d: FloatArray, a: int, before: tuple[int, int, float] | None
+) -> tuple[int, int, float] | None:
+    """The closest approach so far, given the (K, P) distances from sample a on:
+    the first smallest in row-major order, NaN skipped (an earlier block's on a tie)."""
+    if np.isnan(d).all():
+        return before
+    k, p = _first_min(d)
+    if before is not None and not d[k, p] < before[2]:
+        return before
+    return a + k, p, float(d[k, p])
 
 
 def _unwrap(a: FloatArray) -> FloatArray:
@@ -371,8 +429,7 @@ def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
                 transform=ax.transAxes, fontsize=12, color="0.4")  # fmt: skip
         ax.set_xlim(float(np.nanmin(tr.t)), float(np.nanmax(tr.t)) + 1e-9)
     else:
-        d = robot_distances(tr.pose)
-        tt, dd = envelope(tr.t, d)
+        tt, dd, pairs, closest = distance_envelope(tr.t, tr.pose)
         finite = dd[np.isfinite(dd)]
         top = max(3.0 * big, 2.5 * 2.0 * r)  # the part near 2r stays readable
         clipped = bool(finite.size) and float(finite.max()) > top
@@ -385,12 +442,12 @@ def _panel_distances(ax: Axes, tr: Trajectory, sc: Scenario) -> None:
         seen = low <= top * 1.01
         seen[np.argmin(low)] = True
         ax.plot(tt[:, seen], dd[:, seen], lw=0.4, alpha=0.6, color="tab:blue")
-        ax.plot([], [], lw=0.4, color="tab:blue", label=f"{d.shape[1]} pairs{note}")
-        if finite.size:
+        ax.plot([], [], lw=0.4, color="tab:blue", label=f"{pairs} pairs{note}")
+        if finite.size and closest is not None:
             ax.set_ylim(0.0, top)
-            k, p = _first_min(d)
-            ax.plot([tr.t[k]], [d[k, p]], "v", color="crimson", ms=6, zorder=5,
-                    label=f"closest: {d[k, p]:.3f} m at t = {tr.t[k]:.2f} s")  # fmt: skip
+            k, _, least = closest
+            ax.plot([tr.t[k]], [least], "v", color="crimson", ms=6, zorder=5,
+                    label=f"closest: {least:.3f} m at t = {tr.t[k]:.2f} s")  # fmt: skip
     ax.axhline(2.0 * r, color="crimson", ls="--", lw=1.0, label=f"2r = {2.0 * r:g} m")
     ax.axhline(r, color="crimson", ls=":", lw=1.0, label=f"r = {r:g} m")
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
