@@ -290,12 +290,15 @@ def test_arc_step_is_integrate_unicycle_with_robots_that_do_not_turn():
         still = rng.random(n) < [0.0, 0.2, 1.0][case % 3]
         edge = STRAIGHT_EPS / dt * rng.choice([0.0, 1.0, 0.5, -1.0, 1.0 + 1e-6], n)
         w[still] = edge[still]
-        buf = pose.copy()
-        arc = ArcStep(buf, dt)
-        np.cos(buf[:, 2], out=arc.cos_th)  # as FreeStep leaves them
-        np.sin(buf[:, 2], out=arc.sin_th)
-        arc(v, w)
-        assert buf.tobytes() == integrate_unicycle(pose, v, w, dt).tobytes(), case
+        want = integrate_unicycle(pose, v, w, dt).tobytes()
+        vw = np.stack([v, w])  # the commands as FreeStep leaves them: rows of one array
+        for given in [(v, w), (vw[0], vw[1], vw)]:
+            buf = pose.copy()
+            arc = ArcStep(buf, dt)
+            np.cos(buf[:, 2], out=arc.cos_th)  # as FreeStep leaves them
+            np.sin(buf[:, 2], out=arc.sin_th)
+            arc(*given)
+            assert buf.tobytes() == want, (case, len(given))
 
 
 def test_free_step_equals_formation_step_and_declines_at_the_edge_of_range():
@@ -341,6 +344,6 @@ def test_free_step_equals_formation_step_and_declines_at_the_edge_of_range():
         assert not near
         taken += 1
         assert free.v.tobytes() == v.tobytes() and free.w.tobytes() == w.tobytes()
-        arc(free.v, free.w)
+        arc(free.v, free.w, free.vw if case % 2 else None)  # as the reference loop does
         assert buf.tobytes() == integrate_unicycle(pose, v, w, 0.01).tobytes()
     assert taken > 200 and declined > 100

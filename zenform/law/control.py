@@ -435,6 +435,8 @@ class FreeStep:
     def __call__(
         self, bodies: FloatArray, pairs: PairSet, live: FloatArray, v_l: float, w_l: float, t: float
     ) -> bool:
+        # every ufunc's out given by position: as a keyword it costs numpy some
+        # 90 ns more a call, 8 % of this step (docs/performance.md, "a cheaper loop")
         p = self.p
         if pairs is not self._pairs or bodies is not self._bodies:
             self._prepare(bodies, pairs)
@@ -448,59 +450,59 @@ class FreeStep:
             self.tests += 1
             d = self._d
             if self._xy3 is not None:
-                np.subtract(self._xy3, self._bodies3, out=d)
+                np.subtract(self._xy3, self._bodies3, d)
             else:
                 self._xy.take(pairs.pi, axis=0, out=d)
                 bodies.take(pairs.pj, axis=0, out=self._d_j)
-                np.subtract(d, self._d_j, out=d)
-            np.multiply(d, d, out=d)
-            np.add(self._d_x, self._d_y, out=self._l2)
-            np.greater(self._l2, self._far, out=self._beyond)
+                np.subtract(d, self._d_j, d)
+            np.multiply(d, d, d)
+            np.add(self._d_x, self._d_y, self._l2)
+            np.greater(self._l2, self._far, self._beyond)
             if count_nonzero(self._beyond) != self._beyond.size:
                 self._clear = 0.0
                 return False
             if dt is not None:  # the smallest gap beyond a threshold
-                np.sqrt(self._l2, out=self._l2)
-                np.subtract(self._l2, self._root_far, out=self._l2)
+                np.sqrt(self._l2, self._l2)
+                np.subtract(self._l2, self._root_far, self._l2)
                 self._clear = float(self._l2.min())
-        np.cos(self._th, out=self.cos)
-        np.sin(self._th, out=self.sin)
+        np.cos(self._th, self.cos)
+        np.sin(self._th, self.sin)
         # control_law with ref = live, ŵ = 0 (P − 0 is P), v_r = v_l, w_r = w_l
-        np.subtract(live, self._pose, out=self._D)
+        np.subtract(live, self._pose, self._D)
         # eqs 9/14/17: E = [c P_x + s P_y, c P_y − s P_x] (control_law's sums)
-        np.multiply(self._P, self._cos2, out=self._E)
-        np.multiply(self._P_rev, self._sin2, out=self._sP)
-        np.add(self._E_x, self._sP_x, out=self._E_x)
-        np.subtract(self._E_y, self._sP_y, out=self._E_y)
+        np.multiply(self._P, self._cos2, self._E)
+        np.multiply(self._P_rev, self._sin2, self._sP)
+        np.add(self._E_x, self._sP_x, self._E_x)
+        np.subtract(self._E_y, self._sP_y, self._E_y)
         e_th, v, w, tmp, vw = self._e_th, self.v, self.w, self._tmp, self.vw
-        np.subtract(self._pi, self._D_th, out=e_th)  # wrap_angle
-        np.mod(e_th, self._two_pi, out=e_th)
-        np.subtract(self._pi, e_th, out=e_th)
+        np.subtract(self._pi, self._D_th, e_th)  # wrap_angle
+        np.mod(e_th, self._two_pi, e_th)
+        np.subtract(self._pi, e_th, e_th)
         # eq 18: v = v_l + c2 E_x, ω = (w_l + φ tanh E_y) + c1 e_θ, in that order
         phi = excitation(t, p)
         gain = self._gain.get(phi)
         if gain is None:
             gain = self._gain[phi] = np.array([[p.c2], [phi]])
-        np.tanh(self._E_y, out=self._E_y)
-        np.multiply(gain, self._E_T, out=vw)
+        np.tanh(self._E_y, self._E_y)
+        np.multiply(gain, self._E_T, vw)
         self._ff[0, 0], self._ff[1, 0] = v_l, w_l
-        np.add(self._ff, vw, out=vw)
-        np.multiply(self._c1, e_th, out=tmp)
-        np.add(w, tmp, out=w)
-        np.abs(v, out=tmp)  # Assumption 3
-        np.less(tmp, self._v_t, out=self._slow)
+        np.add(self._ff, vw, vw)
+        np.multiply(self._c1, e_th, tmp)
+        np.add(w, tmp, w)
+        np.abs(v, tmp)  # Assumption 3
+        np.less(tmp, self._v_t, self._slow)
         if count_nonzero(self._slow):
             v[self._slow] = np.where(v[self._slow] < 0.0, -p.v_t, p.v_t)
         if math.isfinite(p.v_max):
-            np.clip(v, -p.v_max, p.v_max, out=v)
+            np.clip(v, -p.v_max, p.v_max, v)
         if math.isfinite(p.w_max):
-            np.clip(w, -p.w_max, p.w_max, out=w)
+            np.clip(w, -p.w_max, p.w_max, w)
         # the bases' bound: Σv² + Σω² within it leaves both as they are, and a clip
         # beyond it changes only what exceeds (formation_step's check, one call)
         sq = float(np.dot(self._flat, self._flat))
         if sq > min(V_BOUND, W_BOUND) ** 2:
-            np.clip(v, -V_BOUND, V_BOUND, out=v)
-            np.clip(w, -W_BOUND, W_BOUND, out=w)
+            np.clip(v, -V_BOUND, V_BOUND, v)
+            np.clip(w, -W_BOUND, W_BOUND, w)
         if dt is not None:  # two robots close by at most |v_i|·dt + |v_j|·dt
             self._clear -= 2.0 * math.sqrt(sq) * dt * (1.0 + 1e-9)
             self._next_t = t + dt

@@ -120,32 +120,40 @@ class ArcStep:
         self._a, self._b = np.empty((2, n)), np.empty((2, n))
         self.cos_th, self.sin_th = self._a[1], self._b[0]
         self._sin_th1, self._cos_th1 = self._a[0], self._b[1]
-        self._dth, self._th1, self._ratio = np.empty(n), np.empty(n), np.empty(n)
+        # rows [v·dt, ω·dt]: the arc's radius times ω·dt, and its angle
+        self._steps = np.empty((2, n))
+        self._ratio, self._dth, self._th1 = self._steps[0], self._steps[1], np.empty(n)
         self._abs, self._arc = np.empty(n), np.empty(n, dtype=bool)
+        # 0-d arrays: numpy converts a Python float operand on every call
         self._pi, self._two_pi = np.array(np.pi), np.array(2.0 * np.pi)
+        self._eps = np.array(STRAIGHT_EPS)
 
-    def __call__(self, v: FloatArray, w: FloatArray) -> None:
+    def __call__(self, v: FloatArray, w: FloatArray, vw: FloatArray | None = None) -> None:
+        """vw: where v and w are its rows, (2, n): both scaled in one call."""
         dth, th1, ratio, a, b = self._dth, self._th1, self._ratio, self._a, self._b
-        np.multiply(w, self.dt, out=dth)
-        np.abs(dth, out=self._abs)
-        np.greater(self._abs, STRAIGHT_EPS, out=self._arc)
-        np.add(self._th, dth, out=th1)
-        np.multiply(v, self.dt, out=ratio)  # v·dt/(ω·dt) = v/ω
+        if vw is None:
+            np.multiply(w, self.dt, dth)
+            np.multiply(v, self.dt, ratio)  # v·dt/(ω·dt) = v/ω
+        else:
+            np.multiply(vw, self.dt, self._steps)
+        np.abs(dth, self._abs)
+        np.greater(self._abs, self._eps, self._arc)
+        np.add(self._th, dth, th1)
         straight = None
         if count_nonzero(self._arc) != self._arc.size:
             straight = np.flatnonzero(~self._arc)
             vdt = ratio[straight]
             mid = self._th[straight] + 0.5 * dth[straight]
             dth[straight] = 1.0  # integrate_unicycle's np.where(arc, dth, 1.0)
-        np.divide(ratio, dth, out=ratio)
-        np.sin(th1, out=self._sin_th1)
-        np.cos(th1, out=self._cos_th1)
-        np.subtract(a, b, out=a)
-        np.multiply(ratio, a, out=a)
+        np.divide(ratio, dth, ratio)
+        np.sin(th1, self._sin_th1)
+        np.cos(th1, self._cos_th1)
+        np.subtract(a, b, a)
+        np.multiply(ratio, a, a)
         if straight is not None:
             a[0, straight] = vdt * np.cos(mid)
             a[1, straight] = vdt * np.sin(mid)
-        np.add(self._xy_T, a, out=self._xy_T)
-        np.subtract(self._pi, th1, out=th1)  # wrap_angle
-        np.mod(th1, self._two_pi, out=th1)
-        np.subtract(self._pi, th1, out=self._th)
+        np.add(self._xy_T, a, self._xy_T)
+        np.subtract(self._pi, th1, th1)  # wrap_angle
+        np.mod(th1, self._two_pi, th1)
+        np.subtract(self._pi, th1, self._th)

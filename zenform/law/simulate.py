@@ -314,7 +314,7 @@ def simulate(
             log_w[s] = w
             log_frozen[s] = state.frozen
         if fast:  # ArcStep needs FreeStep's sin θ, cos θ
-            arc(v, w)
+            arc(v, w, free.vw)
         else:
             pose[...] = integrate_unicycle(pose, v, w, sc.dt)
         if progress is not None and (k % report_every == 0 or k == k_total - 1):
