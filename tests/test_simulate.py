@@ -347,3 +347,26 @@ def test_free_step_equals_formation_step_and_declines_at_the_edge_of_range():
         arc(free.v, free.w, free.vw if case % 2 else None)  # as the reference loop does
         assert buf.tobytes() == integrate_unicycle(pose, v, w, 0.01).tobytes()
     assert taken > 200 and declined > 100
+
+
+def test_trajectory_npz_is_what_numpy_reads_and_deflated_only_where_it_pays(tmp_path):
+    """trajectory.npz written from the arrays' own bytes, a piece at a time:
+    np.load gives back every array (a strided view, an empty run and flags
+    included), and the noisy floats are stored while the references are deflated."""
+    import zipfile
+
+    sc = parse_scenario(small_raw(n=3, duration=30.0))
+    tr = simulate(sc)
+    every_other = Trajectory(**{f: getattr(tr, f)[::2] for f in Trajectory.FIELDS})
+    for i, run in enumerate([tr, every_other, Trajectory.empty(0, 3)]):
+        path = tmp_path / f"t{i}.npz"
+        run.save(path)
+        with np.load(path) as back:
+            assert sorted(back.files) == sorted(Trajectory.FIELDS)
+            for f in Trajectory.FIELDS:
+                a = getattr(run, f)
+                assert back[f].dtype == a.dtype and np.array_equal(back[f], a, equal_nan=True), f
+    with zipfile.ZipFile(tmp_path / "t0.npz") as zf:
+        kinds = {i.filename: i.compress_type for i in zf.infolist()}
+    assert kinds["pose.npy"] == kinds["v.npy"] == zipfile.ZIP_STORED
+    assert kinds["desired.npy"] == kinds["frozen.npy"] == zipfile.ZIP_DEFLATED

@@ -26,6 +26,9 @@ from zenform.law.reckoning import LawModel, ReferenceSensing
 
 Progress = Callable[[int, int], None]
 
+# bytes per write into trajectory.npz: deflated a piece at a time, never the whole array
+_CHUNK = 1 << 20
+
 
 @dataclass
 class Trajectory:
@@ -59,17 +62,25 @@ class Trajectory:
 
         with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
             for f in self.FIELDS:
-                buf = io.BytesIO()
-                np.lib.format.write_array(buf, np.asarray(getattr(self, f)), allow_pickle=False)
-                data = buf.getbuffer()
-                probe = bytes(data[:65536])
-                pays = len(zlib.compress(probe, 1)) < 0.7 * len(probe)
-                zf.writestr(
-                    f"{f}.npy",
-                    data,
-                    compress_type=zipfile.ZIP_DEFLATED if pays else zipfile.ZIP_STORED,
-                    compresslevel=1 if pays else None,
+                a = np.ascontiguousarray(getattr(self, f))
+                head = io.BytesIO()
+                np.lib.format.write_array_header_1_0(
+                    head, np.lib.format.header_data_from_array_1_0(a)
                 )
+                # the array's own bytes, not a copy: write_array into a buffer
+                # copied the run's 25 MB twice, into fresh memory (a tenth of
+                # the save's time: docs/performance.md, "trajectory.npz unbuffered")
+                data = memoryview(a.reshape(-1)).cast("B") if a.size else memoryview(b"")
+                probe = head.getvalue() + bytes(data[: max(0, 65536 - head.tell())])
+                pays = len(zlib.compress(probe, 1)) < 0.7 * len(probe)
+                # the archive's settings for the next entry it opens by name
+                zf.compression = zipfile.ZIP_DEFLATED if pays else zipfile.ZIP_STORED
+                zf.compresslevel = 1 if pays else None
+                size = head.tell() + data.nbytes
+                with zf.open(f"{f}.npy", "w", force_zip64=size > zipfile.ZIP64_LIMIT) as out:
+                    out.write(head.getvalue())
+                    for at in range(0, data.nbytes, _CHUNK):
+                        out.write(data[at : at + _CHUNK])
 
     @staticmethod
     def load(path: str | Path) -> Trajectory:
