@@ -9,7 +9,7 @@ OUT    ?= runs/demo
 # `make demo DEMO_SET=` runs the paper's unlimited law
 DEMO_SET ?= control.v_max=2.0
 
-.PHONY: help venv demo simulate test lint format bench clean
+.PHONY: help venv bytecode demo simulate test lint format bench clean
 
 help:
 	@echo "make demo      run the paper scenario and write $(OUT)"
@@ -25,15 +25,24 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# The project's own modules compiled ahead, as pip compiles a package it
+# installs (an editable install is not): where PYTHONDONTWRITEBYTECODE is set,
+# as on the project's CI machine, every start compiled them again, some 50 ms of
+# each command's start (docs/performance.md, "bytecode"). Only what changed
+# is compiled again.
+PACKAGES := zenform agent leader worldsim launch
+bytecode: $(STAMP)
+	$(BIN)/python -m compileall -q $(PACKAGES)
+
 # The paper's Section 5, distributed: one process per robot over Zenoh, in
 # realtime at 1x (about 4.5 minutes here), then the summary and where the
 # report and the rerun recording are (--force: each demo replaces the last one's folder).
-demo: $(STAMP)
+demo: bytecode
 	$(BIN)/zenform run scenarios/paper.toml --out $(OUT) --force --run-mode realtime --speed 1 \
 		$(if $(DEMO_SET),--set $(DEMO_SET))
 
 
-simulate: $(STAMP)
+simulate: bytecode
 	$(BIN)/zenform simulate scenarios/paper.toml --out runs/simulate --force
 
 lint: $(STAMP)
@@ -44,10 +53,10 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-test: lint
+test: lint bytecode
 	$(BIN)/python -m pytest
 
-bench: $(STAMP)
+bench: bytecode
 	$(BIN)/python bench/reference.py
 	$(BIN)/python bench/agent_load.py
 	$(BIN)/python bench/runtime.py

@@ -25,6 +25,10 @@ and Verlet side by side so their ratio is meaningful on a noisy machine.
 
 --against: the whole command only, alternately in this checkout and another,
 and the median of the paired differences with a bootstrap 95 % interval.
+
+Each tree's own packages are byte-compiled first (`make bytecode`'s
+compileall, `compile_tree`): the command as installed, where this machine's
+PYTHONDONTWRITEBYTECODE would otherwise have it compile them at every start.
 """
 
 from __future__ import annotations
@@ -88,6 +92,20 @@ def scaled_scenario(n: int, steps: int, seed: int = 1) -> Scenario:
         "obstacles": [{"position": p.tolist(), "radius": 0.3, "range": 1.2} for p in obs],
     }
     return parse_scenario(raw)
+
+
+def packages(tree: Path) -> list[str]:
+    """The project's top-level packages, as pyproject.toml lists them."""
+    import tomllib
+
+    find = tomllib.loads((tree / "pyproject.toml").read_text())["tool"]["setuptools"]
+    return [name.rstrip("*") for name in find["packages"]["find"]["include"]]
+
+
+def compile_tree(tree: Path) -> None:
+    """The tree's packages byte-compiled, as `make bytecode` and pip's install do."""
+    argv = [sys.executable, "-m", "compileall", "-q", *packages(tree)]
+    subprocess.run(argv, cwd=tree, check=True, stdout=subprocess.DEVNULL)
 
 
 def timed(sc: Scenario, finder: str, log_every: int, repeat: int) -> float:
@@ -166,6 +184,7 @@ def command_table(repeat: int) -> Table:
     paper = ROOT / "scenarios" / "paper.toml"
     exe = str(Path(sys.executable).with_name("zenform"))
     rows: dict[str, list[tuple[float, float]]] = {}
+    compile_tree(ROOT)
     load = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
@@ -215,6 +234,8 @@ def against_table(other: Path, repeat: int) -> Table:
     trees = {"this tree": ROOT, f"{other}": other.resolve()}
     exe = str(Path(sys.executable).with_name("zenform"))
     rows: dict[str, list[tuple[float, float]]] = {name: [] for name in trees}
+    for tree in trees.values():
+        compile_tree(tree)
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(repeat):
             order = list(trees.items()) if i % 2 == 0 else list(trees.items())[::-1]

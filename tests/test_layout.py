@@ -201,3 +201,22 @@ def test_an_agent_loads_none_of_what_only_other_jobs_use() -> None:
     assert "zenform.nodes.agent" in loaded  # the agent's own module did load
     unused = ("matplotlib", "rich", "scipy", "rerun", "pyarrow", "zipfile", "numpy.random")
     assert sorted(loaded & set(unused)) == []
+
+
+def test_make_compiles_every_package_the_project_installs() -> None:
+    """`make bytecode` (before demo, simulate, test and bench) compiles the
+    packages pyproject.toml installs, the library and every program: a package
+    left out would be compiled again at every start where bytecode is not written."""
+    import tomllib
+
+    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    installed = sorted(name.rstrip("*") for name in find["packages"]["find"]["include"])
+    assert installed == sorted(["zenform", *PROGRAMS])
+    make = (ROOT / "Makefile").read_text()
+    line = re.search(r"^PACKAGES := (.*)$", make, re.M)
+    assert line is not None and sorted(line.group(1).split()) == installed
+    assert re.search(
+        r"^bytecode: .*\n\t\$\(BIN\)/python -m compileall -q \$\(PACKAGES\)$", make, re.M
+    )
+    for target in ("demo", "simulate", "test", "bench"):
+        assert re.search(rf"^{target}: .*\bbytecode\b", make, re.M), target
