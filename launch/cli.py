@@ -8,6 +8,7 @@ packages (agent, worldsim, leader), whose `__main__` runs the same code.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import os
 import sys
@@ -122,6 +123,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The console script `zenform` (argv None: sys.argv's, the process then
+    ends), or a command line given in-process (tests)."""
     # Before any subcommand's module imports numpy, and inherited by every
     # process this one starts (launch/blas.py).
     single_threaded_blas(os.environ)
@@ -136,6 +139,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/yellow]")
         return 130
+    finally:
+        if argv is None:
+            # the console script exits next: the interpreter's last collections
+            # would walk every object only to free it, 35 ms of `zenform
+            # simulate`'s 50 ms exit (docs/performance.md, "the exit"); frozen,
+            # they are skipped, and every object still goes with the process
+            gc.freeze()
 
 
 if __name__ == "__main__":

@@ -1,3 +1,4 @@
+import gc
 import json
 import os
 import subprocess
@@ -185,3 +186,31 @@ def test_an_in_memory_run_says_where_its_results_are(
     text = " ".join(capsys.readouterr().err.split())
     assert f"results in {out} (latency.json)" in text, text
     assert "dropped messages" not in text  # a clean run dropped nothing
+
+
+# The console script's main (sys.argv, argv None) on a refused scenario, then
+# what the collector holds frozen when the interpreter begins its exit.
+_EXIT = """
+import atexit, gc, sys
+atexit.register(lambda: print("frozen", gc.get_freeze_count()))
+from launch.cli import main
+sys.argv = ["zenform", "simulate", "no-such-scenario.toml"]
+sys.exit(main())
+"""
+
+
+def test_the_console_script_leaves_its_objects_to_the_exit_but_a_call_in_process_does_not(
+    tmp_path,
+):
+    """The console script freezes the collector before the interpreter exits
+    (its last collections walked every object only to free it: launch/cli.py);
+    main given a command line, as a test or another program calls it, does not."""
+    out = subprocess.run(
+        [sys.executable, "-c", _EXIT], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 2 and "no-such-scenario.toml" in out.stderr + out.stdout
+    frozen = int(out.stdout.split("frozen")[-1])
+    assert frozen > 1000  # every object the command left
+    before = gc.get_freeze_count()
+    assert main(["simulate", str(tmp_path / "missing.toml")]) == 2
+    assert gc.get_freeze_count() == before
