@@ -88,6 +88,10 @@ COMMANDS: dict[str, tuple[str, tuple[AddArgs, Handler]]] = {
 }
 
 
+# the jobs without a network, whose exit the console script hastens (main)
+QUICK_EXIT = frozenset({"simulate", "report"})
+
+
 class _Version(argparse.Action):
     """--version, computed when asked for (it asks git: zenform/outputs/provenance.py)."""
 
@@ -140,11 +144,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         console.print("[yellow]interrupted[/yellow]")
         return 130
     finally:
-        if argv is None:
+        if argv is None and ns.command in QUICK_EXIT:
             # the console script exits next: the interpreter's last collections
             # would walk every object only to free it, 35 ms of `zenform
-            # simulate`'s 50 ms exit (docs/performance.md, "the exit"); frozen,
-            # they are skipped, and every object still goes with the process
+            # simulate`'s 50 ms exit (docs/performance.md, "the exit"). Frozen,
+            # they are skipped: an object in a reference cycle is then never
+            # finalized, which these jobs leave nothing to (every file they
+            # write is closed before they return)
             gc.freeze()
 
 

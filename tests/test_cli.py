@@ -194,23 +194,28 @@ _EXIT = """
 import atexit, gc, sys
 atexit.register(lambda: print("frozen", gc.get_freeze_count()))
 from launch.cli import main
-sys.argv = ["zenform", "simulate", "no-such-scenario.toml"]
+sys.argv = ["zenform", sys.argv[1], "no-such-scenario.toml"]
 sys.exit(main())
 """
 
 
-def test_the_console_script_leaves_its_objects_to_the_exit_but_a_call_in_process_does_not(
-    tmp_path,
-):
-    """The console script freezes the collector before the interpreter exits
+def test_the_console_script_leaves_an_offline_jobs_objects_to_the_exit(tmp_path):
+    """`zenform simulate` freezes the collector before the interpreter exits
     (its last collections walked every object only to free it: launch/cli.py);
-    main given a command line, as a test or another program calls it, does not."""
-    out = subprocess.run(
-        [sys.executable, "-c", _EXIT], cwd=ROOT, capture_output=True, text=True, timeout=60
-    )
-    assert out.returncode == 2 and "no-such-scenario.toml" in out.stderr + out.stdout
-    frozen = int(out.stdout.split("frozen")[-1])
-    assert frozen > 1000  # every object the command left
+    a job with a network (sweep) does not, nor main given a command line, as a
+    test or another program calls it."""
+    frozen = {}
+    for command in ("simulate", "sweep"):
+        out = subprocess.run(
+            [sys.executable, "-c", _EXIT, command],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert out.returncode == 2 and "no-such-scenario.toml" in out.stderr + out.stdout
+        frozen[command] = int(out.stdout.split("frozen")[-1])
+    assert frozen["simulate"] > 1000 and frozen["sweep"] == 0  # every object the job left
     before = gc.get_freeze_count()
     assert main(["simulate", str(tmp_path / "missing.toml")]) == 2
     assert gc.get_freeze_count() == before

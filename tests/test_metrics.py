@@ -7,14 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from zenform.config.scenario import load_scenario
-from zenform.law.simulate import Trajectory
+from tests.conftest import small_raw
+from zenform.config.scenario import load_scenario, parse_scenario
+from zenform.law.simulate import Trajectory, simulate
 from zenform.outputs import metrics
 from zenform.outputs.metrics import BLOCK, compute_metrics, position_error
 
 
-def whole_run(tr: Trajectory, sc) -> dict[str, float]:
-    """Collisions, contacts and least distances over the whole (K, ...) arrays at once."""
+def whole_run(tr: Trajectory, sc) -> dict[str, float | None]:
+    """Collisions, contacts and least distances over the whole (K, ...) arrays at once
+    (None where there is no such pair, as compute_metrics says)."""
     pose = tr.pose
 
     def entries(inside: np.ndarray) -> int:
@@ -23,6 +25,9 @@ def whole_run(tr: Trajectory, sc) -> dict[str, float]:
 
     def norm(d: np.ndarray) -> np.ndarray:  # sqrt(dx² + dy²), as the metrics take it
         return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+
+    def least(d: np.ndarray) -> float | None:
+        return float(d.min()) if d.size and np.isfinite(d.min()) else None
 
     iu, ju = np.triu_indices(sc.n_robots, 1)
     rr = norm(pose[:, iu, :2] - pose[:, ju, :2])
@@ -34,8 +39,8 @@ def whole_run(tr: Trajectory, sc) -> dict[str, float]:
         + entries(ro < collide_ro.reshape(-1)),
         "body_contacts": entries(rr < sc.radius[iu] + sc.radius[ju])
         + entries(ro < touch_ro.reshape(-1)),
-        "min_robot_distance": float(rr.min()),
-        "min_obstacle_distance": float(ro.min()),
+        "min_robot_distance": least(rr),
+        "min_obstacle_distance": least(ro),
     }
 
 
@@ -101,3 +106,22 @@ def test_the_scan_holds_one_block_at_a_time(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setattr(metrics, "robot_distances", spy)
     compute_metrics(tr, sc)
     assert seen == [BLOCK] * 4
+
+
+@pytest.mark.parametrize(
+    ("n", "obstacles", "log_every"),
+    [(1, [], 1), (1, [[-4.0, 0.5]], 1), (4, [], 3), (4, [[-4.0, 0.5], [-6.0, -1.0]], 7)],
+)
+def test_the_blocks_count_as_the_whole_run_with_few_robots_or_none_of_the_obstacles(
+    n: int, obstacles: list[list[float]], log_every: int
+) -> None:
+    """One robot (no pair), no obstacle, samples of every k-th step: a real run
+    of 60 s whose samples span blocks, against the whole-run arrays."""
+    sc = parse_scenario(small_raw(n=n, duration=60.0, obstacles=obstacles))
+    tr = simulate(sc, log_every=log_every)
+    assert tr.t.size > BLOCK or log_every > 1
+    m = compute_metrics(tr, sc, log_every)
+    want = whole_run(tr, sc)
+    assert {key: m[key] for key in want} == want
+    assert (m["min_robot_distance"] is None) == (n == 1)
+    assert (m["min_obstacle_distance"] is None) == (not obstacles)

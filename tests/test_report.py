@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -234,8 +235,10 @@ def test_the_pair_distances_in_blocks_are_those_of_the_whole_run(k: int) -> None
     rng = np.random.default_rng(k)
     pose = np.cumsum(rng.normal(0.0, 0.05, (k, 6, 3)), axis=0) % 3.0
     pose[k // 3, 2, 0] = np.nan
-    if k > 2 * BLOCK:
-        pose[BLOCK : BLOCK + BLOCK // 2] = np.nan
+    if k > 2 * BLOCK:  # the second block all NaN (blocks of whole buckets: report.py)
+        b = math.ceil(k / (MAX_POINTS // 2))
+        step = max(1, BLOCK // b) * b
+        pose[step : 2 * step] = np.nan
         pose[k - 2, :2, :2] = pose[5, :2, :2]  # the first closest pair again, later
         pose[5, 1, :2] = pose[5, 0, :2] + [1e-6, 0.0]
         pose[k - 2, 1, :2] = pose[k - 2, 0, :2] + [1e-6, 0.0]

@@ -370,3 +370,48 @@ def test_trajectory_npz_is_what_numpy_reads_and_deflated_only_where_it_pays(tmp_
         kinds = {i.filename: i.compress_type for i in zf.infolist()}
     assert kinds["pose.npy"] == kinds["v.npy"] == zipfile.ZIP_STORED
     assert kinds["desired.npy"] == kinds["frozen.npy"] == zipfile.ZIP_DEFLATED
+
+
+def test_trajectory_npz_holds_the_entries_write_array_made(tmp_path):
+    """Entries of several of trajectory.npz's 1 MB writes: the same bytes as
+    np.lib.format.write_array's, stored or deflated at level 1 as before
+    (their sizes, compressed sizes and CRCs); an object array is refused, as
+    write_array(allow_pickle=False) refused it."""
+    import io
+    import zipfile
+    import zlib
+
+    rng = np.random.default_rng(5)
+    k, n = 60_000, 3  # pose: 4.3 MB, five writes
+    tr = Trajectory.empty(k, n)
+    tr.t[:] = np.arange(k) * 0.01
+    tr.pose[:] = rng.normal(0.0, 5.0, tr.pose.shape)
+    tr.desired[:] = np.round(tr.pose, 1)  # deflates well
+    tr.v[:], tr.w[:] = rng.normal(size=(k, n)), rng.normal(size=(k, n))
+    tr.frozen[:] = rng.random((k, n)) < 0.01
+    tr.leader[:] = np.cumsum(np.full((k, 3), 0.01), axis=0)
+    tr.save(tmp_path / "new.npz")
+    with zipfile.ZipFile(tmp_path / "old.npz", "w", allowZip64=True) as zf:
+        for f in Trajectory.FIELDS:  # what the save did before it wrote unbuffered
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, getattr(tr, f), allow_pickle=False)
+            data = buf.getvalue()
+            pays = len(zlib.compress(data[:65536], 1)) < 0.7 * len(data[:65536])
+            kind = zipfile.ZIP_DEFLATED if pays else zipfile.ZIP_STORED
+            zf.writestr(f"{f}.npy", data, compress_type=kind, compresslevel=1 if pays else None)
+
+    def entries(path):
+        with zipfile.ZipFile(path) as zf:
+            return [
+                (i.filename, i.compress_type, i.file_size, i.compress_size, i.CRC)
+                for i in zf.infolist()
+            ]
+
+    new, old = entries(tmp_path / "new.npz"), entries(tmp_path / "old.npz")
+    assert new == old
+    assert {e[0]: e[1] for e in new}["desired.npy"] == zipfile.ZIP_DEFLATED
+    assert max(e[2] for e in new) > 4 << 20
+    bad = Trajectory.empty(2, 1)
+    bad.v = np.array([[None], [1.0]], dtype=object)
+    with pytest.raises(ValueError, match="object"):
+        bad.save(tmp_path / "bad.npz")

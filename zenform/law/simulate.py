@@ -62,7 +62,11 @@ class Trajectory:
 
         with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
             for f in self.FIELDS:
-                a = np.ascontiguousarray(getattr(self, f))
+                a = np.asarray(getattr(self, f))
+                if a.dtype.hasobject:  # as write_array(allow_pickle=False) refused them
+                    raise ValueError(f"{f}: a {a.dtype} array; expected numbers or flags")
+                if not a.flags.c_contiguous:
+                    a = a.copy(order="C")  # its shape kept (ascontiguousarray makes 0-d 1-d)
                 head = io.BytesIO()
                 np.lib.format.write_array_header_1_0(
                     head, np.lib.format.header_data_from_array_1_0(a)
@@ -73,11 +77,14 @@ class Trajectory:
                 data = memoryview(a.reshape(-1)).cast("B") if a.size else memoryview(b"")
                 probe = head.getvalue() + bytes(data[: max(0, 65536 - head.tell())])
                 pays = len(zlib.compress(probe, 1)) < 0.7 * len(probe)
-                # the archive's settings for the next entry it opens by name
+                # the archive's settings for the next entry it opens by name (whose
+                # time is 1980-01-01, as np.savez's entries' are)
                 zf.compression = zipfile.ZIP_DEFLATED if pays else zipfile.ZIP_STORED
                 zf.compresslevel = 1 if pays else None
                 size = head.tell() + data.nbytes
-                with zf.open(f"{f}.npy", "w", force_zip64=size > zipfile.ZIP64_LIMIT) as out:
+                # writestr's margin: a deflated entry may come out larger than it went in
+                big = size * 1.05 > zipfile.ZIP64_LIMIT
+                with zf.open(f"{f}.npy", "w", force_zip64=big) as out:
                     out.write(head.getvalue())
                     for at in range(0, data.nbytes, _CHUNK):
                         out.write(data[at : at + _CHUNK])
