@@ -20,7 +20,7 @@ SETTLE_TOL = 0.1  # m, the issue's "within 0.1 m of its reference"
 # Samples per block of the distance scans: a block's temporaries (a megabyte or
 # so for the paper's 105 pairs) are reused from block to block, where the
 # whole run's would be some 150 MB of fresh memory, which a new process pays
-# for page by page: 0.29 s of the paper's metrics in a fresh process, 0.08 s
+# for page by page: 0.29 s of the paper's metrics in a fresh process, 0.10 s
 # in blocks (docs/performance.md, "the metrics in blocks").
 BLOCK = 1024
 
@@ -31,7 +31,7 @@ def position_error(tr: Trajectory, sc: Scenario) -> FloatArray:
     A BLOCK of samples at a time, into one result (see BLOCK): the same values."""
     k = tr.pose.shape[0]
     err = np.empty(tr.pose.shape[:2])
-    d = np.empty((min(k, BLOCK), *tr.pose.shape[1:2], 2))
+    d = np.empty((min(k, BLOCK), tr.pose.shape[1], 2))
     for a in range(0, k, BLOCK):
         b = min(k, a + BLOCK)
         part = d[: b - a]
@@ -77,8 +77,7 @@ class _Entries:
         self._prev = np.zeros(p, dtype=bool)  # the row before the first: off
 
     def add(self, inside: np.ndarray) -> None:
-        if not inside.shape[0]:
-            return
+        """The next rows, at least one."""
         self.count += int(np.count_nonzero(inside[0] & ~self._prev))
         self.count += int(np.count_nonzero(inside[1:] & ~inside[:-1]))
         self._prev = inside[-1].copy()
